@@ -1,0 +1,54 @@
+"""Plain data types of the geometry pipeline.
+
+Shape legend: V vertices, F faces, N sampled points, K descriptor channels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Mesh:
+    """A triangle mesh (or a point cloud when ``faces`` has zero rows).
+
+    Attributes:
+        vertices: (V, 3) float64.
+        faces: (F, 3) int64, indices into ``vertices``.
+        source: where it came from (a path or a label), used in error messages.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    source: str = "<memory>"
+
+    @property
+    def is_point_cloud(self) -> bool:
+        return self.faces.shape[0] == 0
+
+
+@dataclass(frozen=True)
+class PreparedShape:
+    """A shape ready for the metric alignment layer (paper §3.2 "Parameters").
+
+    Attributes:
+        points: (N, 3) float64 sample positions on the surface.
+        mu: (N,) float64 area measure, sums to 1.
+        D: (N, N) float64 symmetric distance matrix, zero diagonal, max 1.
+        features: (N, K) float64 raw (un-normalised) per-point descriptors.
+        feature_names: K names, e.g. ("gc", "cf", "wks").
+        meta: provenance (source, n_points, distance kind, seed, ...).
+    """
+
+    points: np.ndarray
+    mu: np.ndarray
+    D: np.ndarray
+    features: np.ndarray
+    feature_names: tuple[str, ...]
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def n_points(self) -> int:
+        return int(self.points.shape[0])
