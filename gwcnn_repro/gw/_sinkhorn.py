@@ -1,0 +1,182 @@
+"""Sinkhorn projection of a log-kernel onto couplings with given marginals.
+
+Shape legend: B batch, M rows (grid cells), N columns (shape points).
+
+Given a log-kernel C (B,M,N) and marginals a (B,M), b (B,N), find potentials F (B,M), G (B,N)
+such that the coupling P = exp(C + F ⊕ G) has P·1 = a and Pᵀ·1 = b. Two implementations:
+
+- :func:`sinkhorn_stabilized`: the fast path, no autograd. Scaling iterations on an
+  absorbed kernel (Schmitzer 2019, "Stabilized sparse scaling algorithms", Alg. 2): the kernel
+  exp(C + F ⊕ G) is formed with the current potentials folded in, so its entries stay in range
+  even at alpha = 1e-3 in float32, and the cheap u/v scalings are absorbed back into F, G
+  whenever they leave a safe range.
+- :func:`sinkhorn_log`: the slow, obviously correct log-domain reference (logsumexp updates),
+  differentiable by plain autograd; used by the unrolled reference mode and the tests.
+
+Padded columns (``mask`` False) carry b = 0; their kernel entries are -inf and their potentials 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+# Scalings u, v are absorbed into the potentials once they leave [1/_ABSORB, _ABSORB]; far from
+# float32's 3e38 limit so one more matvec cannot overflow, yet rarely hit after a warm start.
+_ABSORB = 1e8
+
+
+@dataclass(frozen=True)
+class SinkhornResult:
+    """Output of one projection.
+
+    Attributes:
+        P: (B,M,N) the coupling, rows summing to a and columns to b.
+        F: (B,M) row potentials, P = exp(C + F ⊕ G).
+        G: (B,N) column potentials (0 on padded columns).
+        n_iter: scaling iterations used.
+        error: (B,) L1 error of the row marginal (columns are exact after the last v-update).
+    """
+
+    P: Tensor
+    F: Tensor
+    G: Tensor
+    n_iter: int
+    error: Tensor
+
+
+def _masked_log_kernel(C: Tensor, mask: Tensor | None) -> Tensor:
+    if mask is None:
+        return C
+    return C.masked_fill(~mask[:, None, :], float("-inf"))
+
+
+def _absorbed_kernel(C: Tensor, a: Tensor, G: Tensor) -> tuple[Tensor, Tensor]:
+    """exp(C + F ⊕ G) with F chosen so that every row sums exactly to a (one fused pass).
+
+    This is one exact log-domain row update, so no entry can exceed a_i <= 1: overflow is
+    impossible whatever G is, and F is returned alongside.
+    """
+    Z = C + G[:, None, :]  # (B,M,N)
+    m = Z.amax(dim=-1, keepdim=True)  # (B,M,1)
+    m = torch.where(torch.isfinite(m), m, torch.zeros_like(m))
+    E = torch.exp(Z - m)
+    r = E.sum(dim=-1)  # (B,M)
+    scale = a / r
+    E.mul_(scale[:, :, None])
+    F = torch.log(a) - torch.log(r) - m[:, :, 0]
+    return E, F
+
+
+def sinkhorn_stabilized(
+    C: Tensor,
+    a: Tensor,
+    b: Tensor,
+    *,
+    G0: Tensor | None = None,
+    mask: Tensor | None = None,
+    tol: float = 1e-6,
+    max_iter: int = 1000,
+    check_every: int = 1,
+) -> SinkhornResult:
+    """Fast Sinkhorn projection (no autograd).
+
+    Args:
+        C: (B,M,N) log-kernel.
+        a: (B,M) positive row marginal.
+        b: (B,N) column marginal, zero on padded columns.
+        G0: (B,N) warm-start column potentials (from the previous outer iteration or call).
+        mask: (B,N) bool, False on padded columns.
+        tol: stop when the L1 row-marginal error, relative to the total mass, is below tol.
+        max_iter: cap on scaling iterations.
+        check_every: test convergence every this many iterations (a host sync on GPU).
+    """
+    with torch.no_grad():
+        C = _masked_log_kernel(C, mask)
+        valid = mask if mask is not None else None
+        G = torch.zeros_like(b) if G0 is None else G0.clone()
+        if valid is not None:
+            G = G.masked_fill(~valid, 0.0)
+        K, F = _absorbed_kernel(C, a, G)
+        mass = a.sum(dim=-1)  # (B,)
+        u = torch.ones_like(a)
+        v = torch.ones_like(b)
+        n_done = 0
+        err = torch.full_like(mass, float("inf"))
+        for it in range(1, max_iter + 1):
+            n_done = it
+            c = torch.bmm(u[:, None, :], K)[:, 0, :]  # (B,N) column sums of diag(u) K
+            v = b / torch.where(c > 0, c, torch.ones_like(c))
+            r = torch.bmm(K, v[:, :, None])[:, :, 0]  # (B,M)
+            if it % check_every == 0 or it == max_iter:
+                err = (u * r - a).abs().sum(dim=-1) / mass
+                if not bool(torch.isfinite(err).all()):
+                    # A column of the absorbed kernel underflowed completely: redo one exact
+                    # log-domain column step and rebuild the kernel.
+                    G = _log_col_update(C, F, b, valid)
+                    K, F = _absorbed_kernel(C, a, G)
+                    u = torch.ones_like(a)
+                    continue
+                if float(err.max()) < tol:
+                    break
+            u = a / torch.where(r > 0, r, torch.ones_like(r))
+            if float(u.max()) > _ABSORB or float(v.max()) > _ABSORB or float(
+                u.min()
+            ) < 1.0 / _ABSORB:
+                F = F + torch.log(u)
+                G = G + torch.log(torch.where(v > 0, v, torch.ones_like(v)))
+                K, F = _absorbed_kernel(C, a, G)
+                u = torch.ones_like(a)
+        P = u[:, :, None] * K * v[:, None, :]
+        F_out = F + torch.log(u)
+        G_out = G + torch.log(torch.where(v > 0, v, torch.ones_like(v)))
+        if valid is not None:
+            G_out = G_out.masked_fill(~valid, 0.0)
+        return SinkhornResult(P=P, F=F_out, G=G_out, n_iter=n_done, error=err)
+
+
+def _log_col_update(C: Tensor, F: Tensor, b: Tensor, valid: Tensor | None) -> Tensor:
+    lse = torch.logsumexp(C + F[:, :, None], dim=1)  # (B,N)
+    G = torch.log(b) - lse
+    if valid is not None:
+        G = torch.where(valid, G, torch.zeros_like(G))
+    return G
+
+
+def sinkhorn_log(
+    C: Tensor,
+    a: Tensor,
+    b: Tensor,
+    *,
+    mask: Tensor | None = None,
+    tol: float = 1e-10,
+    max_iter: int = 5000,
+) -> SinkhornResult:
+    """Reference log-domain Sinkhorn: alternating exact logsumexp updates, autograd-friendly.
+
+    Slow (two full exp passes per iteration) and memory-hungry under autograd, but each line is
+    the textbook update, so it serves as ground truth for :func:`sinkhorn_stabilized` and for the
+    implicit gradient.
+    """
+    C = _masked_log_kernel(C, mask)
+    loga = torch.log(a)
+    logb = torch.log(b)
+    F = torch.zeros_like(a)
+    G = torch.zeros_like(b)
+    err = torch.full_like(a[:, 0], float("inf"))
+    n_done = 0
+    for it in range(1, max_iter + 1):
+        n_done = it
+        F = loga - torch.logsumexp(C + G[:, None, :], dim=2)
+        G = logb - torch.logsumexp(C + F[:, :, None], dim=1)
+        if mask is not None:
+            G = torch.where(mask, G, torch.zeros_like(G))
+        with torch.no_grad():
+            P = torch.exp(C + F[:, :, None] + G[:, None, :])
+            err = (P.sum(dim=-1) - a).abs().sum(dim=-1) / a.sum(dim=-1)
+            if float(err.max()) < tol:
+                break
+    P = torch.exp(C + F[:, :, None] + G[:, None, :])
+    return SinkhornResult(P=P, F=F, G=G, n_iter=n_done, error=err)

@@ -1,0 +1,349 @@
+"""Entropic Gromov–Wasserstein maps (Solomon, Peyré, Kim, Sra 2016, Alg. 1) with implicit gradients.
+
+Shape legend: B batch, M grid cells (rows, the target domain Σ0), N shape points (columns).
+
+The objective (paper Eq. 1) over densities Γ (M,N) with Γμ = 1 and Γᵀμ0 = 1 is
+
+    Σ (D0_ij − D_kl)² Γ_ik Γ_jl μ0_i μ0_j μ_k μ_l − α H(Γ),
+
+and its coupling is T = diag(μ0)·Γ·diag(μ). One outer iteration of Alg. 1 is
+
+    A = D0·T·D / α,   K = exp(η·A) ⊙ Γ^(1−η),   Γ ← Sinkhorn projection of K,
+
+where the marginal-only terms of the GW gradient are rank-one and absorbed by the Sinkhorn
+scalings. POT's ``entropic_gromov_wasserstein`` (square loss, PGD) uses the Sinkhorn cost
+2·(constC − 2·D0·T·D) with regulariser ε, i.e. the kernel exp(4·D0·T·D/ε): the same iteration
+as η = 1 here when ε = 4α (checked in ``tests/test_gw_solver.py``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from gwcnn_repro.errors import GWInputError
+from gwcnn_repro.gw._implicit import sinkhorn_implicit_vjp
+from gwcnn_repro.gw._sinkhorn import sinkhorn_log, sinkhorn_stabilized
+
+Backward = Literal["implicit", "unrolled"]
+
+# Measures must sum to one (Γμ = 1 and Γᵀμ0 = 1 force equal masses); float32 sums of ~1000
+# positive entries drift by ~1e-6, so 1e-4 only rejects genuinely unnormalised input.
+MASS_TOL = 1e-4
+
+
+@dataclass(frozen=True)
+class WarmStart:
+    """State carried from one solve to the next (paper §3.2: Γ of the previous epoch).
+
+    Attributes:
+        gamma: (B,M,N) or (M,N) density to start the outer iterations from.
+        G: (B,N) or (N,) column potentials of the last Sinkhorn projection, or None.
+    """
+
+    gamma: Tensor
+    G: Tensor | None = None
+
+
+@dataclass(frozen=True)
+class GWSolution:
+    """Result of :func:`gw_solve`.
+
+    Attributes:
+        gamma: (B,M,N) or (M,N) the soft map Γ (a density: Γμ = 1, Γᵀμ0 = 1), differentiable.
+        G: column potentials of the last projection (detached), for warm starts.
+        n_outer: outer (GW) iterations run.
+        inner_iters: Sinkhorn scaling iterations used at each outer iteration.
+        marginal_error: (B,) or () relative L1 error of the row marginal of the final coupling.
+        converged: every projection reached the Sinkhorn tolerance.
+    """
+
+    gamma: Tensor
+    G: Tensor
+    n_outer: int
+    inner_iters: tuple[int, ...]
+    marginal_error: Tensor
+    converged: bool
+    batched: bool = field(default=True, repr=False)
+
+    def warm_start(self) -> WarmStart:
+        """Detached state for the next call on the same shape(s)."""
+        return WarmStart(gamma=self.gamma.detach(), G=self.G.detach())
+
+    def coupling(self, mu0: Tensor, mu: Tensor) -> Tensor:
+        """T = diag(μ0)·Γ·diag(μ), the transport plan (sums to 1)."""
+        return mu0[..., :, None] * self.gamma * mu[..., None, :]
+
+
+@dataclass(frozen=True)
+class _Config:
+    alpha: float
+    eta: float
+    n_iter: int
+    tol: float
+    max_iter: int
+    solve_dtype: torch.dtype
+
+
+def _check_inputs(D0: Tensor, D: Tensor, mu0: Tensor, mu: Tensor, mask: Tensor | None) -> None:
+    def fail(msg: str) -> None:
+        raise GWInputError(f"entropic_gw: {msg}")
+
+    for name, t in (("D0", D0), ("D", D), ("mu0", mu0), ("mu", mu)):
+        if not isinstance(t, Tensor):
+            fail(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+        if not t.is_floating_point():
+            fail(f"{name} must be floating point, got {t.dtype}")
+    if D.ndim not in (2, 3) or D.shape[-1] != D.shape[-2]:
+        fail(f"D must be (N,N) or (B,N,N), got {tuple(D.shape)}")
+    if D0.ndim not in (2, 3) or D0.shape[-1] != D0.shape[-2]:
+        fail(f"D0 must be (M,M) or (B,M,M), got {tuple(D0.shape)}")
+    batched = D.ndim == 3
+    B = D.shape[0] if batched else 1
+    M, N = D0.shape[-1], D.shape[-1]
+    if D0.ndim == 3 and (not batched or D0.shape[0] != B):
+        fail(f"batched D0 {tuple(D0.shape)} needs a batched D with the same B, got {tuple(D.shape)}")
+    want_mu = (B, N) if batched else (N,)
+    if tuple(mu.shape) != want_mu:
+        fail(f"mu must have shape {want_mu} to match D {tuple(D.shape)}, got {tuple(mu.shape)}")
+    if mu0.shape[-1] != M or mu0.ndim not in (1, 2) or (mu0.ndim == 2 and mu0.shape[0] != B):
+        fail(f"mu0 must be (M,) or (B,M) with M={M}, got {tuple(mu0.shape)}")
+    dtypes = {D0.dtype, D.dtype, mu0.dtype, mu.dtype}
+    if len(dtypes) != 1:
+        fail(f"all inputs must share one dtype, got {sorted(str(d) for d in dtypes)}")
+    devices = {D0.device, D.device, mu0.device, mu.device}
+    if len(devices) != 1:
+        fail(f"all inputs must be on one device, got {sorted(str(d) for d in devices)}")
+    if mask is not None:
+        if mask.dtype != torch.bool or tuple(mask.shape) != want_mu:
+            fail(f"mask must be bool with shape {want_mu}, got {mask.dtype} {tuple(mask.shape)}")
+        if not bool(mask.any(dim=-1).all()):
+            fail("every shape needs at least one unmasked point")
+    with torch.no_grad():
+        for name, t in (("D0", D0), ("D", D), ("mu0", mu0), ("mu", mu)):
+            if not bool(torch.isfinite(t).all()):
+                fail(f"{name} contains NaN or inf")
+        if bool((mu0 <= 0).any()):
+            fail("mu0 must be positive")
+        valid_mu = mu if mask is None else torch.where(mask, mu, torch.ones_like(mu))
+        if bool((valid_mu <= 0).any()):
+            fail("mu must be positive on unmasked points (mask out points with zero mass)")
+        masked_mu = mu if mask is None else torch.where(mask, mu, torch.zeros_like(mu))
+        for name, t in (("mu0", mu0), ("mu", masked_mu)):
+            err = float((t.sum(dim=-1) - 1.0).abs().max())
+            if err > MASS_TOL:
+                fail(f"{name} must sum to 1 (off by {err:.3g}); normalise the measure")
+
+
+def _gw_forward(
+    D0: Tensor,
+    D: Tensor,
+    a: Tensor,
+    b: Tensor,
+    T0: Tensor,
+    G0: Tensor | None,
+    mask: Tensor | None,
+    cfg: _Config,
+) -> tuple[list[Tensor], Tensor, list[int], Tensor]:
+    """Outer loop of Alg. 1 without autograd; returns every coupling T^0..T^I."""
+    Ts = [T0]
+    G = G0
+    inner: list[int] = []
+    err = torch.zeros_like(a[:, 0])
+    loga_logb = None
+    if cfg.eta != 1.0:
+        loga_logb = torch.log(a)[:, :, None] + torch.log(
+            torch.where(b > 0, b, torch.ones_like(b))
+        )[:, None, :]
+    T = T0
+    for _ in range(cfg.n_iter):
+        C = torch.matmul(torch.matmul(D0, T), D).mul_(cfg.eta / cfg.alpha)  # (B,M,N)
+        if loga_logb is not None:
+            C = C + (1.0 - cfg.eta) * (torch.log(T) - loga_logb)
+        res = sinkhorn_stabilized(
+            C, a, b, G0=G, mask=mask, tol=cfg.tol, max_iter=cfg.max_iter
+        )
+        T, G = res.P, res.G
+        Ts.append(T)
+        inner.append(res.n_iter)
+        err = res.error
+    if G is None:
+        G = torch.zeros_like(b)
+    return Ts, G, inner, err
+
+
+class _EntropicGW(torch.autograd.Function):
+    """Γ(D0, D) with the implicit backward; stores only T^0..T^I (memory O(I·M·N))."""
+
+    @staticmethod
+    def forward(ctx, D0, D, a, b, T0, G0, mask, cfg, diag):  # type: ignore[override]
+        Ts, G, inner, err = _gw_forward(D0, D, a, b, T0, G0, mask, cfg)
+        diag["G"], diag["inner"], diag["err"] = G, inner, err
+        ctx.cfg = cfg
+        ctx.mask = mask
+        ctx.Ts = Ts
+        ctx.save_for_backward(D0, D, a, b)
+        return Ts[-1]
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, gT):  # type: ignore[override]
+        D0, D, a, b = ctx.saved_tensors
+        cfg: _Config = ctx.cfg
+        Ts: list[Tensor] = ctx.Ts
+        need_D0, need_D = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        gD0 = torch.zeros_like(D0) if need_D0 else None
+        gD = torch.zeros_like(D) if need_D else None
+        W = Ts[-1] * gT  # ∂L/∂log T^I
+        for i in range(len(Ts) - 1, 0, -1):
+            gC = sinkhorn_implicit_vjp(Ts[i], a, b, W, ctx.mask, cfg.solve_dtype)
+            gA = gC * (cfg.eta / cfg.alpha)  # ∂L/∂(D0·T·D), with 1/α folded in
+            T_prev = Ts[i - 1]
+            X = torch.matmul(gA, D.transpose(-1, -2))  # (B,M,N) gA·Dᵀ
+            if need_D0:
+                g = torch.matmul(X, T_prev.transpose(-1, -2))  # (B,M,M)
+                gD0 += g.sum(dim=0) if D0.ndim == 2 else g
+            if need_D:
+                gD += torch.matmul(torch.matmul(D0, T_prev).transpose(-1, -2), gA)
+            if i > 1:
+                W = T_prev * torch.matmul(D0.transpose(-1, -2), X)
+                if cfg.eta != 1.0:
+                    W = W + (1.0 - cfg.eta) * gC
+        return gD0, gD, None, None, None, None, None, None, None
+
+
+def _gw_unrolled(D0, D, a, b, T0, mask, cfg: _Config):
+    """Slow reference: the same outer loop with autograd through every log-domain iteration."""
+    T = T0
+    inner: list[int] = []
+    err = torch.zeros_like(a[:, 0])
+    G = torch.zeros_like(b)
+    logb = torch.log(torch.where(b > 0, b, torch.ones_like(b)))
+    for _ in range(cfg.n_iter):
+        C = torch.matmul(torch.matmul(D0, T), D) * (cfg.eta / cfg.alpha)
+        if cfg.eta != 1.0:
+            C = C + (1.0 - cfg.eta) * (torch.log(T) - torch.log(a)[:, :, None] - logb[:, None, :])
+        res = sinkhorn_log(C, a, b, mask=mask, tol=cfg.tol, max_iter=cfg.max_iter)
+        T, G = res.P, res.G
+        inner.append(res.n_iter)
+        err = res.error
+    return T, G.detach(), inner, err
+
+
+def gw_solve(
+    D0: Tensor,
+    D: Tensor,
+    mu0: Tensor,
+    mu: Tensor,
+    *,
+    alpha: float = 0.005,
+    n_iter: int = 50,
+    eta: float = 1.0,
+    init: WarmStart | Tensor | None = None,
+    mask: Tensor | None = None,
+    sinkhorn_tol: float = 1e-6,
+    sinkhorn_max_iter: int = 2000,
+    backward: Backward = "implicit",
+    solve_dtype: torch.dtype = torch.float64,
+) -> GWSolution:
+    """Entropic GW soft map Γ between the grid (D0, μ0) and a shape (D, μ), Alg. 1 of [SPKS16].
+
+    Args:
+        D0: (M,M) or (B,M,M) target metric (the grid's, learnable).
+        D: (N,N) or (B,N,N) source metric, normalised by its maximum (paper §3.2).
+        mu0: (M,) or (B,M) target measure, sums to 1.
+        mu: (N,) or (B,N) source measure, sums to 1 over unmasked points.
+        alpha: entropic regularisation α of Eq. 1 (paper: 0.005).
+        n_iter: outer iterations I (paper: 50 from a cold start, 5 when warm).
+        eta: step size η in (0, 1]; η = 1 is the plain fixed-point iteration.
+        init: a :class:`WarmStart` (or a bare Γ) from a previous solve; default Γ = 1.
+        mask: (N,) or (B,N) bool, False on padding so shapes with different N share a batch.
+        sinkhorn_tol: relative L1 marginal error at which each projection stops.
+        sinkhorn_max_iter: cap on scaling iterations per projection.
+        backward: "implicit" (default; implicit differentiation of each converged projection,
+            chained through the outer iterations) or "unrolled" (autograd through every
+            log-domain Sinkhorn iteration: slow, memory-hungry, the reference).
+        solve_dtype: dtype of the implicit Schur-complement solve.
+
+    Returns:
+        A :class:`GWSolution`; ``.gamma`` is differentiable with respect to D0 and D.
+    """
+    _check_inputs(D0, D, mu0, mu, mask)
+    if not alpha > 0:
+        raise GWInputError(f"entropic_gw: alpha must be positive, got {alpha}")
+    if not 0 < eta <= 1:
+        raise GWInputError(f"entropic_gw: eta must be in (0, 1], got {eta}")
+    if n_iter < 1:
+        raise GWInputError(f"entropic_gw: n_iter must be >= 1, got {n_iter}")
+    if backward not in ("implicit", "unrolled"):
+        raise GWInputError(f"entropic_gw: backward must be 'implicit' or 'unrolled', got {backward!r}")
+    if backward == "implicit" and torch.is_grad_enabled() and (mu.requires_grad or mu0.requires_grad):
+        raise GWInputError(
+            "entropic_gw: the implicit backward differentiates D0 and D only; detach mu/mu0 "
+            "or use backward='unrolled'"
+        )
+    batched = D.ndim == 3
+    if not batched:
+        D, mu = D[None], mu[None]
+        mask = None if mask is None else mask[None]
+        if D0.ndim == 3:
+            raise GWInputError("entropic_gw: batched D0 needs a batched D")
+    B, N, M = D.shape[0], D.shape[-1], D0.shape[-1]
+    a = mu0.expand(B, M) if mu0.ndim == 1 else mu0
+    b = mu if mask is None else torch.where(mask, mu, torch.zeros_like(mu))
+    a, b = a.detach() if backward == "implicit" else a, b.detach() if backward == "implicit" else b
+
+    G0 = None
+    if init is None:
+        gamma0 = None
+    elif isinstance(init, WarmStart):
+        gamma0, G0 = init.gamma, init.G
+    elif isinstance(init, Tensor):
+        gamma0 = init
+    else:
+        raise GWInputError(f"entropic_gw: init must be a WarmStart or a Tensor, got {type(init)}")
+    if gamma0 is None:
+        T0 = a[:, :, None] * b[:, None, :]
+    else:
+        gamma0 = gamma0.detach().to(device=D.device, dtype=D.dtype)
+        if gamma0.ndim == 2:
+            gamma0 = gamma0[None]
+        if tuple(gamma0.shape) != (B, M, N):
+            raise GWInputError(
+                f"entropic_gw: init gamma must be {(B, M, N)}, got {tuple(gamma0.shape)}"
+            )
+        T0 = a[:, :, None] * gamma0 * b[:, None, :]
+        T0 = T0 / T0.sum(dim=(1, 2), keepdim=True)
+    if G0 is not None:
+        G0 = G0.detach().to(device=D.device, dtype=D.dtype).reshape(B, N)
+
+    cfg = _Config(alpha, eta, n_iter, sinkhorn_tol, sinkhorn_max_iter, solve_dtype)
+    if backward == "implicit":
+        diag: dict = {}
+        T = _EntropicGW.apply(D0, D, a, b, T0.detach(), G0, mask, cfg, diag)
+        G, inner, err = diag["G"], diag["inner"], diag["err"]
+    else:
+        T, G, inner, err = _gw_unrolled(D0, D, a, b, T0.detach(), mask, cfg)
+
+    b_safe = torch.where(b > 0, b, torch.ones_like(b))
+    gamma = T / (a[:, :, None] * b_safe[:, None, :])
+    converged = bool((err <= sinkhorn_tol).all()) and max(inner) < sinkhorn_max_iter
+    if not batched:
+        gamma, G, err = gamma[0], G[0], err[0]
+    return GWSolution(
+        gamma=gamma,
+        G=G.detach(),
+        n_outer=n_iter,
+        inner_iters=tuple(inner),
+        marginal_error=err.detach(),
+        converged=converged,
+        batched=batched,
+    )
+
+
+def entropic_gw(D0: Tensor, D: Tensor, mu0: Tensor, mu: Tensor, **kwargs) -> Tensor:
+    """Γ of :func:`gw_solve` (same arguments); use ``gw_solve`` for diagnostics and warm starts."""
+    return gw_solve(D0, D, mu0, mu, **kwargs).gamma
