@@ -18,6 +18,7 @@ Padded columns (``mask`` False) carry b = 0; their kernel entries are -inf and t
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -26,6 +27,16 @@ from torch import Tensor
 # Scalings u, v are absorbed into the potentials once they leave [1/_ABSORB, _ABSORB]; far from
 # float32's 3e38 limit so one more matvec cannot overflow, yet rarely hit after a warm start.
 _ABSORB = 1e8
+
+
+def _log_floor(dtype: torch.dtype) -> float:
+    """Smallest exponent kept before exp: just above the log of the smallest normal number.
+
+    exp() of arguments that underflow to subnormals or zero takes a slow path on CPUs (measured
+    here: 19 ms instead of 0.3 ms for a 1024x1000 float32 block at alpha = 0.005). Entries clamped
+    this way are below 1e-33 (float32) of their row maximum, far under any tolerance we use.
+    """
+    return math.log(torch.finfo(dtype).tiny) + 5.0
 
 
 @dataclass(frozen=True)
@@ -53,21 +64,20 @@ def _masked_log_kernel(C: Tensor, mask: Tensor | None) -> Tensor:
     return C.masked_fill(~mask[:, None, :], float("-inf"))
 
 
-def _absorbed_kernel(C: Tensor, a: Tensor, G: Tensor) -> tuple[Tensor, Tensor]:
-    """exp(C + F ⊕ G) with F chosen so that every row sums exactly to a (one fused pass).
+def _absorbed_kernel(C: Tensor, a: Tensor, G: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+    """Kernel E = exp(C + F ⊕ G) with F = −(row max), and the row scaling u that balances rows.
 
-    This is one exact log-domain row update, so no entry can exceed a_i <= 1: overflow is
-    impossible whatever G is, and F is returned alongside.
+    Subtracting each row's maximum means no entry exceeds 1, whatever C and G are, so nothing
+    overflows even at alpha = 1e-3 in float32; u = a / (E·1) then makes the rows exact.
+    Returns E (B,M,N), F (B,M) and u (B,M).
     """
-    Z = C + G[:, None, :]  # (B,M,N)
+    Z = C if G is None else C + G[:, None, :]  # (B,M,N)
     m = Z.amax(dim=-1, keepdim=True)  # (B,M,1)
     m = torch.where(torch.isfinite(m), m, torch.zeros_like(m))
-    E = torch.exp(Z - m)
+    E = Z.sub_(m) if G is not None else Z - m
+    E.clamp_(min=_log_floor(E.dtype)).exp_()
     r = E.sum(dim=-1)  # (B,M)
-    scale = a / r
-    E.mul_(scale[:, :, None])
-    F = torch.log(a) - torch.log(r) - m[:, :, 0]
-    return E, F
+    return E, -m[:, :, 0], a / r
 
 
 def sinkhorn_stabilized(
@@ -75,7 +85,6 @@ def sinkhorn_stabilized(
     a: Tensor,
     b: Tensor,
     *,
-    G0: Tensor | None = None,
     mask: Tensor | None = None,
     tol: float = 1e-6,
     max_iter: int = 1000,
@@ -83,11 +92,13 @@ def sinkhorn_stabilized(
 ) -> SinkhornResult:
     """Fast Sinkhorn projection (no autograd).
 
+    Warm starts are the caller's: shift C by the previous column potentials (C + G0) and add G0
+    back to the returned G. The solver fuses that shift into its GEMM.
+
     Args:
         C: (B,M,N) log-kernel.
         a: (B,M) positive row marginal.
         b: (B,N) column marginal, zero on padded columns.
-        G0: (B,N) warm-start column potentials (from the previous outer iteration or call).
         mask: (B,N) bool, False on padded columns.
         tol: stop when the L1 row-marginal error, relative to the total mass, is below tol.
         max_iter: cap on scaling iterations.
@@ -95,45 +106,38 @@ def sinkhorn_stabilized(
     """
     with torch.no_grad():
         C = _masked_log_kernel(C, mask)
-        valid = mask if mask is not None else None
-        G = torch.zeros_like(b) if G0 is None else G0.clone()
-        if valid is not None:
-            G = G.masked_fill(~valid, 0.0)
-        K, F = _absorbed_kernel(C, a, G)
+        G = torch.zeros_like(b)
+        K, F, u = _absorbed_kernel(C, a, None)
         mass = a.sum(dim=-1)  # (B,)
-        u = torch.ones_like(a)
         v = torch.ones_like(b)
+        ones_b = torch.ones_like(b)
         n_done = 0
         err = torch.full_like(mass, float("inf"))
         for it in range(1, max_iter + 1):
             n_done = it
-            c = torch.bmm(u[:, None, :], K)[:, 0, :]  # (B,N) column sums of diag(u) K
-            v = b / torch.where(c > 0, c, torch.ones_like(c))
-            r = torch.bmm(K, v[:, :, None])[:, :, 0]  # (B,M)
+            c = torch.bmm(u[:, None, :], K)[:, 0, :]  # (B,N) column sums of diag(u)·K
+            v = b / torch.where(c > 0, c, ones_b)
+            r = torch.bmm(K, v[:, :, None])[:, :, 0]  # (B,M) row sums of K·diag(v)
             if it % check_every == 0 or it == max_iter:
                 err = (u * r - a).abs().sum(dim=-1) / mass
                 if not bool(torch.isfinite(err).all()):
-                    # A column of the absorbed kernel underflowed completely: redo one exact
-                    # log-domain column step and rebuild the kernel.
-                    G = _log_col_update(C, F, b, valid)
-                    K, F = _absorbed_kernel(C, a, G)
-                    u = torch.ones_like(a)
+                    # A column of the kernel underflowed completely: one exact log-domain
+                    # column step, then rebuild the kernel around it.
+                    G = _log_col_update(C, F + torch.log(u), b, mask)
+                    K, F, u = _absorbed_kernel(C, a, G)
                     continue
                 if float(err.max()) < tol:
                     break
             u = a / torch.where(r > 0, r, torch.ones_like(r))
-            if float(u.max()) > _ABSORB or float(v.max()) > _ABSORB or float(
-                u.min()
-            ) < 1.0 / _ABSORB:
-                F = F + torch.log(u)
-                G = G + torch.log(torch.where(v > 0, v, torch.ones_like(v)))
-                K, F = _absorbed_kernel(C, a, G)
-                u = torch.ones_like(a)
-        P = u[:, :, None] * K * v[:, None, :]
+            if float(torch.maximum(u.max(), v.max())) > _ABSORB or float(u.min()) < 1 / _ABSORB:
+                G = G + torch.log(torch.where(v > 0, v, ones_b))
+                K, F, u = _absorbed_kernel(C, a, G)
+                v = torch.ones_like(b)
+        P = K.mul_(u[:, :, None]).mul_(v[:, None, :])
         F_out = F + torch.log(u)
-        G_out = G + torch.log(torch.where(v > 0, v, torch.ones_like(v)))
-        if valid is not None:
-            G_out = G_out.masked_fill(~valid, 0.0)
+        G_out = G + torch.log(torch.where(v > 0, v, ones_b))
+        if mask is not None:
+            G_out = G_out.masked_fill(~mask, 0.0)
         return SinkhornResult(P=P, F=F_out, G=G_out, n_iter=n_done, error=err)
 
 

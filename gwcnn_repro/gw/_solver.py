@@ -105,7 +105,9 @@ def _check_inputs(D0: Tensor, D: Tensor, mu0: Tensor, mu: Tensor, mask: Tensor |
     B = D.shape[0] if batched else 1
     M, N = D0.shape[-1], D.shape[-1]
     if D0.ndim == 3 and (not batched or D0.shape[0] != B):
-        fail(f"batched D0 {tuple(D0.shape)} needs a batched D with the same B, got {tuple(D.shape)}")
+        fail(
+            f"batched D0 {tuple(D0.shape)} needs a batched D with the same B, got {tuple(D.shape)}"
+        )
     want_mu = (B, N) if batched else (N,)
     if tuple(mu.shape) != want_mu:
         fail(f"mu must have shape {want_mu} to match D {tuple(D.shape)}, got {tuple(mu.shape)}")
@@ -155,18 +157,28 @@ def _gw_forward(
     err = torch.zeros_like(a[:, 0])
     loga_logb = None
     if cfg.eta != 1.0:
-        loga_logb = torch.log(a)[:, :, None] + torch.log(
-            torch.where(b > 0, b, torch.ones_like(b))
-        )[:, None, :]
-    T = T0
-    for _ in range(cfg.n_iter):
-        C = torch.matmul(torch.matmul(D0, T), D).mul_(cfg.eta / cfg.alpha)  # (B,M,N)
-        if loga_logb is not None:
-            C = C + (1.0 - cfg.eta) * (torch.log(T) - loga_logb)
-        res = sinkhorn_stabilized(
-            C, a, b, G0=G, mask=mask, tol=cfg.tol, max_iter=cfg.max_iter
+        loga_logb = (
+            torch.log(a)[:, :, None]
+            + torch.log(torch.where(b > 0, b, torch.ones_like(b)))[:, None, :]
         )
-        T, G = res.P, res.G
+    T = T0
+    scale = cfg.eta / cfg.alpha
+    for _ in range(cfg.n_iter):
+        # C = η·D0·T·D/α + G (the warm-start shift), the shift and scale fused into the GEMM.
+        D0T = torch.matmul(D0, T)  # (B,M,N)
+        if G is None:
+            C = torch.matmul(D0T, D).mul_(scale)
+        else:
+            C = torch.baddbmm(G[:, None, :], D0T, D.expand(D0T.shape[0], -1, -1), alpha=scale)
+        del D0T
+        if loga_logb is not None:
+            C.add_((1.0 - cfg.eta) * (torch.log(T) - loga_logb))
+        res = sinkhorn_stabilized(C, a, b, mask=mask, tol=cfg.tol, max_iter=cfg.max_iter)
+        del C
+        T = res.P
+        G = res.G if G is None else res.G + G
+        if mask is not None:
+            G = G.masked_fill(~mask, 0.0)
         Ts.append(T)
         inner.append(res.n_iter)
         err = res.error
@@ -279,8 +291,14 @@ def gw_solve(
     if n_iter < 1:
         raise GWInputError(f"entropic_gw: n_iter must be >= 1, got {n_iter}")
     if backward not in ("implicit", "unrolled"):
-        raise GWInputError(f"entropic_gw: backward must be 'implicit' or 'unrolled', got {backward!r}")
-    if backward == "implicit" and torch.is_grad_enabled() and (mu.requires_grad or mu0.requires_grad):
+        raise GWInputError(
+            f"entropic_gw: backward must be 'implicit' or 'unrolled', got {backward!r}"
+        )
+    if (
+        backward == "implicit"
+        and torch.is_grad_enabled()
+        and (mu.requires_grad or mu0.requires_grad)
+    ):
         raise GWInputError(
             "entropic_gw: the implicit backward differentiates D0 and D only; detach mu/mu0 "
             "or use backward='unrolled'"
