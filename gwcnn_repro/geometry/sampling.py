@@ -1,0 +1,268 @@
+"""Even surface sampling and the area measure mu (paper §3.2 "Parameters").
+
+Shape legend: V vertices, F faces, S dense samples (S = 10 N), N sampled points, C channels.
+
+The paper draws 10n area-weighted random surface points, clusters them into n clusters with
+k-means, and keeps the sample closest to each centroid. mu is each point's share of the surface:
+its cluster's share of the 10n samples (an unbiased estimate of the cluster's area fraction).
+
+k-means choice (speed budget: one SHREC mesh in <= 0.35 s on one core, all steps included, and
+the all-pairs Dijkstra alone takes ~0.15 s of it). sklearn ``KMeans`` with greedy k-means++ takes
+~0.75 s on 10000 x 3 -> 1000 clusters, mostly in its initialisation; Lloyd from a random subset is
+fast but ends in a clumpy local optimum (inertia +11%, smallest spacing a third of k-means++'s).
+We start from a farthest-point ordering (the deterministic limit of k-means++ seeding) of a random
+pool of ``KMEANS_INIT_POOL`` x n dense samples, then run at most ``KMEANS_MAX_ITER`` vectorised
+Lloyd steps with a cKDTree. Measured on SHREC T133 (one core): ~0.02 s init + ~0.05 s Lloyd,
+k-means energy within 3% of sklearn's converged k-means++ run, and the same evenness of the
+selected points (coefficient of variation of nearest-neighbour spacing 0.18 vs 0.18-0.20 for
+longer runs or a full-pool init).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from gwcnn_repro.errors import MeshError
+from gwcnn_repro.geometry.mesh_ops import face_areas
+from gwcnn_repro.geometry.types import Mesh
+
+# Dense samples per output point (paper §3.2: "randomly sample 10n triangles").
+OVERSAMPLING = 10
+# Lloyd iterations after the farthest-point init: more lower the energy by < 2% and do not make the
+# selected points more even (see module docstring).
+KMEANS_MAX_ITER = 5
+# The farthest-point init runs on this many dense samples per output point (a random pool): its
+# cost is linear in the pool size, and a 3n pool seeds as well as the full 10n one.
+KMEANS_INIT_POOL = 3
+
+
+@dataclass(frozen=True)
+class SurfaceSample:
+    """N evenly spread points on a mesh (or a subset of a point cloud) and their measure.
+
+    Attributes:
+        points: (N, 3) float64 positions.
+        mu: (N,) float64 positive area shares, summing to 1.
+        face_index: (N,) int64 face containing each point; -1 for point clouds.
+        barycentric: (N, 3) float64 barycentric coordinates in that face; zeros for point clouds.
+        vertex_index: (N,) int64 index of the chosen point in a point cloud; -1 for meshes.
+        dense_points: (S, 3) float64 the clustered samples (the cloud itself for point clouds),
+            kept for neighbourhood descriptors.
+        n_vertices: V of the sampled mesh, for :meth:`interpolation_matrix`.
+    """
+
+    points: np.ndarray
+    mu: np.ndarray
+    face_index: np.ndarray
+    barycentric: np.ndarray
+    vertex_index: np.ndarray
+    dense_points: np.ndarray
+    n_vertices: int
+
+    def interpolation_matrix(self, faces: np.ndarray) -> sp.csr_matrix:
+        """Sparse (N, V) matrix W with W @ f = f at the samples, for per-vertex values f (V, C).
+
+        Rows hold the three barycentric weights of a mesh sample, or a single 1 for a point cloud.
+
+        Args:
+            faces: (F, 3) int64 faces of the mesh that was sampled.
+        """
+        n = self.points.shape[0]
+        if (self.face_index < 0).all():
+            cols = self.vertex_index
+            data = np.ones(n)
+            rows = np.arange(n)
+        else:
+            cols = faces[self.face_index].ravel()  # (3N,)
+            data = self.barycentric.ravel()
+            rows = np.repeat(np.arange(n), 3)
+        return sp.csr_matrix((data, (rows, cols)), shape=(n, self.n_vertices))
+
+
+def sample_surface_points(
+    mesh: Mesh, n_points: int, seed: int = 0, *, oversampling: int = OVERSAMPLING
+) -> SurfaceSample:
+    """Sample ``n_points`` evenly spread surface points and their area measure (paper §3.2).
+
+    Meshes: ``oversampling * n_points`` area-weighted random surface points, k-means into
+    ``n_points`` clusters, and per cluster the member closest to the centroid. Point clouds:
+    k-means on the points themselves (unit weights), mu uniform as in the paper.
+
+    Args:
+        mesh: a clean :class:`Mesh` (see ``clean_mesh``).
+        n_points: N >= 1.
+        seed: seeds every random choice; the same seed gives the same output.
+        oversampling: dense samples per output point (10 in the paper).
+
+    Returns:
+        A :class:`SurfaceSample`.
+
+    Raises:
+        MeshError: the mesh yields fewer than ``n_points`` distinct samples.
+        ValueError: bad ``n_points`` or ``oversampling``.
+    """
+    if n_points < 1 or oversampling < 1:
+        raise ValueError(
+            f"need n_points >= 1 and oversampling >= 1, got {n_points}, {oversampling}"
+        )
+    rng = np.random.default_rng(seed)
+    v = mesh.vertices
+    if mesh.is_point_cloud:
+        dense = v
+        face_index = bary = None
+    else:
+        dense, face_index, bary = _random_surface_points(
+            v, mesh.faces, oversampling * n_points, rng
+        )
+    # Random points on positive-area faces are distinct almost surely, so for meshes we only check
+    # the N chosen points (cheap) and count the dense ones when that check fails.
+    if mesh.is_point_cloud:
+        _check_distinct(dense, n_points, mesh.source)
+    labels, centers = _kmeans(dense, n_points, rng)
+    chosen = _closest_member(dense, labels, centers)  # (N,) indices into dense
+    if np.unique(dense[chosen], axis=0).shape[0] < n_points:
+        _check_distinct(dense, n_points, mesh.source)
+        raise MeshError(mesh.source, f"sampling gave repeated points for n_points={n_points}")
+    counts = np.bincount(labels, minlength=n_points).astype(np.float64)
+    n = n_points
+    if mesh.is_point_cloud:
+        # Paper §3.2: "unit [measure] for point clouds", normalised to sum 1.
+        return SurfaceSample(
+            points=dense[chosen].copy(),
+            mu=np.full(n, 1.0 / n),
+            face_index=np.full(n, -1, dtype=np.int64),
+            barycentric=np.zeros((n, 3)),
+            vertex_index=chosen.astype(np.int64),
+            dense_points=dense,
+            n_vertices=v.shape[0],
+        )
+    return SurfaceSample(
+        points=dense[chosen],
+        mu=counts / counts.sum(),
+        face_index=face_index[chosen],
+        barycentric=bary[chosen],
+        vertex_index=np.full(n, -1, dtype=np.int64),
+        dense_points=dense,
+        n_vertices=v.shape[0],
+    )
+
+
+def _check_distinct(x: np.ndarray, n_points: int, source: str) -> None:
+    n_distinct = np.unique(x, axis=0).shape[0]
+    if n_distinct < n_points:
+        raise MeshError(
+            source, f"only {n_distinct} distinct sample positions, fewer than n_points={n_points}"
+        )
+
+
+def _random_surface_points(
+    vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Area-weighted uniform surface points: (S, 3) positions, (S,) faces, (S, 3) barycentrics."""
+    cum = np.cumsum(face_areas(vertices, faces))
+    face_index = np.searchsorted(cum, rng.random(count) * cum[-1], side="right")
+    np.minimum(face_index, faces.shape[0] - 1, out=face_index)  # guard u * total == total
+    uv = rng.random((count, 2))
+    flip = uv.sum(axis=1) > 1.0  # reflect into the triangle: uniform on it
+    uv[flip] = 1.0 - uv[flip]
+    bary = np.column_stack([1.0 - uv.sum(axis=1), uv])  # (S, 3)
+    tri = vertices[faces[face_index]]  # (S, 3, 3)
+    points = np.einsum("sj,sjk->sk", bary, tri)
+    return points, face_index.astype(np.int64), bary
+
+
+def _farthest_point_init(x: np.ndarray, k: int, start: int) -> np.ndarray:
+    """Indices (k,) of a farthest-point ordering of x (S, 3) from ``start``.
+
+    Coordinates are kept as three contiguous vectors and updated in place: 10x faster than
+    row-wise norms for S = 10^4 (the loop runs k times).
+    """
+    cols = [np.ascontiguousarray(x[:, d]) for d in range(3)]
+    d2 = np.full(x.shape[0], np.inf)
+    tmp = np.empty_like(d2)
+    acc = np.empty_like(d2)
+    idx = np.empty(k, dtype=np.int64)
+    j = start
+    for i in range(k):
+        idx[i] = j
+        np.subtract(cols[0], cols[0][j], out=tmp)
+        np.multiply(tmp, tmp, out=acc)
+        for c in cols[1:]:
+            np.subtract(c, c[j], out=tmp)
+            tmp *= tmp
+            acc += tmp
+        np.minimum(d2, acc, out=d2)
+        j = int(d2.argmax())
+    return idx
+
+
+def _kmeans(
+    x: np.ndarray, k: int, rng: np.random.Generator, max_iter: int = KMEANS_MAX_ITER
+) -> tuple[np.ndarray, np.ndarray]:
+    """Lloyd's k-means from a farthest-point start; every cluster is non-empty on return.
+
+    Args:
+        x: (S, 3) points with at least k distinct rows.
+        k: number of clusters.
+        rng: seeds the init pool.
+        max_iter: Lloyd iterations (stops early once labels are stable).
+
+    Returns:
+        (S,) int64 labels in [0, k) and (k, 3) centroids.
+    """
+    pool_size = min(x.shape[0], KMEANS_INIT_POOL * k)
+    pool = rng.choice(x.shape[0], size=pool_size, replace=False)
+    centers = x[pool[_farthest_point_init(x[pool], k, 0)]].copy()
+    labels = None
+    for it in range(max_iter + 1):
+        _, new = cKDTree(centers).query(x)
+        new = _fill_empty(x, new, centers)
+        if labels is not None and np.array_equal(new, labels):
+            break
+        labels = new
+        if it == max_iter:
+            break
+        centers = _centroids(x, labels, k)
+    return labels.astype(np.int64), _centroids(x, labels, k)
+
+
+def _centroids(x: np.ndarray, labels: np.ndarray, k: int) -> np.ndarray:
+    counts = np.bincount(labels, minlength=k)
+    sums = np.stack([np.bincount(labels, x[:, d], minlength=k) for d in range(3)], axis=1)
+    return sums / counts[:, None]
+
+
+def _fill_empty(x: np.ndarray, labels: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    """Give each empty cluster the point farthest from its own centroid (as sklearn does)."""
+    k = centers.shape[0]
+    counts = np.bincount(labels, minlength=k)
+    empty = np.flatnonzero(counts == 0)
+    if empty.size == 0:
+        return labels
+    labels = labels.copy()
+    dist = np.linalg.norm(x - centers[labels], axis=1)
+    for c in empty:
+        # Only take points whose own cluster keeps at least one member.
+        order = np.argsort(-dist)
+        for i in order:
+            if counts[labels[i]] > 1:
+                counts[labels[i]] -= 1
+                labels[i] = c
+                counts[c] = 1
+                centers[c] = x[i]
+                dist[i] = 0.0
+                break
+    return labels
+
+
+def _closest_member(x: np.ndarray, labels: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    """Per cluster, the index of its member closest to the centroid: (k,), all distinct."""
+    d2 = ((x - centers[labels]) ** 2).sum(axis=1)
+    order = np.lexsort((d2, labels))  # by cluster, then by distance
+    first = np.ones(order.size, dtype=bool)
+    first[1:] = labels[order[1:]] != labels[order[:-1]]
+    return order[first]

@@ -1,0 +1,43 @@
+"""Shared fixtures: real-data folders (skipped only when absent) and small synthetic meshes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gwcnn_repro.settings import data_root
+
+
+def _data_dir(name: str) -> Path:
+    path = data_root() / name
+    if not path.is_dir():
+        pytest.skip(f"real data folder {path} absent (set GWCNN_DATA)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def shrec_dir() -> Path:
+    """``$GWCNN_DATA/shrec_16``: 600 SHREC'11 OBJ meshes in <class>/{train,test}/."""
+    return _data_dir("shrec_16")
+
+
+@pytest.fixture(scope="session")
+def modelnet_dir() -> Path:
+    """``$GWCNN_DATA/modelnet_samples``: 12 real ModelNet OFF files."""
+    return _data_dir("modelnet_samples")
+
+
+@pytest.fixture
+def icosphere():
+    """Factory: ``icosphere(subdivisions=3, radius=1.0)`` -> clean geometry ``Mesh``."""
+    import trimesh
+
+    from gwcnn_repro.geometry import clean_mesh
+
+    def make(subdivisions: int = 3, radius: float = 1.0, center=(0.0, 0.0, 0.0)):
+        tm = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+        return clean_mesh(np.asarray(tm.vertices) + np.asarray(center), tm.faces, "icosphere")
+
+    return make
