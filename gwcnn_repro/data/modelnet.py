@@ -12,7 +12,6 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from sklearn.model_selection import StratifiedKFold
 
 from gwcnn_repro.data.records import ShapeRecord, class_index
 from gwcnn_repro.errors import DatasetError
@@ -109,5 +108,7 @@ def cv_folds(
     small = sorted(c for c, n in counts.items() if n < n_folds)
     if small:
         raise DatasetError(f"class(es) {small} have fewer train shapes than n_folds={n_folds}")
+    from sklearn.model_selection import StratifiedKFold  # lazy: sklearn takes ~1 s to import
+
     skf = StratifiedKFold(n_splits=n_folds, shuffle=True, random_state=seed)
     return list(skf.split(np.zeros((len(y), 1)), y))

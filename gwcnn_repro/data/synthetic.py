@@ -24,6 +24,7 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from gwcnn_repro.data.records import ShapeRecord
 from gwcnn_repro.data.shrec import index_shrec
@@ -88,13 +89,13 @@ class _Builder:
 def _biped() -> Skeleton:
     s = _Builder()
     pelvis = s.joint([0, 0, 0])
-    chest = s.bone(pelvis, [0, 0, 0.7], 0.17, 15)
-    s.bone(chest, [0, 0, 1.05], 0.12, 25)  # head
+    chest = s.bone(pelvis, [0, 0, 0.7], 0.17, 20)
+    s.bone(chest, [0, 0, 1.05], 0.12, 30)  # head
     for side in (1, -1):
         shoulder = s.bone(chest, [0.27 * side, 0, 0.62], 0.09, 0)
-        s.limb(shoulder, [0.5 * side, 0, -0.87], [0.33, 0.3], [0.07, 0.06], [60, 70])
+        s.limb(shoulder, [0.5 * side, 0, -0.87], [0.33, 0.3], [0.07, 0.06], [80, 90])
         hip = s.bone(pelvis, [0.13 * side, 0, -0.06], 0.1, 0)
-        s.limb(hip, [0.1 * side, 0, -1], [0.42, 0.42], [0.09, 0.08], [40, 60])
+        s.limb(hip, [0.1 * side, 0, -1], [0.42, 0.42], [0.09, 0.08], [50, 70])
     return s.build()
 
 
@@ -102,13 +103,13 @@ def _quadruped() -> Skeleton:
     s = _Builder()
     back = s.joint([-0.5, 0, 0])
     front = s.bone(back, [0.5, 0, 0], 0.17, 10)
-    s.limb(front, [0.6, 0, 0.8], [0.3, 0.22], [0.1, 0.09], [30, 35])  # neck, head
-    s.limb(back, [-1, 0, 0.25], [0.25, 0.25], [0.06, 0.05], [45, 45])  # tail
+    s.limb(front, [0.6, 0, 0.8], [0.3, 0.22], [0.1, 0.09], [40, 45])  # neck, head
+    s.limb(back, [-1, 0, 0.25], [0.25, 0.25], [0.06, 0.05], [60, 60])  # tail
     for end in (front, back):
         for side in (1, -1):
             p = s.joints[end]
             hip = s.bone(end, [p[0], 0.15 * side, -0.07], 0.1, 0)
-            s.limb(hip, [0, 0, -1], [0.35, 0.35], [0.08, 0.07], [35, 45])
+            s.limb(hip, [0, 0, -1], [0.35, 0.35], [0.08, 0.07], [45, 60])
     return s.build()
 
 
@@ -120,8 +121,8 @@ def _tripod() -> Skeleton:
         a = 2 * np.pi * k / 3
         c, si = np.cos(a), np.sin(a)
         hip = s.bone(base, [0.16 * c, 0.16 * si, -0.05], 0.11, 0)
-        knee = s.limb(hip, [c, si, -0.5], [0.45], [0.09], [35])
-        s.limb(knee, [0.3 * c, 0.3 * si, -1], [0.45], [0.08], [45])
+        knee = s.limb(hip, [c, si, -0.5], [0.45], [0.09], [50])
+        s.limb(knee, [0.3 * c, 0.3 * si, -1], [0.45], [0.08], [60])
     return s.build()
 
 
@@ -131,7 +132,7 @@ def _snake() -> Skeleton:
     n = 8
     for k in range(n):
         r = 0.1 - 0.04 * k / (n - 1)
-        j = s.bone(j, s.joints[j] + [0.3, 0, 0], r, 0 if k == 0 else 30)
+        j = s.bone(j, s.joints[j] + [0.3, 0, 0], r, 0 if k == 0 else 40)
     return s.build()
 
 
@@ -142,8 +143,8 @@ def _star() -> Skeleton:
     for k in range(5):
         a = 2 * np.pi * k / 5
         d = [np.cos(a), np.sin(a), 0]
-        root = s.bone(bottom, 0.18 * np.array(d) + [0, 0, 0.0], 0.1, 0)
-        s.limb(root, d, [0.35, 0.35], [0.08, 0.06], [35, 40])
+        root = s.bone(bottom, 0.18 * np.array(d), 0.1, 0)
+        s.limb(root, d, [0.35, 0.35], [0.08, 0.06], [50, 60])
     return s.build()
 
 
@@ -259,9 +260,14 @@ def marching_tetrahedra(values: np.ndarray, origin: np.ndarray, cell: float):
 
 
 def _remesh(verts: np.ndarray, faces: np.ndarray, n_vertices: int):
-    """Isotropic remeshing to about ``n_vertices`` vertices (pymeshlab)."""
+    """Isotropic remeshing to about ``n_vertices`` vertices (pymeshlab, on one thread)."""
     import pymeshlab
 
+    with threadpool_limits(limits=1, user_api="openmp"):  # its OpenMP loops are not deterministic
+        return _remesh_pymeshlab(pymeshlab, verts, faces, n_vertices)
+
+
+def _remesh_pymeshlab(pymeshlab, verts: np.ndarray, faces: np.ndarray, n_vertices: int):
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(verts, faces))
     ms.meshing_remove_duplicate_vertices()
