@@ -53,12 +53,21 @@ def test_matches_pot_with_eps_4alpha(alpha, M, N):
     Alg. 1's exp(D0 T D/alpha) with eta = 1 exactly when eps = 4 alpha."""
     D0, D = rand_metric(M, 2, 0), rand_metric(N, 3, 1)
     mu0, mu = rand_measure(M, 2), rand_measure(N, 3)
-    sol = gw_solve(D0, D, mu0, mu, alpha=alpha, n_iter=30, sinkhorn_tol=1e-13,
-                   sinkhorn_max_iter=50_000)
+    sol = gw_solve(
+        D0, D, mu0, mu, alpha=alpha, n_iter=30, sinkhorn_tol=1e-13, sinkhorn_max_iter=50_000
+    )
     T = sol.coupling(mu0, mu).numpy()
     T_pot = ot.gromov.entropic_gromov_wasserstein(
-        D0.numpy(), D.numpy(), mu0.numpy(), mu.numpy(), loss_fun="square_loss",
-        epsilon=4 * alpha, max_iter=30, tol=0.0, solver="PGD", numItermax=50_000,
+        D0.numpy(),
+        D.numpy(),
+        mu0.numpy(),
+        mu.numpy(),
+        loss_fun="square_loss",
+        epsilon=4 * alpha,
+        max_iter=30,
+        tol=0.0,
+        solver="PGD",
+        numItermax=50_000,
         stopThr=1e-14,
     )
     assert np.abs(T - T_pot).max() <= PLAN_RTOL * T_pot.max()
@@ -81,15 +90,25 @@ def test_matches_alg1_reference(eta, alpha):
     M, N = 16, 11
     D0, D = rand_metric(M, 2, 4), rand_metric(N, 3, 5)
     mu0, mu = rand_measure(M, 6), rand_measure(N, 7)
-    g = gw_solve(D0, D, mu0, mu, alpha=alpha, n_iter=8, eta=eta, sinkhorn_tol=1e-14,
-                 sinkhorn_max_iter=200_000).gamma.numpy()
+    g = gw_solve(
+        D0,
+        D,
+        mu0,
+        mu,
+        alpha=alpha,
+        n_iter=8,
+        eta=eta,
+        sinkhorn_tol=1e-14,
+        sinkhorn_max_iter=200_000,
+    ).gamma.numpy()
     ref = gw_alg1_reference(D0.numpy(), D.numpy(), mu0.numpy(), mu.numpy(), alpha, 8, eta)
     assert np.isfinite(g).all()
     assert np.abs(g - ref).max() <= REF_RTOL * max(1.0, ref.max())
 
 
-@pytest.mark.parametrize("dtype,tol", [(torch.float64, MARGINAL_TOL_F64),
-                                       (torch.float32, MARGINAL_TOL_F32)])
+@pytest.mark.parametrize(
+    "dtype,tol", [(torch.float64, MARGINAL_TOL_F64), (torch.float32, MARGINAL_TOL_F32)]
+)
 def test_marginals(dtype, tol):
     M, N = 64, 50
     D0, D = rand_metric(M, 2, 0, dtype), rand_metric(N, 3, 1, dtype)
@@ -144,11 +163,23 @@ def test_ties_in_grid_metric():
     D0 = make_grid_metric(5, "regular", dtype=torch.float64)
     D = rand_metric(20, 3, 9)
     mu0, mu = uniform(25), rand_measure(20, 1)
-    T = gw_solve(D0, D, mu0, mu, alpha=0.02, n_iter=15, sinkhorn_tol=1e-13,
-                 sinkhorn_max_iter=50_000).coupling(mu0, mu).numpy()
+    T = (
+        gw_solve(
+            D0, D, mu0, mu, alpha=0.02, n_iter=15, sinkhorn_tol=1e-13, sinkhorn_max_iter=50_000
+        )
+        .coupling(mu0, mu)
+        .numpy()
+    )
     T_pot = ot.gromov.entropic_gromov_wasserstein(
-        D0.numpy(), D.numpy(), mu0.numpy(), mu.numpy(), epsilon=0.08, max_iter=15, tol=0.0,
-        numItermax=50_000, stopThr=1e-14,
+        D0.numpy(),
+        D.numpy(),
+        mu0.numpy(),
+        mu.numpy(),
+        epsilon=0.08,
+        max_iter=15,
+        tol=0.0,
+        numItermax=50_000,
+        stopThr=1e-14,
     )
     assert np.abs(T - T_pot).max() <= PLAN_RTOL * T_pot.max()
 
@@ -165,8 +196,9 @@ def test_batched_equals_per_shape_with_padding():
     for i, n in enumerate(sizes):
         Di, mui = rand_metric(n, 3, 20 + i), rand_measure(n, 30 + i)
         D[i, :n, :n], mu[i, :n], mask[i, :n] = Di, mui, True
-        singles.append(gw_solve(D0, Di, uniform(M), mui, alpha=0.01, n_iter=10,
-                                sinkhorn_tol=1e-12).gamma)
+        singles.append(
+            gw_solve(D0, Di, uniform(M), mui, alpha=0.01, n_iter=10, sinkhorn_tol=1e-12).gamma
+        )
     D[2, 9:, :] = 7.0  # junk in the padding must not leak into the map
     sol = gw_solve(D0, D, uniform(M), mu, alpha=0.01, n_iter=10, mask=mask, sinkhorn_tol=1e-12)
     for i, n in enumerate(sizes):

@@ -1,0 +1,142 @@
+"""Gradients of Γ(D0, D): implicit backward against finite differences and the unrolled
+autograd reference, in float64 on tiny problems, including the edge cases."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from gwcnn_repro.errors import GWInputError
+from gwcnn_repro.gw import gw_solve, make_grid_metric
+
+# Central differences with eps = 1e-6 on a function with O(1) second derivatives are accurate to
+# ~1e-10 absolute, but the forward is only converged to the Sinkhorn tolerance 1e-14 amplified by
+# 1/alpha over a few outer steps; 1e-5 absolute and 1e-4 relative leave room for that.
+GRADCHECK = dict(eps=1e-6, atol=1e-5, rtol=1e-4)
+# Implicit and unrolled gradients differ only by the unrolled run's convergence error.
+IMPLICIT_VS_UNROLLED_ATOL = 1e-9
+
+SOLVE = dict(sinkhorn_tol=1e-14, sinkhorn_max_iter=200_000)
+
+
+def rand_metric(n: int, dim: int, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    X = torch.rand(n, dim, generator=g, dtype=torch.float64)
+    D = torch.cdist(X, X)
+    return D / D.max()
+
+
+def rand_measure(n: int, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    mu = torch.rand(n, generator=g, dtype=torch.float64) + 0.3
+    return mu / mu.sum()
+
+
+def loss_fn(M, N, mu0, mu, weights, **kw):
+    def f(D0, D):
+        return (gw_solve(D0, D, mu0, mu, **kw, **SOLVE).gamma * weights).sum()
+
+    return f
+
+
+@pytest.mark.parametrize("M,N", [(7, 5), (5, 8), (6, 6)])  # both Schur-complement sides
+@pytest.mark.parametrize("eta", [1.0, 0.6])
+def test_gradcheck_implicit(M, N, eta):
+    D0 = rand_metric(M, 2, 0).requires_grad_()
+    D = rand_metric(N, 3, 1).requires_grad_()
+    mu0, mu = rand_measure(M, 2), rand_measure(N, 3)
+    w = torch.randn(M, N, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+    f = loss_fn(M, N, mu0, mu, w, alpha=0.05, n_iter=4, eta=eta)
+    assert torch.autograd.gradcheck(f, (D0, D), **GRADCHECK)
+
+
+@pytest.mark.parametrize("alpha", [1e-3, 1e-2, 1.0])
+def test_gradcheck_across_alpha(alpha):
+    M, N = 6, 5
+    D0 = rand_metric(M, 2, 5).requires_grad_()
+    D = rand_metric(N, 3, 6)
+    mu0, mu = rand_measure(M, 7), rand_measure(N, 8)
+    w = torch.randn(M, N, dtype=torch.float64, generator=torch.Generator().manual_seed(9))
+    f = loss_fn(M, N, mu0, mu, w, alpha=alpha, n_iter=3)
+    assert torch.autograd.gradcheck(lambda d0: f(d0, D), (D0,), **GRADCHECK)
+
+
+def test_gradcheck_with_ties_in_d0():
+    D0 = make_grid_metric(3, "regular", dtype=torch.float64).requires_grad_()
+    D = rand_metric(5, 3, 1)
+    mu0, mu = torch.full((9,), 1 / 9, dtype=torch.float64), rand_measure(5, 2)
+    w = torch.randn(9, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    f = loss_fn(9, 5, mu0, mu, w, alpha=0.05, n_iter=3)
+    assert torch.autograd.gradcheck(lambda d0: f(d0, D), (D0,), **GRADCHECK)
+
+
+def test_gradcheck_single_point():
+    """N = 1: Γ ≡ 1 whatever D0 is, so the gradient must be exactly zero (not NaN)."""
+    D0 = rand_metric(4, 2, 0).requires_grad_()
+    D = torch.zeros(1, 1, dtype=torch.float64)
+    mu0, mu = torch.full((4,), 0.25, dtype=torch.float64), torch.ones(1, dtype=torch.float64)
+    g = gw_solve(D0, D, mu0, mu, alpha=0.05, n_iter=3).gamma
+    (grad,) = torch.autograd.grad((g * torch.arange(4.0, dtype=torch.float64)[:, None]).sum(), D0)
+    assert torch.isfinite(grad).all() and grad.abs().max() < 1e-12
+
+
+@pytest.mark.parametrize("eta", [1.0, 0.5])
+def test_implicit_equals_unrolled(eta):
+    M, N = 9, 7
+    D0 = rand_metric(M, 2, 10).requires_grad_()
+    D = rand_metric(N, 3, 11).requires_grad_()
+    mu0, mu = rand_measure(M, 12), rand_measure(N, 13)
+    w = torch.randn(M, N, dtype=torch.float64, generator=torch.Generator().manual_seed(14))
+    grads = {}
+    for mode in ("implicit", "unrolled"):
+        L = (
+            gw_solve(D0, D, mu0, mu, alpha=0.02, n_iter=5, eta=eta, backward=mode, **SOLVE).gamma
+            * w
+        ).sum()
+        grads[mode] = torch.autograd.grad(L, (D0, D))
+    for gi, gu in zip(grads["implicit"], grads["unrolled"], strict=True):
+        assert gi.abs().max() > 1e-3  # a real signal, not two zeros agreeing
+        assert torch.allclose(gi, gu, atol=IMPLICIT_VS_UNROLLED_ATOL, rtol=0)
+
+
+def test_batched_gradient_with_shared_d0_and_padding():
+    """A shared D0 receives the sum of per-shape gradients; padding contributes nothing."""
+    M = 9
+    D0 = make_grid_metric(3, "distorted", dtype=torch.float64).requires_grad_()
+    mu0 = torch.full((M,), 1 / M, dtype=torch.float64)
+    sizes, Nmax = [6, 4], 6
+    D = torch.zeros(2, Nmax, Nmax, dtype=torch.float64)
+    mu = torch.zeros(2, Nmax, dtype=torch.float64)
+    mask = torch.zeros(2, Nmax, dtype=torch.bool)
+    w = torch.randn(2, M, Nmax, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    expected = torch.zeros_like(D0)
+    for i, n in enumerate(sizes):
+        Di, mui = rand_metric(n, 3, i), rand_measure(n, 5 + i)
+        D[i, :n, :n], mu[i, :n], mask[i, :n] = Di, mui, True
+        L = (gw_solve(D0, Di, mu0, mui, alpha=0.05, n_iter=3, **SOLVE).gamma * w[i, :, :n]).sum()
+        expected += torch.autograd.grad(L, D0)[0]
+    L = (gw_solve(D0, D, mu0, mu, mask=mask, alpha=0.05, n_iter=3, **SOLVE).gamma * w).sum()
+    (got,) = torch.autograd.grad(L, D0)
+    assert torch.allclose(got, expected, atol=1e-10)
+
+
+def test_float32_gradient_is_finite_at_paper_alpha():
+    D0 = make_grid_metric(8).requires_grad_()
+    X = torch.rand(60, 3, generator=torch.Generator().manual_seed(0))
+    D = torch.cdist(X, X)
+    D = D / D.max()
+    mu0, mu = torch.full((64,), 1 / 64), torch.full((60,), 1 / 60)
+    g = gw_solve(D0, D, mu0, mu, alpha=0.005, n_iter=5).gamma
+    (grad,) = torch.autograd.grad(g[:10].sum() - g[10:20].sum(), D0)
+    assert torch.isfinite(grad).all() and grad.abs().max() > 0
+
+
+def test_mu_gradient_request_is_refused_by_implicit_mode():
+    mu = rand_measure(5, 0).requires_grad_()
+    with pytest.raises(GWInputError, match="detach mu"):
+        gw_solve(
+            rand_metric(4, 2, 0),
+            rand_metric(5, 3, 1),
+            torch.full((4,), 0.25, dtype=torch.float64),
+            mu,
+        )
