@@ -23,8 +23,8 @@ from gwcnn_repro.geometry.mesh_ops import (
 )
 from gwcnn_repro.geometry.types import Mesh
 
-# Below this many vertices a full dense eigensolver (LAPACK evd) beats shift-invert Lanczos: ~9 ms
-# for SHREC's 250 vertices vs ~60 ms with eigsh; dense cost grows as V^3.
+# Below this many vertices a dense eigensolver beats shift-invert Lanczos: ~9 ms for SHREC's 250
+# vertices vs ~60 ms with eigsh; dense cost grows as V^3.
 DENSE_EIGEN_MAX_VERTICES = 1000
 # Eigenpairs for the WKS (Aubry et al. 2011 use 100 and drop the constant one).
 WKS_EIGENPAIRS = 100
@@ -91,8 +91,10 @@ def laplace_spectrum(
         # M is diagonal: solve the equivalent standard problem M^-1/2 L M^-1/2 psi = lambda psi.
         s = 1.0 / np.sqrt(m)
         A = L.toarray() * s[:, None] * s[None, :]
-        # The full divide-and-conquer solve is faster than a subset solve at this size.
-        evals, psi = scipy.linalg.eigh(A, driver="evd", check_finite=False)
+        if 4 * k > n:  # most of the spectrum: the full divide-and-conquer solve is faster
+            evals, psi = scipy.linalg.eigh(A, driver="evd", check_finite=False)
+        else:
+            evals, psi = scipy.linalg.eigh(A, subset_by_index=[0, k - 1], check_finite=False)
         evals, evecs = evals[:k], psi[:, :k] * s[:, None]
     else:
         scale = float(np.mean(L.diagonal() / m))
