@@ -107,3 +107,35 @@ def test_many_components_are_all_joined():
     g = connect_components(pts, knn_graph(pts))
     assert connected_components(g, directed=False)[0] == 1
     assert np.isfinite(geodesic_distances(pts)).all()
+
+
+def test_geodesic_matches_networkx_reference():
+    import networkx as nx  # a torch dependency, so always installed
+
+    pts = np.random.default_rng(2).random((60, 3))
+    g = connect_components(pts, knn_graph(pts))
+    ref = nx.Graph()
+    rows, cols = g.nonzero()
+    ref.add_weighted_edges_from(
+        (int(i), int(j), float(g[i, j])) for i, j in zip(rows, cols, strict=True)
+    )
+    want = np.zeros((60, 60))
+    for i, lengths in nx.all_pairs_dijkstra_path_length(ref):
+        for j, d in lengths.items():
+            want[i, j] = d
+    np.testing.assert_allclose(geodesic_distances(pts, normalize=False), want, atol=METRIC_ATOL)
+
+
+def test_components_are_bridged_by_their_closest_pair():
+    from scipy.spatial.distance import cdist
+
+    rng = np.random.default_rng(4)
+    a = rng.random((40, 3))
+    b = rng.random((40, 3)) + np.array([4.0, 1.0, 0.0])
+    pts = np.vstack([a, b])
+    g = connect_components(pts, knn_graph(pts))
+    bridge = g[:40, 40:]
+    assert bridge.nnz == 1  # one round, both components picked the same pair
+    i, j = (int(x[0]) for x in bridge.nonzero())
+    closest = cdist(a, b)
+    assert closest[i, j] == pytest.approx(closest.min())

@@ -145,3 +145,31 @@ def test_all_points_of_a_small_cloud():
 def test_bad_arguments(torus):
     with pytest.raises(ValueError, match="n_points"):
         sample_surface_points(torus, 0)
+
+
+def test_farthest_point_init_matches_naive_reference():
+    from gwcnn_repro.geometry.sampling import _farthest_point_init
+
+    x = np.random.default_rng(5).random((300, 3))
+    want = [7]
+    d = np.linalg.norm(x - x[7], axis=1)
+    for _ in range(39):
+        want.append(int(np.argmax(d)))
+        d = np.minimum(d, np.linalg.norm(x - x[want[-1]], axis=1))
+    assert _farthest_point_init(x, 40, 7).tolist() == want
+
+
+def test_closest_member_matches_naive_reference():
+    from gwcnn_repro.geometry.sampling import _closest_member, _kmeans
+
+    x = np.random.default_rng(6).random((500, 3))
+    labels, centers = _kmeans(x, 30, np.random.default_rng(0))
+    assert np.bincount(labels, minlength=30).min() > 0
+    want = []
+    for c in range(30):
+        members = np.flatnonzero(labels == c)
+        want.append(members[np.argmin(np.linalg.norm(x[members] - centers[c], axis=1))])
+    assert _closest_member(x, labels, centers).tolist() == want
+    # Lloyd's fixed point: every centroid is the mean of its members.
+    for c in range(30):
+        np.testing.assert_allclose(centers[c], x[labels == c].mean(axis=0))

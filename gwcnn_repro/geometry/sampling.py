@@ -4,18 +4,18 @@ Shape legend: V vertices, F faces, S dense samples (S = 10 N), N sampled points,
 
 The paper draws 10n area-weighted random surface points, clusters them into n clusters with
 k-means, and keeps the sample closest to each centroid. mu is each point's share of the surface:
-its cluster's share of the 10n samples (an unbiased estimate of the cluster's area fraction).
+its cluster's share of the 10n samples (an unbiased estimate of the cluster's area fraction; the
+paper's "one third of the area of neighboring faces" is the same idea for mesh vertices).
 
 k-means choice (speed budget: one SHREC mesh in <= 0.35 s on one core, all steps included, and
-the all-pairs Dijkstra alone takes ~0.15 s of it). sklearn ``KMeans`` with greedy k-means++ takes
-~0.75 s on 10000 x 3 -> 1000 clusters, mostly in its initialisation; Lloyd from a random subset is
-fast but ends in a clumpy local optimum (inertia +11%, smallest spacing a third of k-means++'s).
-We start from a farthest-point ordering (the deterministic limit of k-means++ seeding) of a random
-pool of ``KMEANS_INIT_POOL`` x n dense samples, then run at most ``KMEANS_MAX_ITER`` vectorised
-Lloyd steps with a cKDTree. Measured on SHREC T133 (one core): ~0.02 s init + ~0.05 s Lloyd,
-k-means energy within 3% of sklearn's converged k-means++ run, and the same evenness of the
-selected points (coefficient of variation of nearest-neighbour spacing 0.18 vs 0.18-0.20 for
-longer runs or a full-pool init).
+the all-pairs Dijkstra alone takes ~0.14 s of it). sklearn ``KMeans`` (greedy k-means++, one init)
+takes ~0.8 s CPU on 10000 x 3 -> 1000 clusters, mostly in its initialisation; Lloyd from a random
+subset is fast but ends in a clumpy local optimum (energy +11%, smallest spacing a third of
+k-means++'s). We start from a farthest-point ordering (the deterministic limit of k-means++
+seeding) of a random pool of ``KMEANS_INIT_POOL`` x n dense samples, then run at most
+``KMEANS_MAX_ITER`` vectorised Lloyd steps with a cKDTree. Measured on SHREC T133, 5 seeds, one
+core: 0.09 s CPU vs 0.80 s for sklearn; k-means energy 3% above sklearn's converged run; and the
+selected points are as even (coefficient of variation of nearest-neighbour spacing 0.186 vs 0.184).
 """
 
 from __future__ import annotations
