@@ -10,6 +10,7 @@ import pytest
 from gwcnn_repro.data import PreparedDataset, ShapeRecord, index_shrec, preprocess_dataset
 from gwcnn_repro.errors import MeshError
 from gwcnn_repro.geometry.types import PreparedShape
+from gwcnn_repro.settings import data_root
 
 CODE = "test-code-v1"
 GOOD = 6  # good meshes in the fake dataset (3 classes x 2)
@@ -127,3 +128,64 @@ def test_prepare_fn_by_dotted_path_and_split(dataset, tmp_path):
     train = out.split("train")
     assert len(train) == 3 and all(r.split == "train" for r in train.records)
     assert train.labels.tolist() == [0, 1, 2]
+
+
+# --- end to end with the real geometry pipeline -------------------------------------------------
+
+E2E_POINTS = 64  # small N: these tests check plumbing, not descriptor quality
+# Workers run BLAS on one thread, this process on two: the WKS eigensolve then rounds
+# differently (measured 1e-13 on values of order 1).
+THREADS_ATOL = 1e-10
+
+
+def _shrec_subset(n_per_class: int = 1, n_classes: int = 3) -> list[ShapeRecord]:
+    root = data_root() / "shrec_16"
+    if not root.exists():
+        pytest.skip(f"real data not found at {root} (set GWCNN_DATA)")
+    recs = index_shrec(root)
+    keep: dict[str, list[ShapeRecord]] = {}
+    for r in recs:
+        if r.split == "train" and len(keep.setdefault(r.class_name, [])) < n_per_class:
+            keep[r.class_name].append(r)
+    return [r for c in sorted(keep)[:n_classes] for r in keep[c]]
+
+
+def test_real_geometry_end_to_end_with_cache(tmp_path):
+    from gwcnn_repro.geometry import GEOMETRY_VERSION, prepare_shape
+
+    records = _shrec_subset()
+    kw = {"n_points": E2E_POINTS, "n_jobs": 2, "cache_dir": str(tmp_path), "progress": False}
+    first = preprocess_dataset(records, **kw)
+    assert len(first) == len(records) and not first.skipped and first.n_cache_hits == 0
+    second = preprocess_dataset(records, **kw)
+    assert second.n_cache_hits == len(records)
+    direct = prepare_shape(records[0].path, n_points=E2E_POINTS)
+    for s in (first.shapes[0], second.shapes[0]):
+        assert s.D.dtype == np.float64 and s.D.shape == (E2E_POINTS, E2E_POINTS)
+        assert np.array_equal(s.D, direct.D)
+        np.testing.assert_allclose(s.features, direct.features, rtol=0, atol=THREADS_ATOL)
+        assert s.feature_names == direct.feature_names == ("gc", "cf", "wks")
+        assert s.meta["geometry_version"] == GEOMETRY_VERSION
+    norm = second.fit_normalizer("train")
+    f = norm.transform(np.concatenate([s.features for s in second.shapes]))
+    np.testing.assert_allclose(f.mean(0), 0.0, atol=1e-9)  # fitted on exactly these shapes
+
+
+def test_real_geometry_skips_garbage_meshes(tmp_path):
+    good = _shrec_subset(n_per_class=1, n_classes=2)
+    ds = tmp_path / "ds"
+    for r in good:
+        d = ds / r.class_name / "train"
+        d.mkdir(parents=True)
+        (d / Path(r.path).name).write_bytes(Path(r.path).read_bytes())
+    (ds / good[0].class_name / "train" / "T900.obj").write_text("v 1 2 banana\nf 1 2 3\n")
+    (ds / good[1].class_name / "train" / "T901.obj").write_bytes(b"\x00\xff garbage \x13")
+    (ds / good[1].class_name / "train" / "T902.obj").write_text("v 0 0 0\nv 1 0 0\nf 1 2 7\n")
+    out = preprocess_dataset(
+        index_shrec(ds), n_points=E2E_POINTS, n_jobs=2, cache_dir=str(tmp_path / "c"),
+        progress=False,
+    )
+    assert sorted(r.shape_id for r in out.records) == sorted(r.shape_id for r in good)
+    reasons = {Path(s.path).stem: s.reason for s in out.skipped}
+    assert set(reasons) == {"T900", "T901", "T902"}
+    assert all(reason.startswith(str(ds)) for reason in reasons.values())  # MeshError: names file

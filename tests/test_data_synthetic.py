@@ -14,17 +14,24 @@ import scipy.sparse as sp
 import trimesh
 from scipy.sparse.csgraph import dijkstra
 
-from gwcnn_repro.data import SYNTHETIC_CLASSES, index_shrec, make_synthetic_dataset
+from gwcnn_repro.data import (
+    SYNTHETIC_CLASSES,
+    index_shrec,
+    make_synthetic_dataset,
+    preprocess_dataset,
+)
 from gwcnn_repro.data.synthetic import make_synthetic_shape
 from gwcnn_repro.errors import DatasetError
 
 N_CLASSES, N_PER_CLASS, N_TRAIN = 5, 4, 2
-# Pose invariance: graph geodesics between corresponding vertices move by about 3-5% between
-# poses (linear blend skinning stretches the joints a little); straight-line distances by 6-15%.
+# Pose invariance: graph geodesics between corresponding vertices move by about 3-6% between
+# poses (linear blend skinning stretches the joints a little); straight-line distances by 6-20%.
 GEO_CHANGE_MAX = 0.08
 EUC_OVER_GEO_MIN = 1.5
 # Class separation: geodesic D-histograms must cut the within/between ratio by a clear margin.
 SEPARATION_GAIN = 0.75
+# The same through geometry's 200 sampled points: sampling noise blurs both signatures.
+PREPARED_SEPARATION_GAIN = 0.85
 
 
 @pytest.fixture(scope="module")
@@ -153,7 +160,7 @@ def _separation(D_list: list[np.ndarray], labels: np.ndarray) -> tuple[float, fl
 def test_geodesics_separate_classes_better_than_euclidean(synth_root):
     """Self-contained check of the generator: all-vertex mesh-graph geodesics vs straight lines.
 
-    Measured at seed 0: within/between ratio 0.12 (geodesic) vs 0.32 (Euclidean).
+    Measured at seed 0: within/between ratio 0.13 vs 0.41, 1-NN accuracy 1.0 vs 0.85.
     """
     recs = index_shrec(synth_root)
     geo, euc = [], []
@@ -166,6 +173,24 @@ def test_geodesics_separate_classes_better_than_euclidean(synth_root):
     labels = np.array([r.label for r in recs])
     (ratio_g, acc_g), (ratio_e, acc_e) = _separation(geo, labels), _separation(euc, labels)
     assert ratio_g < SEPARATION_GAIN * ratio_e
+    assert acc_g >= acc_e
+
+
+def test_prepared_geodesics_separate_classes_better_than_euclidean(synth_root, tmp_path):
+    """Through the real pipeline (loader -> preprocess -> geometry, 200 k-means samples, 5-NN
+    graph geodesics), as the paper's Table 3 expects: geodesic D is the pose-invariant one.
+
+    Measured at seed 0: within/between ratio 0.29 vs 0.43, 1-NN accuracy 0.95 vs 0.85.
+    """
+    recs = index_shrec(synth_root)
+    kw = {"n_points": 200, "features": ("gc",), "n_jobs": 2, "progress": False,
+          "cache_dir": str(tmp_path)}
+    geo = preprocess_dataset(recs, distance="geodesic", **kw)
+    euc = preprocess_dataset(recs, distance="euclidean", **kw)
+    assert len(geo) == len(euc) == len(recs) and not geo.skipped and not euc.skipped
+    (ratio_g, acc_g) = _separation([s.D for s in geo.shapes], geo.labels)
+    (ratio_e, acc_e) = _separation([s.D for s in euc.shapes], euc.labels)
+    assert ratio_g < PREPARED_SEPARATION_GAIN * ratio_e
     assert acc_g >= acc_e
 
 

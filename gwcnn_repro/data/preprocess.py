@@ -15,6 +15,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from joblib import Parallel, delayed
@@ -23,8 +24,11 @@ from tqdm.auto import tqdm
 
 from gwcnn_repro.data.cache import ShapeCache, _meta_roundtrip, _with_meta
 from gwcnn_repro.data.records import ShapeRecord
-from gwcnn_repro.errors import MeshError
+from gwcnn_repro.errors import DatasetError, MeshError
 from gwcnn_repro.geometry.types import PreparedShape
+
+if TYPE_CHECKING:
+    from gwcnn_repro.geometry import FeatureNormalizer
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +80,15 @@ class PreparedDataset:
             skipped=list(self.skipped),
             n_cache_hits=self.n_cache_hits,
         )
+
+    def fit_normalizer(self, split: str = "train") -> FeatureNormalizer:
+        """A ``FeatureNormalizer`` fitted on the descriptors of one split (the train split)."""
+        from gwcnn_repro.geometry import FeatureNormalizer
+
+        shapes = [s for r, s in zip(self.records, self.shapes, strict=True) if r.split == split]
+        if not shapes:
+            raise DatasetError(f"no {split!r} shapes to fit a FeatureNormalizer on")
+        return FeatureNormalizer(shapes[0].feature_names).fit([s.features for s in shapes])
 
 
 def preprocess_dataset(

@@ -93,23 +93,25 @@ def _biped() -> Skeleton:
     s.bone(chest, [0, 0, 1.05], 0.12, 30)  # head
     for side in (1, -1):
         shoulder = s.bone(chest, [0.27 * side, 0, 0.62], 0.09, 0)
-        s.limb(shoulder, [0.5 * side, 0, -0.87], [0.33, 0.3], [0.07, 0.06], [80, 90])
+        s.limb(shoulder, [0.5 * side, 0, -0.87], [0.33, 0.3], [0.07, 0.06], [100, 100])
         hip = s.bone(pelvis, [0.13 * side, 0, -0.06], 0.1, 0)
-        s.limb(hip, [0.1 * side, 0, -1], [0.42, 0.42], [0.09, 0.08], [50, 70])
+        s.limb(hip, [0.1 * side, 0, -1], [0.42, 0.42], [0.09, 0.08], [70, 90])
     return s.build()
 
 
 def _quadruped() -> Skeleton:
     s = _Builder()
-    back = s.joint([-0.5, 0, 0])
-    front = s.bone(back, [0.5, 0, 0], 0.17, 10)
+    # Long body, short legs and a long tail: unlike the biped in intrinsic terms, not only in
+    # how it stands.
+    back = s.joint([-0.7, 0, 0])
+    front = s.bone(back, [0.7, 0, 0], 0.17, 10)
     s.limb(front, [0.6, 0, 0.8], [0.3, 0.22], [0.1, 0.09], [40, 45])  # neck, head
-    s.limb(back, [-1, 0, 0.25], [0.25, 0.25], [0.06, 0.05], [60, 60])  # tail
+    s.limb(back, [-1, 0, 0.2], [0.3, 0.3, 0.3], [0.06, 0.055, 0.05], [60, 60, 60])  # tail
     for end in (front, back):
         for side in (1, -1):
             p = s.joints[end]
             hip = s.bone(end, [p[0], 0.15 * side, -0.07], 0.1, 0)
-            s.limb(hip, [0, 0, -1], [0.35, 0.35], [0.08, 0.07], [45, 60])
+            s.limb(hip, [0, 0, -1], [0.25, 0.25], [0.08, 0.07], [60, 80])
     return s.build()
 
 
@@ -121,8 +123,8 @@ def _tripod() -> Skeleton:
         a = 2 * np.pi * k / 3
         c, si = np.cos(a), np.sin(a)
         hip = s.bone(base, [0.16 * c, 0.16 * si, -0.05], 0.11, 0)
-        knee = s.limb(hip, [c, si, -0.5], [0.45], [0.09], [50])
-        s.limb(knee, [0.3 * c, 0.3 * si, -1], [0.45], [0.08], [60])
+        knee = s.limb(hip, [c, si, -0.5], [0.45], [0.09], [70])
+        s.limb(knee, [0.3 * c, 0.3 * si, -1], [0.45], [0.08], [80])
     return s.build()
 
 
@@ -132,7 +134,7 @@ def _snake() -> Skeleton:
     n = 8
     for k in range(n):
         r = 0.1 - 0.04 * k / (n - 1)
-        j = s.bone(j, s.joints[j] + [0.3, 0, 0], r, 0 if k == 0 else 40)
+        j = s.bone(j, s.joints[j] + [0.3, 0, 0], r, 0 if k == 0 else 45)
     return s.build()
 
 
@@ -144,7 +146,7 @@ def _star() -> Skeleton:
         a = 2 * np.pi * k / 5
         d = [np.cos(a), np.sin(a), 0]
         root = s.bone(bottom, 0.18 * np.array(d), 0.1, 0)
-        s.limb(root, d, [0.35, 0.35], [0.08, 0.06], [50, 60])
+        s.limb(root, d, [0.35, 0.35], [0.08, 0.06], [65, 75])
     return s.build()
 
 
@@ -159,7 +161,7 @@ SYNTHETIC_CLASSES = {
 
 # Surface construction constants (units: the biped's torso is 0.7 long).
 _BLEND = 0.04  # smooth-union width: fillets the joints so the surface has no creases
-_CELL = 0.04  # marching-tetrahedra cell: 1.5 cells across the thinnest radius (0.06) still
+_CELL = 0.04  # marching-tetrahedra cell: 1.25 cells across the thinnest radius (0.05) still
 # resolves every bone, and the remeshing below sets the final resolution anyway
 _SKIN_TAU = 0.05  # skinning softness: weights blend over about one bone radius around a joint
 _CLEARANCE = 1.15  # rejected pose: two bones closer than 1.15 x (sum of radii) away from joints
