@@ -139,6 +139,14 @@ def test_degenerate_face_dropped_and_duplicates_merged_with_warnings(tmp_path, c
     assert all(origin in f for f in mesh.faces.tolist())
 
 
+def test_off_face_with_two_corners_dropped_with_warning(tmp_path, caplog):
+    with caplog.at_level(logging.WARNING, logger="gwcnn_repro.geometry"):
+        text = "OFF\n3 2 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n2 0 1\n"
+        mesh = load_mesh(_write(tmp_path, "edge.off", text))
+    assert mesh.faces.shape == (1, 3)
+    assert "dropped 1 faces with fewer than 3 corners" in caplog.text
+
+
 def test_clean_input_logs_nothing(tmp_path, caplog):
     with caplog.at_level(logging.WARNING, logger="gwcnn_repro.geometry"):
         load_mesh(_write(tmp_path, "t.off", CUBE_OFF_QUIRK))

@@ -20,7 +20,7 @@ import numpy as np
 
 from gwcnn_repro.errors import MeshError
 from gwcnn_repro.geometry.types import Mesh
-from gwcnn_repro.geometry.validate import clean_mesh
+from gwcnn_repro.geometry.validate import clean_mesh, logger
 
 SUPPORTED_EXTENSIONS = (".obj", ".off", ".ply")
 
@@ -162,6 +162,9 @@ def _parse_off(text: str, src: str) -> tuple[np.ndarray, np.ndarray]:
             if k < 0 or len(t) < k + 1:
                 raise MeshError(src, f"truncated face line {i} ({' '.join(t)!r})")
             polygons.append(_ints(t[1 : k + 1], src, f"face {i}"))
+        short = sum(p.shape[0] < 3 for p in polygons)
+        if short:
+            logger.warning("%s: dropped %d faces with fewer than 3 corners", src, short)
         faces = _polygons_to_triangles(polygons)
     return vertices, faces
 
