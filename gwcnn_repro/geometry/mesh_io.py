@@ -69,10 +69,8 @@ def _decode_text(data: bytes, src: str) -> str:
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError:
-        try:
-            return data.decode("latin-1")
-        except UnicodeDecodeError:  # pragma: no cover - latin-1 decodes every byte
-            raise MeshError(src, "not a text file") from None
+        # latin-1 decodes every byte; the format parser then rejects what is not a mesh.
+        return data.decode("latin-1")
 
 
 def _floats(tokens: list[str], src: str, what: str) -> np.ndarray:
