@@ -163,6 +163,7 @@ def _gw_forward(
         )
     T = T0
     scale = cfg.eta / cfg.alpha
+    omega = 1.0  # over-relaxation, adapted inside each projection and carried to the next
     for _ in range(cfg.n_iter):
         # C = η·D0·T·D/α + G (the warm-start shift), the shift and scale fused into the GEMM.
         D0T = torch.matmul(D0, T)  # (B,M,N)
@@ -173,7 +174,10 @@ def _gw_forward(
         del D0T
         if loga_logb is not None:
             C.add_((1.0 - cfg.eta) * (torch.log(T) - loga_logb))
-        res = sinkhorn_stabilized(C, a, b, mask=mask, tol=cfg.tol, max_iter=cfg.max_iter)
+        res = sinkhorn_stabilized(
+            C, a, b, mask=mask, tol=cfg.tol, max_iter=cfg.max_iter, omega_init=omega
+        )
+        omega = res.omega
         del C
         T = res.P
         G = res.G if G is None else res.G + G
