@@ -102,7 +102,7 @@ print(h.hexdigest())
 
 
 def test_deterministic_across_processes():
-    """A fresh process builds the same meshes (pymeshlab's OpenMP remeshing once broke this)."""
+    """A fresh process builds the same meshes (in-process pymeshlab remeshing once broke this)."""
     here = subprocess.run(
         [sys.executable, "-c", _HASH_SNIPPET], capture_output=True, text=True, check=True
     ).stdout.strip()
@@ -135,8 +135,11 @@ def test_poses_are_near_isometric_not_rigid(name):
     E = [_euclidean(m.vertices, idx) for m in meshes]
     geo = np.mean([np.abs(g - G[0]).mean() / G[0].mean() for g in G[1:]])
     euc = np.mean([np.abs(e - E[0]).mean() / E[0].mean() for e in E[1:]])
-    assert geo < GEO_CHANGE_MAX
-    assert euc > EUC_OVER_GEO_MIN * geo
+    rest = make_synthetic_shape(name, rest=True)
+    digest = hashlib.sha256(rest.vertices.tobytes()).hexdigest()[:8]
+    info = f"template V={len(rest.vertices)} sha256={digest}"  # to tell a changed template
+    assert geo < GEO_CHANGE_MAX, info
+    assert euc > EUC_OVER_GEO_MIN * geo, info
 
 
 def _separation(D_list: list[np.ndarray], labels: np.ndarray) -> tuple[float, float]:

@@ -2,7 +2,8 @@
 
 Each class is a skeleton of capsule bones (biped, quadruped, tripod, snake, star). Its rest
 surface is the zero level set of a smoothly blended union of the capsules, extracted by marching
-tetrahedra and remeshed isotropically, so it is one watertight, connected surface. A pose bends
+tetrahedra and remeshed isotropically (pymeshlab, in a fresh subprocess: see ``_remesh_worker``),
+so it is one watertight, connected surface. A pose bends
 every joint by a random angle (forward kinematics) and moves the rest mesh by linear blend
 skinning with smooth weights, so the poses of a class are near-isometric (geodesics change little,
 straight-line distances a lot) and share vertex order.
@@ -18,13 +19,13 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from gwcnn_repro.data.records import ShapeRecord
 from gwcnn_repro.data.shrec import index_shrec
@@ -261,49 +262,62 @@ def marching_tetrahedra(values: np.ndarray, origin: np.ndarray, cell: float):
     return verts, faces
 
 
-def _remesh(verts: np.ndarray, faces: np.ndarray, n_vertices: int):
-    """Isotropic remeshing to about ``n_vertices`` vertices (pymeshlab, on one thread)."""
-    import pymeshlab
+def _remesh_all(meshes: list[tuple[np.ndarray, np.ndarray]], n_vertices: int):
+    """Isotropic remeshing of several meshes in one fresh, single-threaded interpreter.
 
-    with threadpool_limits(limits=1, user_api="openmp"):  # its OpenMP loops are not deterministic
-        return _remesh_pymeshlab(pymeshlab, verts, faces, n_vertices)
+    See ``_remesh_worker``: pymeshlab is not reliably deterministic inside a busy process.
+    """
+    with tempfile.TemporaryDirectory(prefix="gwcnn-remesh-") as d:
+        src, dst = Path(d) / "in.npz", Path(d) / "out.npz"
+        arrays = {"n_vertices": np.array(n_vertices)}
+        for k, (v, f) in enumerate(meshes):
+            arrays[f"v{k}"], arrays[f"f{k}"] = v, f
+        np.savez(src, **arrays)
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+        worker = Path(__file__).with_name("_remesh_worker.py")
+        res = subprocess.run(
+            [sys.executable, str(worker), str(src), str(dst)],
+            env=env, capture_output=True, text=True,
+        )
+        if res.returncode != 0:
+            raise RuntimeError(f"template remeshing failed:\n{res.stderr[-2000:]}")
+        with np.load(dst, allow_pickle=False) as z:
+            return [(z[f"v{k}"], z[f"f{k}"]) for k in range(len(meshes))]
 
 
-def _remesh_pymeshlab(pymeshlab, verts: np.ndarray, faces: np.ndarray, n_vertices: int):
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(verts, faces))
-    ms.meshing_remove_duplicate_vertices()
-    ms.meshing_remove_null_faces()
-    area = ms.get_geometric_measures()["surface_area"]
-    # An equilateral mesh with edge e has about 2 triangles of area sqrt(3)/4 e^2 per vertex.
-    target = np.sqrt(2.0 * area / (np.sqrt(3.0) * n_vertices))
-    ms.meshing_isotropic_explicit_remeshing(
-        iterations=6, targetlen=pymeshlab.PureValue(target), featuredeg=180.0
-    )
-    m = ms.current_mesh()
-    return m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64)
+# (class name, n_vertices) -> (skeleton, rest vertices, faces, skinning weights). A process-wide
+# memo: building a template costs about a second, every pose of the class reuses it.
+_TEMPLATES: dict[tuple[str, int], tuple] = {}
 
 
-@lru_cache(maxsize=16)
-def _template(name: str, n_vertices: int):
-    """Rest mesh and skinning weights of a class (cached: every pose reuses them)."""
-    sk = SYNTHETIC_CLASSES[name]()
+def _templates(names: list[str], n_vertices: int) -> list[tuple]:
+    """Rest mesh and skinning weights of each class, building the missing ones in one batch."""
+    missing = [c for c in dict.fromkeys(names) if (c, n_vertices) not in _TEMPLATES]
+    if missing:
+        skeletons = [SYNTHETIC_CLASSES[c]() for c in missing]
+        remeshed = _remesh_all([_rest_surface(sk) for sk in skeletons], n_vertices)
+        for c, sk, (verts, faces) in zip(missing, skeletons, remeshed, strict=True):
+            d = np.stack(
+                [_segment_distance(verts, sk.joints[s], sk.joints[e]) - r
+                 for s, e, r, _ in sk.bones], 1,
+            )  # (V, B) distance to each capsule
+            w = np.exp(-(d - d.min(1, keepdims=True)) / _SKIN_TAU)
+            w /= w.sum(1, keepdims=True)
+            for a in (verts, faces, w):
+                a.setflags(write=False)
+            _TEMPLATES[c, n_vertices] = (sk, verts, faces, w)
+    return [_TEMPLATES[c, n_vertices] for c in names]
+
+
+def _rest_surface(sk: Skeleton) -> tuple[np.ndarray, np.ndarray]:
+    """Dense marching-tetrahedra surface of the blended capsules (before remeshing)."""
     pad = max(r for _, _, r, _ in sk.bones) + 3 * _CELL
     lo = sk.joints.min(0) - pad
     hi = sk.joints.max(0) + pad
     n = np.ceil((hi - lo) / _CELL).astype(int) + 1
     grid = lo + _CELL * np.stack(np.meshgrid(*[np.arange(k) for k in n], indexing="ij"), -1)
     values = _skeleton_sdf(sk, grid.reshape(-1, 3)).reshape(tuple(n))
-    verts, faces = marching_tetrahedra(values, lo, _CELL)
-    verts, faces = _remesh(verts, faces, n_vertices)
-    d = np.stack(
-        [_segment_distance(verts, sk.joints[s], sk.joints[e]) - r for s, e, r, _ in sk.bones], 1
-    )  # (V, B) distance to each capsule
-    w = np.exp(-(d - d.min(1, keepdims=True)) / _SKIN_TAU)
-    w /= w.sum(1, keepdims=True)
-    for a in (verts, faces, w):
-        a.setflags(write=False)
-    return sk, verts, faces, w
+    return marching_tetrahedra(values, lo, _CELL)
 
 
 def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -374,7 +388,7 @@ def make_synthetic_shape(
         raise DatasetError(
             f"unknown synthetic class {class_name!r}; have {list(SYNTHETIC_CLASSES)}"
         )
-    sk, verts, faces, w = _template(class_name, int(n_vertices))
+    ((sk, verts, faces, w),) = _templates([class_name], int(n_vertices))
     src = f"synthetic:{class_name}:{'rest' if rest else seed}"
     if rest:
         return Mesh(verts.copy(), faces.copy(), source=src)
@@ -438,6 +452,7 @@ def make_synthetic_dataset(
             raise DatasetError(f"{root}: not empty and not a synthetic dataset (use overwrite)")
         shutil.rmtree(root)
     names = list(SYNTHETIC_CLASSES)[:n_classes]
+    _templates(names, int(n_vertices))  # one remeshing subprocess for all classes
     for c, name in enumerate(names):
         for j in range(n_per_class):
             pose_seed = np.random.SeedSequence([seed, c, j]).generate_state(1)[0]
