@@ -1,0 +1,153 @@
+"""The toy experiment of paper §3.1 (Fig. 3): learn D0 so that two shapes map consistently.
+
+    D0* = argmin_D0 ‖Γ(D, D0)·diag(μ)·f − Γ(D̃, D0)·diag(μ̃)·f̃‖²
+
+Two shapes of different classes are prepared by the geometry pipeline; D0 starts as the
+distorted 32×32 grid and is optimised by gradient descent through the implicit GW backward.
+Before/after losses are measured with fresh cold solves (``n_iter_cold`` outer iterations), so
+the improvement cannot be an artefact of the warm starts used during optimisation.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from gwcnn_repro.geometry import FeatureNormalizer, prepare_shape
+from gwcnn_repro.geometry.types import PreparedShape
+from gwcnn_repro.gw import MetricAlignment
+
+
+@dataclass
+class ToyResult:
+    """Figures of one run.
+
+    Attributes:
+        loss_before, loss_after: consistency loss with cold solves, initial and learned D0.
+        losses: loss at each optimisation step (warm-started solves).
+        step_seconds: wall time of each step (two forward + backward passes).
+        images_before, images_after: (2, k, k) mapped descriptor of both shapes.
+        gamma_max_before, gamma_max_after: sharpness of the maps (max of Γ; 1 = uniform).
+        d0_change: ‖D0* − D0‖_F / ‖D0‖_F.
+    """
+
+    loss_before: float
+    loss_after: float
+    losses: list[float] = field(default_factory=list)
+    step_seconds: list[float] = field(default_factory=list)
+    images_before: np.ndarray | None = None
+    images_after: np.ndarray | None = None
+    gamma_max_before: float = float("nan")
+    gamma_max_after: float = float("nan")
+    d0_change: float = float("nan")
+
+
+def _tensors(shapes: list[PreparedShape], features: list[np.ndarray], dtype: torch.dtype):
+    D = torch.as_tensor(np.stack([s.D for s in shapes]), dtype=dtype)
+    mu = torch.as_tensor(np.stack([s.mu for s in shapes]), dtype=dtype)
+    f = torch.as_tensor(np.stack(features), dtype=dtype)
+    return D, mu, f
+
+
+def consistency_loss(images: torch.Tensor) -> torch.Tensor:
+    """‖f0 − f̃0‖² summed over cells and channels, for images (2, K, k, k)."""
+    return (images[0] - images[1]).square().sum()
+
+
+def run_toy_experiment(
+    shape_a: str | PreparedShape,
+    shape_b: str | PreparedShape,
+    *,
+    n_points: int = 1000,
+    feature: str = "wks",
+    grid_size: int = 32,
+    alpha: float = 0.005,
+    steps: int = 40,
+    lr: float = 0.05,
+    n_iter: int = 5,
+    n_iter_cold: int = 50,
+    seed: int = 0,
+    progress: bool = True,
+) -> ToyResult:
+    """Optimise D0 for consistency of two shapes' mapped descriptor (paper Fig. 3)."""
+    shapes = [
+        s
+        if isinstance(s, PreparedShape)
+        else prepare_shape(s, n_points=n_points, features=(feature,), seed=seed)
+        for s in (shape_a, shape_b)
+    ]
+    norm = FeatureNormalizer().fit([s.features for s in shapes])
+    feats = [norm.transform(s.features) for s in shapes]
+    # Both shapes have the same number of points here, so no padding mask is needed.
+    if shapes[0].n_points != shapes[1].n_points:
+        raise ValueError("toy experiment expects both shapes prepared with the same n_points")
+    D, mu, f = _tensors(shapes, feats, torch.float32)
+    layer = MetricAlignment(
+        grid_size=grid_size, alpha=alpha, n_iter=n_iter, n_iter_cold=n_iter_cold
+    )
+    D0_init = layer.metric().detach().clone()
+
+    def cold_eval() -> tuple[float, np.ndarray, float]:
+        with torch.no_grad():
+            layer.reset_warm_starts()
+            img = layer(D, mu, f)
+            gmax = max(float(s.gamma.max()) for s in layer.last_solutions)
+            layer.reset_warm_starts()
+        return float(consistency_loss(img)), img[:, 0].numpy(), gmax
+
+    loss0, img0, g0 = cold_eval()
+    opt = torch.optim.Adam(layer.metric.parameters(), lr=lr)
+    result = ToyResult(
+        loss_before=loss0, loss_after=float("nan"), images_before=img0, gamma_max_before=g0
+    )
+    ids = ["a", "b"]
+    for _ in tqdm(range(steps), desc="toy D0 optimisation", disable=not progress):
+        t0 = time.perf_counter()
+        opt.zero_grad()
+        loss = consistency_loss(layer(D, mu, f, shape_ids=ids))
+        loss.backward()
+        opt.step()
+        result.step_seconds.append(time.perf_counter() - t0)
+        result.losses.append(float(loss.detach()))
+    result.loss_after, result.images_after, result.gamma_max_after = cold_eval()
+    D0 = layer.metric().detach()
+    result.d0_change = float((D0 - D0_init).norm() / D0_init.norm())
+    return result
+
+
+def plot_toy(result: ToyResult, path: str, titles: tuple[str, str] = ("shape A", "shape B")):
+    """Fig. 3-style figure: both images before and after, and the loss curve."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 3, figsize=(11, 7))
+    vmin = min(result.images_before.min(), result.images_after.min())
+    vmax = max(result.images_before.max(), result.images_after.max())
+    for row, (imgs, when, loss) in enumerate(
+        [
+            (result.images_before, "initial D0", result.loss_before),
+            (result.images_after, "learned D0", result.loss_after),
+        ]
+    ):
+        for col in range(2):
+            ax = axes[row, col]
+            ax.imshow(imgs[col], vmin=vmin, vmax=vmax, cmap="viridis")
+            ax.set_title(f"{titles[col]}, {when}")
+            ax.set_xticks([])
+            ax.set_yticks([])
+        axes[row, 2].axis("off")
+        axes[row, 2].text(0.0, 0.5, f"{when}\nconsistency loss {loss:.2f}", fontsize=12)
+    axes[0, 2].axis("on")
+    axes[0, 2].plot(result.losses)
+    axes[0, 2].set_xlabel("step")
+    axes[0, 2].set_ylabel("loss (warm-started solves)")
+    axes[0, 2].set_title("optimisation")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
