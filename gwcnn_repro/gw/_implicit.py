@@ -9,9 +9,8 @@ stationarity conditions give (derivation in NOTES.md, "Implicit differentiation"
     ∂L/∂C = W − P ⊙ (x ⊕ y).
 
 H is singular along [1; −1] and the right-hand side is orthogonal to it, so we solve the Schur
-complement on the smaller side with a rank-one ridge along the null direction, by Cholesky in
-float64 (the Schur complement is nearly singular when alpha is small, and float32 loses the slow
-modes that carry the gradient).
+complement on the smaller side with a rank-one ridge along the null direction (which leaves the
+solution of the consistent system unchanged and makes the matrix positive definite), by Cholesky.
 """
 
 from __future__ import annotations
@@ -35,7 +34,7 @@ def sinkhorn_implicit_vjp(
     b: Tensor,
     W: Tensor,
     mask: Tensor | None = None,
-    solve_dtype: torch.dtype = torch.float64,
+    solve_dtype: torch.dtype | None = None,
 ) -> Tensor:
     """Vector-Jacobian product of the Sinkhorn projection C -> P at its fixed point.
 
@@ -44,12 +43,13 @@ def sinkhorn_implicit_vjp(
         a: (B,M) row marginal. b: (B,N) column marginal (0 on padded columns).
         W: (B,M,N) P ⊙ ∂L/∂P.
         mask: (B,N) bool, False on padded columns.
-        solve_dtype: dtype of the Schur complement and its Cholesky factorisation.
+        solve_dtype: dtype of the Schur complement and its Cholesky factorisation (None: P's).
 
     Returns:
         (B,M,N) ∂L/∂C, in P's dtype.
     """
     out_dtype = P.dtype
+    solve_dtype = solve_dtype or P.dtype
     P64 = P.to(solve_dtype)
     a64 = a.to(solve_dtype)
     b64 = b.to(solve_dtype)
@@ -69,18 +69,21 @@ def sinkhorn_implicit_vjp(
         S = -torch.bmm(Q.transpose(1, 2), P64)  # (B,N,N)
         S.diagonal(dim1=1, dim2=2).add_(b64 + (1.0 - valid))  # padded rows become identity
         n_valid = valid.sum(dim=1)  # (B,)
-        ridge = (1.0 / n_valid)[:, None, None] * valid[:, :, None] * valid[:, None, :]
+        if mask is None:
+            S.add_(1.0 / N)  # the ridge c·11ᵀ, in place
+        else:
+            S.add_((1.0 / n_valid)[:, None, None] * valid[:, :, None] * valid[:, None, :])
         r = s2 - torch.bmm(Q.transpose(1, 2), s1[:, :, None])[:, :, 0]
-        y = _chol_solve(S + ridge, r * valid)
+        y = _chol_solve(S, r * valid)
         x = (s1 - torch.bmm(P64, y[:, :, None])[:, :, 0]) / a64
     else:
         # Eliminate y: (diag(a) − P diag(1/b) Pᵀ) x = s1 − P (s2 / b).
         Q = P64 / b_safe[:, None, :]
         S = -torch.bmm(Q, P64.transpose(1, 2))  # (B,M,M)
         S.diagonal(dim1=1, dim2=2).add_(a64)
-        ridge = torch.full_like(S, 1.0 / M)
+        S.add_(1.0 / M)  # the ridge c·11ᵀ, in place
         r = s1 - torch.bmm(Q, s2[:, :, None])[:, :, 0]
-        x = _chol_solve(S + ridge, r)
+        x = _chol_solve(S, r)
         y = (s2 - torch.bmm(P64.transpose(1, 2), x[:, :, None])[:, :, 0]) / b_safe * valid
     gC = W64 - P64 * (x[:, :, None] + y[:, None, :])
     return gC.to(out_dtype)

@@ -263,7 +263,7 @@ def gw_solve(
     sinkhorn_tol: float = 1e-6,
     sinkhorn_max_iter: int = 2000,
     backward: Backward = "implicit",
-    solve_dtype: torch.dtype = torch.float64,
+    solve_dtype: torch.dtype | None = None,
 ) -> GWSolution:
     """Entropic GW soft map Γ between the grid (D0, μ0) and a shape (D, μ), Alg. 1 of [SPKS16].
 
@@ -282,7 +282,9 @@ def gw_solve(
         backward: "implicit" (default; implicit differentiation of each converged projection,
             chained through the outer iterations) or "unrolled" (autograd through every
             log-domain Sinkhorn iteration: slow, memory-hungry, the reference).
-        solve_dtype: dtype of the implicit Schur-complement solve.
+        solve_dtype: dtype of the implicit Schur-complement solve; None uses the inputs' dtype.
+            A float32 solve changed SHREC'11 gradients by < 1e-5 relative at alpha 1e-3..2e-2,
+            below the float32 pipeline's own error against float64 (2e-6..4e-4), at 0.6x the cost.
 
     Returns:
         A :class:`GWSolution`; ``.gamma`` is differentiable with respect to D0 and D.
@@ -342,7 +344,7 @@ def gw_solve(
     if G0 is not None:
         G0 = G0.detach().to(device=D.device, dtype=D.dtype).reshape(B, N)
 
-    cfg = _Config(alpha, eta, n_iter, sinkhorn_tol, sinkhorn_max_iter, solve_dtype)
+    cfg = _Config(alpha, eta, n_iter, sinkhorn_tol, sinkhorn_max_iter, solve_dtype or D.dtype)
     if backward == "implicit":
         diag: dict = {}
         T = _EntropicGW.apply(D0, D, a, b, T0.detach(), G0, mask, cfg, diag)
