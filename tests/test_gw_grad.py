@@ -140,3 +140,27 @@ def test_mu_gradient_request_is_refused_by_implicit_mode():
             torch.full((4,), 0.25, dtype=torch.float64),
             mu,
         )
+
+
+def test_float32_gradient_matches_float64():
+    """The default float32 path (float32 Schur solve) against a float64 run of the same problem.
+
+    float32 rounding of A = D0·T·D/alpha (entries up to 1/alpha = 200) perturbs the map by
+    ~1e-5 relative and the gradient a little more; measured 2e-6..4e-4 on SHREC'11 at N = 1000.
+    """
+    F32_GRAD_RTOL = 2e-3
+    D0 = make_grid_metric(8, dtype=torch.float64)
+    X = torch.rand(60, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    D = torch.cdist(X, X)
+    D = D / D.max()
+    mu0, mu = torch.full((64,), 1 / 64, dtype=torch.float64), rand_measure(60, 1)
+    w = torch.randn(64, 60, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    grads = []
+    for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 1e-6)):
+        D0g = D0.to(dtype).clone().requires_grad_()
+        g = gw_solve(D0g, D.to(dtype), mu0.to(dtype), mu.to(dtype), alpha=0.005, n_iter=5,
+                     sinkhorn_tol=tol).gamma
+        (g * w.to(dtype)).sum().backward()
+        grads.append(D0g.grad.double())
+    rel = (grads[1] - grads[0]).norm() / grads[0].norm()
+    assert rel < F32_GRAD_RTOL
