@@ -1,9 +1,8 @@
 #!/usr/bin/env bash
-# Set up a virtual environment (CPU torch 2.13.0) and run lint + the full test suite.
+# Set up the environment and run lint + the full test suite (what CI runs).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-python3 -m venv .venv
+bash scripts/setup.sh
 . .venv/bin/activate
-pip install -q torch==2.13.0 -e ".[dev]"
 ruff check .
 pytest -q
