@@ -99,8 +99,9 @@ def _git() -> str:
             return ""
 
     head = run("rev-parse", "HEAD") or "unknown"
-    dirty = run("status", "--porcelain", "--", "gwcnn_repro", "scripts/bench_preprocess.py")
-    return head + (" (with uncommitted changes under gwcnn_repro/ or this script)" if dirty else "")
+    paths = ("gwcnn_repro/data", "gwcnn_repro/geometry", "scripts/bench_preprocess.py")
+    dirty = run("status", "--porcelain", "--", *paths)
+    return head + (f" (with uncommitted changes in {', '.join(paths)})" if dirty else "")
 
 
 def _dir_size_mib(root: Path) -> float:

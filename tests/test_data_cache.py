@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from gwcnn_repro.data import ShapeCache, cache_key, file_sha256
+from gwcnn_repro.data.cache import _fast_checksum
 from gwcnn_repro.geometry.types import PreparedShape
 
 CODE = "test-code-v1"  # fixed code version: these tests do not depend on geometry's version
@@ -107,6 +108,13 @@ def _corrupt_flip_in_D(p: Path) -> None:
     p.write_bytes(bytes(raw))
 
 
+def _corrupt_fortran_flag(p: Path) -> None:
+    """Same length, valid npy: only the manifest tells that D is now read transposed."""
+    raw = p.read_bytes()
+    i = raw.index(b"'fortran_order': False", raw.index(b"D.npy"))
+    p.write_bytes(raw[:i] + b"'fortran_order': True " + raw[i + 22 :])
+
+
 def _corrupt_garbage(p: Path) -> None:
     p.write_bytes(b"not a zip file at all")
 
@@ -116,7 +124,11 @@ def _corrupt_empty(p: Path) -> None:
 
 
 @pytest.mark.parametrize(
-    "corrupt", [_corrupt_truncate, _corrupt_flip_in_D, _corrupt_garbage, _corrupt_empty]
+    "corrupt",
+    [
+        _corrupt_truncate, _corrupt_flip_in_D, _corrupt_fortran_flag, _corrupt_garbage,
+        _corrupt_empty,
+    ],
 )
 def test_corrupt_entry_is_deleted_and_recomputed(tmp_path, mesh_file, caplog, corrupt):
     cache = ShapeCache(tmp_path / "c", code=CODE)
@@ -129,6 +141,22 @@ def test_corrupt_entry_is_deleted_and_recomputed(tmp_path, mesh_file, caplog, co
     shape, hit = cache.get_or_compute(mesh_file, SETTINGS, _shape)
     assert not hit and entry.exists()
     _assert_same(cache.get(key), shape)
+
+
+def test_fast_checksum_sees_flips_swaps_and_length():
+    a = np.random.default_rng(0).normal(size=(300, 100))  # 240 kB: 58 blocks of 4 KiB + rest
+    ref = _fast_checksum(a)
+    assert _fast_checksum(a.copy()) == ref
+    raw = a.reshape(-1).view(np.uint8)
+    for pos in np.random.default_rng(1).choice(raw.size, 20, replace=False):
+        for bit in (0, 7):
+            b = raw.copy()
+            b[pos] ^= 1 << bit
+            assert _fast_checksum(b) != ref
+    w = raw.copy().view("<u8")
+    w[0:512], w[512:1024] = w[512:1024].copy(), w[0:512].copy()  # swap two 4 KiB blocks
+    assert _fast_checksum(w) != ref
+    assert _fast_checksum(raw[:-8]) != ref and _fast_checksum(raw[:-3]) != ref
 
 
 def test_entry_under_the_wrong_key_is_rejected(tmp_path, caplog):

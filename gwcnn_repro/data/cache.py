@@ -4,9 +4,11 @@ Key: sha256 over (the mesh file's bytes, every preprocessing setting, the code v
 format). Moving or touching a file keeps its key; changing a byte or a setting changes it.
 
 Entry: ``<root>/<key[:2]>/<key>.npz``, an uncompressed npz (no pickle) holding the arrays, the
-feature names, the json meta and the key. Integrity: every npz member carries the zip CRC-32 of
-its bytes, which the reader checks; an entry that fails (truncated, flipped bits, wrong key) is
-logged, deleted and treated as a miss.
+feature names, the json meta, the key and a ``manifest``: each member's dtype, shape and a 64-bit
+checksum of its bytes (``_fast_checksum``). The reader checks the manifest's zip CRC-32, then every
+member against it; an entry that fails (truncated, flipped bits, wrong key) is logged, deleted and
+treated as a miss. Why not the zip CRC-32 of every member: at 2 GB/s on this machine it doubled
+the load time of a 1000 x 1000 D (8 ms vs 4 ms); the word sums run at 13 GB/s.
 
 Writes go to a temporary file in the entry's folder, are fsynced, then ``os.replace``d into place,
 so readers never see a partial entry and concurrent writers of one key all succeed (the last
@@ -35,9 +37,9 @@ from gwcnn_repro.settings import cache_root
 log = logging.getLogger(__name__)
 
 #: Bump when the entry layout changes; it is part of every key.
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2
 _ARRAYS = ("points", "mu", "D", "features")
-_MEMBERS = (*_ARRAYS, "feature_names", "meta", "key")
+_MEMBERS = (*_ARRAYS, "feature_names", "meta", "key", "manifest")
 _LOCAL_HEADER = b"PK\x03\x04"
 
 
@@ -166,14 +168,18 @@ class ShapeCache:
                 raise TypeError(f"PreparedShape.{name} has object dtype; cannot cache it")
         fd, tmp = tempfile.mkstemp(prefix=f".{key[:12]}.", suffix=".tmp", dir=p.parent)
         try:
+            members = {
+                **arrays,
+                "feature_names": np.array(list(shape.feature_names), dtype=np.str_),
+                "meta": np.array(json.dumps(shape.meta, default=_json_default, sort_keys=True)),
+                "key": np.array(key),
+            }
+            manifest = {
+                name: {"dtype": a.dtype.str, "shape": list(a.shape), "sum": _fast_checksum(a)}
+                for name, a in members.items()
+            }
             with os.fdopen(fd, "wb") as f:
-                np.savez(
-                    f,
-                    **arrays,
-                    feature_names=np.array(list(shape.feature_names), dtype=np.str_),
-                    meta=np.array(json.dumps(shape.meta, default=_json_default, sort_keys=True)),
-                    key=np.array(key),
-                )
+                np.savez(f, **members, manifest=np.array(json.dumps(manifest, sort_keys=True)))
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(tmp, p)
@@ -222,8 +228,29 @@ def _fsync_dir(d: Path) -> None:
         os.close(fd)
 
 
+def _fast_checksum(a: np.ndarray) -> str:
+    """Length and two wrapping 64-bit sums of a C-contiguous array's bytes.
+
+    ``s1`` sums the little-endian 64-bit words (any single flipped bit changes it); ``s2`` weights
+    the sums of 4 KiB blocks by their position (moved or swapped blocks change it). Integer sums
+    are exact, so the result does not depend on numpy's summation order.
+    """
+    raw = np.ascontiguousarray(a).reshape(-1).view(np.uint8)
+    n8 = raw.size - raw.size % 8
+    w = raw[:n8].view("<u8")
+    nb = w.size // 512
+    blocks = w[: nb * 512].reshape(nb, 512).sum(1, dtype=np.uint64)  # (nb,) wrapping sums
+    rest = int(w[nb * 512 :].sum(dtype=np.uint64))
+    weighted = int((blocks * np.arange(1, nb + 1, dtype=np.uint64)).sum(dtype=np.uint64))
+    mask = (1 << 64) - 1
+    s1 = (int(blocks.sum(dtype=np.uint64)) + rest) & mask
+    s2 = (weighted + rest * (nb + 1)) & mask
+    tail = int(raw[n8:].sum(dtype=np.uint64))
+    return f"{raw.size}:{s1:016x}:{s2:016x}:{tail:x}"
+
+
 def _read_npz(path: Path) -> dict[str, np.ndarray]:
-    """Read an uncompressed npz, checking every member's zip CRC-32.
+    """Read a cache entry, checking each member against the manifest (see the module doc).
 
     Faster than ``np.load`` (one copy per array, straight into an aligned array) and stricter:
     a truncated file, a flipped bit or a missing member raises ``CorruptEntryError``.
@@ -231,18 +258,27 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
     with open(path, "rb") as f:
         try:
-            infos = zipfile.ZipFile(f).infolist()  # reads only the central directory
+            infos = {i.filename.removesuffix(".npy"): i for i in zipfile.ZipFile(f).infolist()}
         except zipfile.BadZipFile as e:
             raise CorruptEntryError(f"bad zip directory: {e}") from e
-        for info in infos:
-            out[info.filename.removesuffix(".npy")] = _read_member(f, info)
-    missing = [m for m in _MEMBERS if m not in out]
-    if missing:
-        raise CorruptEntryError(f"missing members {missing}")
+        missing = [m for m in _MEMBERS if m not in infos]
+        if missing:
+            raise CorruptEntryError(f"missing members {missing}")
+        try:
+            manifest = json.loads(str(_read_member(f, infos["manifest"], None)))
+        except json.JSONDecodeError as e:
+            raise CorruptEntryError(f"bad manifest: {e}") from e
+        for name in _MEMBERS[:-1]:
+            if name not in manifest:
+                raise CorruptEntryError(f"manifest lacks {name}")
+            out[name] = _read_member(f, infos[name], manifest[name])
     return out
 
 
-def _read_member(f: io.BufferedReader, info: zipfile.ZipInfo) -> np.ndarray:
+def _read_member(
+    f: io.BufferedReader, info: zipfile.ZipInfo, expect: dict | None
+) -> np.ndarray:
+    """One .npy member; checked by its zip CRC-32 if ``expect`` is None, else by the manifest."""
     name = info.filename
     if info.compress_type != zipfile.ZIP_STORED:
         raise CorruptEntryError(f"member {name} is compressed")
@@ -263,6 +299,10 @@ def _read_member(f: io.BufferedReader, info: zipfile.ZipInfo) -> np.ndarray:
         raise CorruptEntryError(f"{name}: unsupported npy version {major}")
     if dtype.hasobject:
         raise CorruptEntryError(f"{name}: object dtype (pickle) is not allowed")
+    if expect is not None and (
+        fortran or dtype.str != expect["dtype"] or list(shape) != expect["shape"]
+    ):
+        raise CorruptEntryError(f"{name}: header {dtype.str} {shape} disagrees with the manifest")
     n_head = bio.tell()
     flat = np.empty(int(np.prod(shape, dtype=np.int64)), dtype=dtype)
     raw = flat.view(np.uint8)
@@ -271,8 +311,11 @@ def _read_member(f: io.BufferedReader, info: zipfile.ZipInfo) -> np.ndarray:
     f.seek(info.header_offset + 30 + n_name + n_extra + n_head)
     if f.readinto(memoryview(raw)) != raw.size:
         raise CorruptEntryError(f"{name}: truncated")
-    if zlib.crc32(raw, zlib.crc32(head[:n_head])) != info.CRC:
-        raise CorruptEntryError(f"CRC-32 mismatch in {name}")
+    if expect is None:
+        if zlib.crc32(raw, zlib.crc32(head[:n_head])) != info.CRC:
+            raise CorruptEntryError(f"CRC-32 mismatch in {name}")
+    elif _fast_checksum(raw) != expect["sum"]:
+        raise CorruptEntryError(f"checksum mismatch in {name}")
     if fortran:
         return flat.reshape(shape[::-1]).T
     return flat.reshape(shape)
