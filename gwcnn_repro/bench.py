@@ -184,6 +184,12 @@ def _bench_pot(D0, D, mu0, mu, iters, args, T_ours, results) -> list[Row]:
     return rows
 
 
+def _marginal_error(T: np.ndarray, p) -> float:
+    """Our convergence measure on any plan: relative L1 error of its row marginal."""
+    p = np.asarray(p.cpu() if torch.is_tensor(p) else p, dtype=np.float64)
+    return float(np.abs(T.sum(axis=1) - p).sum() / p.sum())
+
+
 def _bench_batch(D0, D, mu0, mu, args, device, dtype) -> list[Row]:
     """B copies of the shape with small symmetric noise, so every map differs."""
     B = args.batch
