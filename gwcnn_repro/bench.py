@@ -178,7 +178,8 @@ def _bench_pot(D0, D, mu0, mu, iters, args, T_ours, results) -> list[Row]:
                 Row(
                     f"POT {name}, stopThr {stop:g}, {iters} it",
                     t,
-                    f"max|T_ours−T_POT|/max T = {diff:.1e}",
+                    f"max|T_ours−T_POT|/max T = {diff:.1e}; "
+                    f"marginal err {_marginal_error(T_pot, p):.1e}",
                 )
             )
     return rows
