@@ -141,7 +141,10 @@ def test_isometric_copy_gives_permutation():
     perm = torch.randperm(n, generator=torch.Generator().manual_seed(0))
     D = D0[perm][:, perm]  # point j of the copy is point perm[j] of the original
     mu = uniform(n)
-    gamma = gw_solve(D0, D, mu, mu, alpha=0.001, n_iter=200).gamma
+    # Sinkhorn converges slowly on a 20-point problem this sharp (inherent: the log-domain
+    # reference is as slow); capping the inner iterations keeps the test at a few seconds and
+    # the warm-started potentials carry the progress from one outer iteration to the next.
+    gamma = gw_solve(D0, D, mu, mu, alpha=0.001, n_iter=60, sinkhorn_max_iter=500).gamma
     T = gamma / n / n
     assert torch.equal(T.argmax(dim=0), perm)
     # Entropy keeps the map soft, but each point sends far more than the uniform share 1/n to

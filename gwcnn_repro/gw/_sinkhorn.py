@@ -30,9 +30,10 @@ _ABSORB = 1e8
 
 
 # ω is re-estimated every _RATE_ITERS iterations from the error ratio over them; the plain rate
-# q is capped so that ω stays below 1.67, safely inside the convergent range (0, 2).
+# q is capped so that ω stays below 1.82, inside the convergent range (0, 2); the stall check
+# falls back to ω = 1 if that overshoots.
 _RATE_ITERS = 4
-_MAX_RATE = 0.9
+_MAX_RATE = 0.99
 
 
 def _log_floor(dtype: torch.dtype) -> float:
