@@ -129,25 +129,23 @@ def plot_toy(result: ToyResult, path: str, titles: tuple[str, str] = ("shape A",
     fig, axes = plt.subplots(2, 3, figsize=(11, 7))
     vmin = min(result.images_before.min(), result.images_after.min())
     vmax = max(result.images_before.max(), result.images_after.max())
-    for row, (imgs, when, loss) in enumerate(
-        [
-            (result.images_before, "initial D0", result.loss_before),
-            (result.images_after, "learned D0", result.loss_after),
-        ]
-    ):
+    rows = [
+        (result.images_before, "initial D0", result.loss_before),
+        (result.images_after, "learned D0", result.loss_after),
+    ]
+    for row, (imgs, when, loss) in enumerate(rows):
         for col in range(2):
             ax = axes[row, col]
             ax.imshow(imgs[col], vmin=vmin, vmax=vmax, cmap="viridis")
             ax.set_title(f"{titles[col]}, {when}")
             ax.set_xticks([])
             ax.set_yticks([])
-        axes[row, 2].axis("off")
-        axes[row, 2].text(0.0, 0.5, f"{when}\nconsistency loss {loss:.2f}", fontsize=12)
-    axes[0, 2].axis("on")
+        axes[row, 0].set_ylabel(f"consistency loss {loss:.2f}\n(cold solves)", fontsize=11)
     axes[0, 2].plot(result.losses)
     axes[0, 2].set_xlabel("step")
     axes[0, 2].set_ylabel("loss (warm-started solves)")
     axes[0, 2].set_title("optimisation")
+    axes[1, 2].axis("off")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

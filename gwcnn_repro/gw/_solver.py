@@ -164,21 +164,25 @@ def _gw_forward(
     T = T0
     scale = cfg.eta / cfg.alpha
     omega = 1.0  # over-relaxation, adapted inside each projection and carried to the next
+    B, M, N = T0.shape
+    D0x = D0.expand(B, M, M) if D0.ndim == 2 else D0
+    # Two (B,M,N) work buffers reused by every outer iteration: fresh 4 MB allocations cost
+    # about 1 ms each in page faults here, as much as the elementwise passes themselves.
+    D0T = torch.empty_like(T0)
+    C = torch.empty_like(T0)
     for _ in range(cfg.n_iter):
         # C = η·D0·T·D/α + G (the warm-start shift), the shift and scale fused into the GEMM.
-        D0T = torch.matmul(D0, T)  # (B,M,N)
+        torch.bmm(D0x, T, out=D0T)  # (B,M,N)
         if G is None:
-            C = torch.matmul(D0T, D).mul_(scale)
+            torch.bmm(D0T, D, out=C).mul_(scale)
         else:
-            C = torch.baddbmm(G[:, None, :], D0T, D.expand(D0T.shape[0], -1, -1), alpha=scale)
-        del D0T
+            torch.baddbmm(G[:, None, :], D0T, D, alpha=scale, out=C)
         if loga_logb is not None:
             C.add_((1.0 - cfg.eta) * (torch.log(T) - loga_logb))
         res = sinkhorn_stabilized(
             C, a, b, mask=mask, tol=cfg.tol, max_iter=cfg.max_iter, omega_init=omega
         )
         omega = res.omega
-        del C
         T = res.P
         G = res.G if G is None else res.G + G
         if mask is not None:
