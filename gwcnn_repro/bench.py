@@ -179,16 +179,19 @@ def _bench_pot(D0, D, mu0, mu, iters, args, T_ours, results) -> list[Row]:
                     f"POT {name}, stopThr {stop:g}, {iters} it",
                     t,
                     f"max|T_ours−T_POT|/max T = {diff:.1e}; "
-                    f"marginal err {_marginal_error(T_pot, p):.1e}",
+                    f"marginal err {_marginal_error(T_pot, p, q):.1e}",
                 )
             )
     return rows
 
 
-def _marginal_error(T: np.ndarray, p) -> float:
-    """Our convergence measure on any plan: relative L1 error of its row marginal."""
-    p = np.asarray(p.cpu() if torch.is_tensor(p) else p, dtype=np.float64)
-    return float(np.abs(T.sum(axis=1) - p).sum() / p.sum())
+def _marginal_error(T: np.ndarray, p, q) -> float:
+    """Relative L1 error of the worse of the two marginals of any plan (ours: the rows; POT ends
+    on a row update, so for it: the columns)."""
+    p, q = (np.asarray(x.cpu() if torch.is_tensor(x) else x, dtype=np.float64) for x in (p, q))
+    row = np.abs(T.sum(axis=1) - p).sum() / p.sum()
+    col = np.abs(T.sum(axis=0) - q).sum() / q.sum()
+    return float(max(row, col))
 
 
 def _bench_batch(D0, D, mu0, mu, args, device, dtype) -> list[Row]:

@@ -73,7 +73,9 @@ def _masked_log_kernel(C: Tensor, mask: Tensor | None) -> Tensor:
     return C.masked_fill(~mask[:, None, :], float("-inf"))
 
 
-def _absorbed_kernel(C: Tensor, a: Tensor, G: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+def _absorbed_kernel(
+    C: Tensor, a: Tensor, G: Tensor | None, out: Tensor | None = None
+) -> tuple[Tensor, Tensor, Tensor]:
     """Kernel E = exp(C + F ⊕ G) with F = −(row max), and the row scaling u that balances rows.
 
     Subtracting each row's maximum means no entry exceeds 1, whatever C and G are, so nothing
@@ -83,7 +85,7 @@ def _absorbed_kernel(C: Tensor, a: Tensor, G: Tensor | None) -> tuple[Tensor, Te
     Z = C if G is None else C + G[:, None, :]  # (B,M,N)
     m = Z.amax(dim=-1, keepdim=True)  # (B,M,1)
     m = torch.where(torch.isfinite(m), m, torch.zeros_like(m))
-    E = Z.sub_(m) if G is not None else Z - m
+    E = Z.sub_(m) if G is not None else torch.sub(Z, m, out=out)
     E.clamp_(min=_log_floor(E.dtype)).exp_()
     r = E.sum(dim=-1)  # (B,M)
     return E, -m[:, :, 0], a / r
@@ -112,6 +114,7 @@ def sinkhorn_stabilized(
     max_iter: int = 1000,
     omega: float | None = None,
     omega_init: float = 1.0,
+    out: Tensor | None = None,
 ) -> SinkhornResult:
     """Fast Sinkhorn projection (no autograd).
 
@@ -132,6 +135,8 @@ def sinkhorn_stabilized(
             shape at alpha = 0.005 this cut 50 outer iterations from 853 scaling iterations to
             about 600, and it stays at ω ≈ 1 on easy problems, where relaxation would hurt.
         omega_init: starting ω of the adaptive rule.
+        out: (B,M,N) buffer to build the coupling in (saves an allocation); may alias nothing
+            else that is read here.
     """
     if omega is not None and not 0 < omega < 2:
         raise ValueError(f"sinkhorn over-relaxation omega must be in (0, 2), got {omega}")
@@ -140,7 +145,7 @@ def sinkhorn_stabilized(
     with torch.no_grad():
         C = _masked_log_kernel(C, mask)
         G = torch.zeros_like(b)
-        K, F, u = _absorbed_kernel(C, a, None)
+        K, F, u = _absorbed_kernel(C, a, None, out)
         mass = a.sum(dim=-1)  # (B,)
         v = torch.ones_like(b)
         ones_b = torch.ones_like(b)

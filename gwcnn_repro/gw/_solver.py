@@ -149,8 +149,13 @@ def _gw_forward(
     G0: Tensor | None,
     mask: Tensor | None,
     cfg: _Config,
+    keep_all: bool = True,
 ) -> tuple[list[Tensor], Tensor, list[int], Tensor]:
-    """Outer loop of Alg. 1 without autograd; returns every coupling T^0..T^I."""
+    """Outer loop of Alg. 1 without autograd; returns every coupling T^0..T^I.
+
+    With ``keep_all`` False (no backward to come) only the last coupling is returned, and each
+    new coupling is built in the previous one's memory, so the loop allocates nothing.
+    """
     Ts = [T0]
     G = G0
     inner: list[int] = []
@@ -179,20 +184,23 @@ def _gw_forward(
             torch.baddbmm(G[:, None, :], D0T, D, alpha=scale, out=C)
         if loga_logb is not None:
             C.add_((1.0 - cfg.eta) * (torch.log(T) - loga_logb))
+        # T^{i-1} is dead once D0·T^{i-1} (and log T^{i-1}) are formed: reuse its memory.
+        reuse = None if keep_all or T is T0 else T
         res = sinkhorn_stabilized(
-            C, a, b, mask=mask, tol=cfg.tol, max_iter=cfg.max_iter, omega_init=omega
+            C, a, b, mask=mask, tol=cfg.tol, max_iter=cfg.max_iter, omega_init=omega, out=reuse
         )
         omega = res.omega
         T = res.P
         G = res.G if G is None else res.G + G
         if mask is not None:
             G = G.masked_fill(~mask, 0.0)
-        Ts.append(T)
+        if keep_all:
+            Ts.append(T)
         inner.append(res.n_iter)
         err = res.error
     if G is None:
         G = torch.zeros_like(b)
-    return Ts, G, inner, err
+    return (Ts if keep_all else [T]), G, inner, err
 
 
 class _EntropicGW(torch.autograd.Function):
@@ -200,7 +208,8 @@ class _EntropicGW(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, D0, D, a, b, T0, G0, mask, cfg, diag):  # type: ignore[override]
-        Ts, G, inner, err = _gw_forward(D0, D, a, b, T0, G0, mask, cfg)
+        keep_all = diag["need_grad"]
+        Ts, G, inner, err = _gw_forward(D0, D, a, b, T0, G0, mask, cfg, keep_all)
         diag["G"], diag["inner"], diag["err"] = G, inner, err
         ctx.cfg = cfg
         ctx.mask = mask
@@ -350,7 +359,8 @@ def gw_solve(
 
     cfg = _Config(alpha, eta, n_iter, sinkhorn_tol, sinkhorn_max_iter, solve_dtype or D.dtype)
     if backward == "implicit":
-        diag: dict = {}
+        need_grad = torch.is_grad_enabled() and (D0.requires_grad or D.requires_grad)
+        diag: dict = {"need_grad": need_grad}
         T = _EntropicGW.apply(D0, D, a, b, T0.detach(), G0, mask, cfg, diag)
         G, inner, err = diag["G"], diag["inner"], diag["err"]
     else:
