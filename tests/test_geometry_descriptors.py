@@ -283,3 +283,23 @@ def test_compute_features_on_mesh_and_point_cloud(icosphere):
     assert fc.shape == (60, 10) and np.isfinite(fc).all()
     with pytest.raises(ValueError, match="'sdf' needs a triangle mesh"):
         compute_features(cctx, ("sdf",))
+
+
+# Poses of a synthetic class are near-isometric (edge lengths change by a few %), so the WKS
+# moves by a few % (measured 1.6-4.9% relative L2 over biped/quadruped/snake); a vertex shuffle,
+# i.e. a descriptor carrying no correspondence, moves it by 78-96%.
+SYNTHETIC_BEND_RTOL = 0.1
+
+
+@pytest.mark.parametrize("name", ["biped", "quadruped", "snake"])
+def test_wks_nearly_invariant_across_synthetic_poses(name):
+    from gwcnn_repro.data import make_synthetic_shape
+
+    w0 = wave_kernel_signature(make_synthetic_shape(name, seed=0))[:, 0]
+    w1 = wave_kernel_signature(make_synthetic_shape(name, seed=1))[:, 0]  # same vertex order
+    shuffled = w0[np.random.default_rng(0).permutation(len(w0))]
+
+    def rel(x):
+        return np.linalg.norm(x - w0) / np.linalg.norm(w0)
+
+    assert rel(w1) < SYNTHETIC_BEND_RTOL < rel(shuffled)
