@@ -131,3 +131,9 @@ def test_layer_rejects_bad_shapes():
         layer(D, mu, f[:, :5])
     with pytest.raises(GWInputError, match="shape ids"):
         layer(D, mu, f, shape_ids=["only-one"])
+
+
+def test_store_dtype_by_name_as_a_config_gives_it():
+    assert MetricAlignment(grid_size=3, store_dtype="float16").store_dtype == torch.float16
+    with pytest.raises(GWInputError, match="store_dtype"):
+        MetricAlignment(grid_size=3, store_dtype="float17")

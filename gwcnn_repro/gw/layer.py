@@ -32,7 +32,8 @@ class MetricAlignment(nn.Module):
         eta: step size of Alg. 1.
         learn_metric: whether D0 is a trainable parameter.
         warm_start: keep per-shape state between calls (requires ``shape_ids`` in forward).
-        store_dtype: dtype of the stored Γ (bfloat16 halves memory: 2 MB per 1000-point shape).
+        store_dtype: dtype of the stored Γ, a torch.dtype or its name as configs give it
+            ("bfloat16" halves memory: 2 MB per 1000-point shape).
         sinkhorn_tol, sinkhorn_max_iter, backward: passed to :func:`gw_solve`.
         alpha_x, alpha_y: grid distortion factors (paper: 1.1, 1.2).
     """
@@ -47,7 +48,7 @@ class MetricAlignment(nn.Module):
         eta: float = 1.0,
         learn_metric: bool = True,
         warm_start: bool = True,
-        store_dtype: torch.dtype = torch.bfloat16,
+        store_dtype: torch.dtype | str = torch.bfloat16,
         sinkhorn_tol: float = 1e-6,
         sinkhorn_max_iter: int = 2000,
         backward: Backward = "implicit",
@@ -61,7 +62,11 @@ class MetricAlignment(nn.Module):
         self.alpha, self.eta = alpha, eta
         self.n_iter, self.n_iter_cold = n_iter, n_iter_cold
         self.warm_start = warm_start
-        self.store_dtype = store_dtype
+        self.store_dtype = (
+            getattr(torch, store_dtype) if isinstance(store_dtype, str) else store_dtype
+        )
+        if not isinstance(self.store_dtype, torch.dtype):
+            raise GWInputError(f"store_dtype must name a torch dtype, got {store_dtype!r}")
         self.sinkhorn_tol, self.sinkhorn_max_iter = sinkhorn_tol, sinkhorn_max_iter
         self.backward_mode: Backward = backward
         self._store: dict[Hashable, tuple[Tensor, Tensor]] = {}
