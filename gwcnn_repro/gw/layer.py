@@ -62,11 +62,10 @@ class MetricAlignment(nn.Module):
         self.alpha, self.eta = alpha, eta
         self.n_iter, self.n_iter_cold = n_iter, n_iter_cold
         self.warm_start = warm_start
-        self.store_dtype = (
-            getattr(torch, store_dtype) if isinstance(store_dtype, str) else store_dtype
-        )
-        if not isinstance(self.store_dtype, torch.dtype):
+        dtype = getattr(torch, store_dtype, None) if isinstance(store_dtype, str) else store_dtype
+        if not isinstance(dtype, torch.dtype):
             raise GWInputError(f"store_dtype must name a torch dtype, got {store_dtype!r}")
+        self.store_dtype = dtype
         self.sinkhorn_tol, self.sinkhorn_max_iter = sinkhorn_tol, sinkhorn_max_iter
         self.backward_mode: Backward = backward
         self._store: dict[Hashable, tuple[Tensor, Tensor]] = {}
