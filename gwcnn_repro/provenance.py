@@ -65,9 +65,11 @@ def machine_summary(device: str = "cpu") -> str:
 
 
 def command_line() -> str:
-    """The command that is running, as it could be retyped."""
-    prog = Path(sys.argv[0]).name
-    return " ".join([prog, *map(shlex.quote, sys.argv[1:])])
+    """The command that is running, as it could be retyped (with the data root it read)."""
+    prog = sys.argv[0]
+    prog = f"python {prog}" if prog.endswith(".py") else Path(prog).name
+    env = f"GWCNN_DATA={os.environ['GWCNN_DATA']} " if "GWCNN_DATA" in os.environ else ""
+    return env + " ".join([prog, *map(shlex.quote, sys.argv[1:])])
 
 
 def provenance_block(device: str = "cpu") -> str:
