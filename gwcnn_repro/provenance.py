@@ -10,14 +10,15 @@ import sys
 from pathlib import Path
 
 
-def git_commit(cwd: str | os.PathLike | None = None) -> str:
-    """HEAD's hash, with "+dirty" when tracked files differ from it; "unknown" outside git."""
+def git_commit(cwd: str | os.PathLike | None = None, paths: tuple[str, ...] = ()) -> str:
+    """HEAD's hash, with "+dirty" when tracked files (under ``paths``, if given) differ from it;
+    "unknown" outside git."""
     try:
         head = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, check=True
         ).stdout.strip()
         dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", *paths],
             cwd=cwd,
             capture_output=True,
             text=True,

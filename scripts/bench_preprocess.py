@@ -21,7 +21,6 @@ import platform
 import resource
 import shlex
 import shutil
-import subprocess
 import sys
 import tempfile
 import time
@@ -31,6 +30,7 @@ import numpy as np
 
 from gwcnn_repro import __version__
 from gwcnn_repro.data import index_shrec, preprocess_dataset
+from gwcnn_repro.provenance import cpu_model, git_commit, total_memory_gib
 from gwcnn_repro.settings import data_root
 
 GOAL_COLD_S = 180.0
@@ -62,26 +62,12 @@ def _shutdown_workers() -> None:
 
 
 def _machine() -> dict[str, str]:
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-        mem_kib = next(
-            int(ln.split()[1])
-            for ln in Path("/proc/meminfo").read_text().splitlines()
-            if ln.startswith("MemTotal")
-        )
-        ram = f"{mem_kib / 1024 ** 2:.1f} GiB"
-    except (OSError, StopIteration, ValueError):
-        ram = "unknown"
     n_avail = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     load = " / ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "?"
     return {
         "nproc": str(n_avail),
-        "cpu": cpu,
-        "ram": ram,
+        "cpu": cpu_model(),
+        "ram": f"{total_memory_gib():.1f} GiB",
         "load average (1/5/15 min) at start": load,
         "python": platform.python_version(),
         "numpy": np.__version__,
@@ -90,18 +76,11 @@ def _machine() -> dict[str, str]:
 
 
 def _git() -> str:
-    def run(*args: str) -> str:
-        try:
-            return subprocess.run(
-                ["git", *args], capture_output=True, text=True, check=True
-            ).stdout.strip()
-        except (OSError, subprocess.CalledProcessError):
-            return ""
-
-    head = run("rev-parse", "HEAD") or "unknown"
     paths = ("gwcnn_repro/data", "gwcnn_repro/geometry", "scripts/bench_preprocess.py")
-    dirty = run("status", "--porcelain", "--", *paths)
-    return head + (f" (with uncommitted changes in {', '.join(paths)})" if dirty else "")
+    commit = git_commit(paths=paths)
+    if commit.endswith("+dirty"):
+        return commit[: -len("+dirty")] + f" (with uncommitted changes in {', '.join(paths)})"
+    return commit
 
 
 def _dir_size_mib(root: Path) -> float:
