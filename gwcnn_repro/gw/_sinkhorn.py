@@ -152,13 +152,20 @@ def sinkhorn_stabilized(
         n_done = 0
         err = torch.full_like(mass, float("inf"))
         errs: list[float] = []
+        tiny = torch.finfo(K.dtype).tiny  # guards 0/0 on padded columns (b = 0 there)
         for it in range(1, max_iter + 1):
             n_done = it
             c = torch.bmm(u[:, None, :], K)[:, 0, :]  # (B,N) column sums of diag(u)·K
-            v = b / torch.where(c > 0, c, ones_b)
+            v = b / c.clamp_min_(tiny)
             r = torch.bmm(K, v[:, :, None])[:, :, 0]  # (B,M) row sums of K·diag(v)
-            err = (u * r - a).abs().sum(dim=-1) / mass
-            worst = float(err.max())
+            err = (u * r - a).abs_().sum(dim=-1) / mass
+            u_next = a / r.clamp_min_(tiny)
+            if w != 1.0:
+                u_next = u * (u_next / u).pow_(w)
+            # One host sync per iteration for the convergence and the absorption tests.
+            worst, u_max, v_max, u_min = torch.stack(
+                (err.max(), u_next.max(), v.max(), u_next.min())
+            ).tolist()
             if not math.isfinite(worst):
                 # A column of the kernel underflowed completely: one exact log-domain column
                 # step, then rebuild the kernel around it, without relaxation.
@@ -167,15 +174,14 @@ def sinkhorn_stabilized(
                 w, errs = 1.0, []
                 continue
             if worst < tol:
-                break
+                break  # keep u: the error was measured for it
             errs.append(worst)
             if len(errs) > _RATE_ITERS and errs[-1] >= errs[-1 - _RATE_ITERS]:
                 w = 1.0  # relaxation is not helping here: plain Sinkhorn always converges
             elif adaptive and len(errs) % _RATE_ITERS == 0 and len(errs) > _RATE_ITERS:
                 w = _sor_omega(errs[-1] / errs[-1 - _RATE_ITERS], _RATE_ITERS, w)
-            u_exact = a / torch.where(r > 0, r, torch.ones_like(r))
-            u = u_exact if w == 1.0 else u * (u_exact / u).pow_(w)
-            if float(torch.maximum(u.max(), v.max())) > _ABSORB or float(u.min()) < 1 / _ABSORB:
+            u = u_next
+            if max(u_max, v_max) > _ABSORB or u_min < 1 / _ABSORB:
                 G = G + torch.log(torch.where(v > 0, v, ones_b))
                 K, F, u = _absorbed_kernel(C, a, G)
                 v = torch.ones_like(b)

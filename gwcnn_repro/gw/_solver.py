@@ -170,18 +170,19 @@ def _gw_forward(
     scale = cfg.eta / cfg.alpha
     omega = 1.0  # over-relaxation, adapted inside each projection and carried to the next
     B, M, N = T0.shape
-    D0x = D0.expand(B, M, M) if D0.ndim == 2 else D0
+    D0s = D0 * scale  # η/α folded into D0 once, so the GEMMs need no extra pass
+    D0x = D0s.expand(B, M, M) if D0.ndim == 2 else D0s
     # Two (B,M,N) work buffers reused by every outer iteration: fresh 4 MB allocations cost
     # about 1 ms each in page faults here, as much as the elementwise passes themselves.
     D0T = torch.empty_like(T0)
     C = torch.empty_like(T0)
     for _ in range(cfg.n_iter):
-        # C = η·D0·T·D/α + G (the warm-start shift), the shift and scale fused into the GEMM.
+        # C = η·D0·T·D/α + G (the warm-start shift). baddbmm with a broadcast G measured 2.5 ms
+        # slower than bmm followed by an in-place add.
         torch.bmm(D0x, T, out=D0T)  # (B,M,N)
-        if G is None:
-            torch.bmm(D0T, D, out=C).mul_(scale)
-        else:
-            torch.baddbmm(G[:, None, :], D0T, D, alpha=scale, out=C)
+        torch.bmm(D0T, D, out=C)
+        if G is not None:
+            C.add_(G[:, None, :])
         if loga_logb is not None:
             C.add_((1.0 - cfg.eta) * (torch.log(T) - loga_logb))
         # T^{i-1} is dead once D0·T^{i-1} (and log T^{i-1}) are formed: reuse its memory.
