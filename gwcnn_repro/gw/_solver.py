@@ -18,7 +18,7 @@ as η = 1 here when ε = 4α (checked in ``tests/test_gw_solver.py``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import torch
@@ -67,7 +67,6 @@ class GWSolution:
     inner_iters: tuple[int, ...]
     marginal_error: Tensor
     converged: bool
-    batched: bool = field(default=True, repr=False)
 
     def warm_start(self) -> WarmStart:
         """Detached state for the next call on the same shape(s)."""
@@ -379,7 +378,6 @@ def gw_solve(
         inner_iters=tuple(inner),
         marginal_error=err.detach(),
         converged=converged,
-        batched=batched,
     )
 
 
