@@ -6,7 +6,6 @@ from __future__ import annotations
 import pytest
 import torch
 
-from gwcnn_repro.errors import GWInputError
 from gwcnn_repro.gw import gw_solve, make_grid_metric
 
 # Central differences with eps = 1e-6 on a function with O(1) second derivatives are accurate to
@@ -131,15 +130,54 @@ def test_float32_gradient_is_finite_at_paper_alpha():
     assert torch.isfinite(grad).all() and grad.abs().max() > 0
 
 
-def test_mu_gradient_request_is_refused_by_implicit_mode():
-    mu = rand_measure(5, 0).requires_grad_()
-    with pytest.raises(GWInputError, match="detach mu"):
-        gw_solve(
-            rand_metric(4, 2, 0),
-            rand_metric(5, 3, 1),
-            torch.full((4,), 0.25, dtype=torch.float64),
-            mu,
-        )
+@pytest.mark.parametrize("eta", [1.0, 0.6])
+@pytest.mark.parametrize("M,N", [(6, 5), (4, 7)])
+def test_gradcheck_measures_through_softmax(eta, M, N):
+    """mu and mu0 as softmax(logits): every perturbation keeps both masses at 1, the only
+    feasible directions, where the implicit gradient in the measures is exact."""
+    D0, D = rand_metric(M, 2, 20), rand_metric(N, 3, 21)
+    g = torch.Generator().manual_seed(22)
+    th0 = torch.randn(M, dtype=torch.float64, generator=g).requires_grad_()
+    th = torch.randn(N, dtype=torch.float64, generator=g).requires_grad_()
+    w = torch.randn(M, N, dtype=torch.float64, generator=g)
+
+    def f(th0, th):
+        mu0, mu = torch.softmax(th0, 0), torch.softmax(th, 0)
+        sol = gw_solve(D0, D, mu0, mu, alpha=0.05, n_iter=4, eta=eta, **SOLVE)
+        return (sol.gamma * w).sum()
+
+    assert torch.autograd.gradcheck(f, (th0, th), **GRADCHECK)
+
+
+def test_measure_gradient_implicit_equals_unrolled_and_padding_is_inert():
+    M, Nmax, n = 8, 7, 5
+    D0, Dn = rand_metric(M, 2, 30), rand_metric(n, 3, 31)
+    g = torch.Generator().manual_seed(3)
+    th_n = torch.randn(n, dtype=torch.float64, generator=g)
+    w = torch.randn(M, Nmax, dtype=torch.float64, generator=g)
+    mu0 = torch.full((M,), 1 / M, dtype=torch.float64)
+    kw = dict(alpha=0.05, n_iter=3, eta=0.7, **SOLVE)
+
+    def grad_unpadded(mode):
+        th = th_n.clone().requires_grad_()
+        sol = gw_solve(D0, Dn, mu0, torch.softmax(th, 0), backward=mode, **kw)
+        return torch.autograd.grad((sol.gamma * w[:, :n]).sum(), th)[0]
+
+    implicit, unrolled = grad_unpadded("implicit"), grad_unpadded("unrolled")
+    assert implicit.abs().max() > 1e-3
+    assert torch.allclose(implicit, unrolled, atol=IMPLICIT_VS_UNROLLED_ATOL)
+
+    # The same shape padded to Nmax inside a batch: same gradient on its points.
+    D = torch.zeros(1, Nmax, Nmax, dtype=torch.float64)
+    D[0, :n, :n] = Dn
+    mask = torch.zeros(1, Nmax, dtype=torch.bool)
+    mask[0, :n] = True
+    th = th_n.clone().requires_grad_()
+    mu = torch.zeros(1, Nmax, dtype=torch.float64)
+    mu = mu.index_put((torch.zeros(n, dtype=torch.long), torch.arange(n)), torch.softmax(th, 0))
+    sol = gw_solve(D0, D, mu0, mu, mask=mask, **kw)
+    (padded,) = torch.autograd.grad((sol.gamma * w).sum(), th)
+    assert torch.allclose(padded, implicit, atol=1e-10)
 
 
 def test_float32_gradient_matches_float64():
@@ -158,8 +196,9 @@ def test_float32_gradient_matches_float64():
     grads = []
     for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 1e-6)):
         D0g = D0.to(dtype).clone().requires_grad_()
-        g = gw_solve(D0g, D.to(dtype), mu0.to(dtype), mu.to(dtype), alpha=0.005, n_iter=5,
-                     sinkhorn_tol=tol).gamma
+        g = gw_solve(
+            D0g, D.to(dtype), mu0.to(dtype), mu.to(dtype), alpha=0.005, n_iter=5, sinkhorn_tol=tol
+        ).gamma
         (g * w.to(dtype)).sum().backward()
         grads.append(D0g.grad.double())
     rel = (grads[1] - grads[0]).norm() / grads[0].norm()

@@ -35,7 +35,8 @@ def sinkhorn_implicit_vjp(
     W: Tensor,
     mask: Tensor | None = None,
     solve_dtype: torch.dtype | None = None,
-) -> Tensor:
+    return_xy: bool = False,
+) -> Tensor | tuple[Tensor, Tensor, Tensor]:
     """Vector-Jacobian product of the Sinkhorn projection C -> P at its fixed point.
 
     Args:
@@ -45,8 +46,12 @@ def sinkhorn_implicit_vjp(
         mask: (B,N) bool, False on padded columns.
         solve_dtype: dtype of the Schur complement and its Cholesky factorisation (None: P's).
 
+        return_xy: also return x (B,M) and y (B,N), which are ∂L/∂a and ∂L/∂b: for marginals
+            perturbed without changing their (equal) masses, dL = ⟨x, da⟩ + ⟨y, db⟩ exactly;
+            x, y themselves are defined up to the gauge (x + c, y − c).
+
     Returns:
-        (B,M,N) ∂L/∂C, in P's dtype.
+        (B,M,N) ∂L/∂C, in P's dtype (and x, y with ``return_xy``).
     """
     out_dtype = P.dtype
     solve_dtype = solve_dtype or P.dtype
@@ -85,5 +90,7 @@ def sinkhorn_implicit_vjp(
         r = s1 - torch.bmm(Q, s2[:, :, None])[:, :, 0]
         x = _chol_solve(S, r)
         y = (s2 - torch.bmm(P64.transpose(1, 2), x[:, :, None])[:, :, 0]) / b_safe * valid
-    gC = W64 - P64 * (x[:, :, None] + y[:, None, :])
-    return gC.to(out_dtype)
+    gC = (W64 - P64 * (x[:, :, None] + y[:, None, :])).to(out_dtype)
+    if return_xy:
+        return gC, x.to(out_dtype), y.to(out_dtype)
+    return gC

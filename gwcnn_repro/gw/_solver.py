@@ -223,12 +223,29 @@ class _EntropicGW(torch.autograd.Function):
         D0, D, a, b = ctx.saved_tensors
         cfg: _Config = ctx.cfg
         Ts: list[Tensor] = ctx.Ts
-        need_D0, need_D = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        need_D0, need_D, need_a, need_b, need_T0 = ctx.needs_input_grad[:5]
         gD0 = torch.zeros_like(D0) if need_D0 else None
         gD = torch.zeros_like(D) if need_D else None
+        ga = torch.zeros_like(a) if need_a else None
+        gb = torch.zeros_like(b) if need_b else None
+        gT0 = None
+        valid_b = b > 0
+        b_safe = torch.where(valid_b, b, torch.ones_like(b))
         W = Ts[-1] * gT  # ∂L/∂log T^I
         for i in range(len(Ts) - 1, 0, -1):
-            gC = sinkhorn_implicit_vjp(Ts[i], a, b, W, ctx.mask, cfg.solve_dtype)
+            gC, x, y = sinkhorn_implicit_vjp(
+                Ts[i], a, b, W, ctx.mask, cfg.solve_dtype, return_xy=True
+            )
+            if need_a:
+                ga += x
+            if need_b:
+                gb += torch.where(valid_b, y, torch.zeros_like(y))
+            if cfg.eta != 1.0:
+                # C^i holds (1 − η)·log Γ^{i−1} = (1 − η)·(log T^{i−1} − log a ⊕ log b).
+                if need_a:
+                    ga -= (1.0 - cfg.eta) * gC.sum(dim=2) / a
+                if need_b:
+                    gb -= (1.0 - cfg.eta) * torch.where(valid_b, gC.sum(dim=1) / b_safe, 0.0)
             gA = gC * (cfg.eta / cfg.alpha)  # ∂L/∂(D0·T·D), with 1/α folded in
             T_prev = Ts[i - 1]
             X = torch.matmul(gA, D.transpose(-1, -2))  # (B,M,N) gA·Dᵀ
@@ -237,11 +254,17 @@ class _EntropicGW(torch.autograd.Function):
                 gD0 += g.sum(dim=0) if D0.ndim == 2 else g
             if need_D:
                 gD += torch.matmul(torch.matmul(D0, T_prev).transpose(-1, -2), gA)
+            gT_prev = torch.matmul(D0.transpose(-1, -2), X)  # ∂L/∂T^{i−1} through A^i
             if i > 1:
-                W = T_prev * torch.matmul(D0.transpose(-1, -2), X)
+                W = T_prev * gT_prev
                 if cfg.eta != 1.0:
                     W = W + (1.0 - cfg.eta) * gC
-        return gD0, gD, None, None, None, None, None, None, None
+            elif need_T0:
+                gT0 = gT_prev
+                if cfg.eta != 1.0:
+                    T0_safe = torch.where(T_prev > 0, T_prev, torch.ones_like(T_prev))
+                    gT0 = gT0 + (1.0 - cfg.eta) * torch.where(T_prev > 0, gC / T0_safe, 0.0)
+        return gD0, gD, ga, gb, gT0, None, None, None, None
 
 
 def _gw_unrolled(D0, D, a, b, T0, mask, cfg: _Config):
@@ -300,7 +323,9 @@ def gw_solve(
             below the float32 pipeline's own error against float64 (2e-6..4e-4), at 0.6x the cost.
 
     Returns:
-        A :class:`GWSolution`; ``.gamma`` is differentiable with respect to D0 and D.
+        A :class:`GWSolution`; ``.gamma`` is differentiable with respect to D0, D, mu0 and mu.
+        Gradients in mu, mu0 are exact along perturbations that keep both masses equal (the
+        only feasible ones); the mass direction itself carries an arbitrary gauge.
     """
     _check_inputs(D0, D, mu0, mu, mask)
     if not alpha > 0:
@@ -313,15 +338,6 @@ def gw_solve(
         raise GWInputError(
             f"entropic_gw: backward must be 'implicit' or 'unrolled', got {backward!r}"
         )
-    if (
-        backward == "implicit"
-        and torch.is_grad_enabled()
-        and (mu.requires_grad or mu0.requires_grad)
-    ):
-        raise GWInputError(
-            "entropic_gw: the implicit backward differentiates D0 and D only; detach mu/mu0 "
-            "or use backward='unrolled'"
-        )
     batched = D.ndim == 3
     if not batched:
         D, mu = D[None], mu[None]
@@ -331,7 +347,6 @@ def gw_solve(
     B, N, M = D.shape[0], D.shape[-1], D0.shape[-1]
     a = mu0.expand(B, M) if mu0.ndim == 1 else mu0
     b = mu if mask is None else torch.where(mask, mu, torch.zeros_like(mu))
-    a, b = a.detach() if backward == "implicit" else a, b.detach() if backward == "implicit" else b
 
     G0 = None
     if init is None:
@@ -359,12 +374,12 @@ def gw_solve(
 
     cfg = _Config(alpha, eta, n_iter, sinkhorn_tol, sinkhorn_max_iter, solve_dtype or D.dtype)
     if backward == "implicit":
-        need_grad = torch.is_grad_enabled() and (D0.requires_grad or D.requires_grad)
+        need_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (D0, D, mu0, mu))
         diag: dict = {"need_grad": need_grad}
-        T = _EntropicGW.apply(D0, D, a, b, T0.detach(), G0, mask, cfg, diag)
+        T = _EntropicGW.apply(D0, D, a, b, T0, G0, mask, cfg, diag)
         G, inner, err = diag["G"], diag["inner"], diag["err"]
     else:
-        T, G, inner, err = _gw_unrolled(D0, D, a, b, T0.detach(), mask, cfg)
+        T, G, inner, err = _gw_unrolled(D0, D, a, b, T0, mask, cfg)
 
     b_safe = torch.where(b > 0, b, torch.ones_like(b))
     gamma = T / (a[:, :, None] * b_safe[:, None, :])
