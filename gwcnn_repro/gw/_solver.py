@@ -254,6 +254,8 @@ class _EntropicGW(torch.autograd.Function):
                 gD0 += g.sum(dim=0) if D0.ndim == 2 else g
             if need_D:
                 gD += torch.matmul(torch.matmul(D0, T_prev).transpose(-1, -2), gA)
+            if i == 1 and not need_T0:
+                break
             gT_prev = torch.matmul(D0.transpose(-1, -2), X)  # ∂L/∂T^{i−1} through A^i
             if i > 1:
                 W = T_prev * gT_prev
