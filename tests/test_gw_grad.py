@@ -203,3 +203,37 @@ def test_float32_gradient_matches_float64():
         grads.append(D0g.grad.double())
     rel = (grads[1] - grads[0]).norm() / grads[0].norm()
     assert rel < F32_GRAD_RTOL
+
+
+def test_implicit_backward_stores_only_the_outer_couplings():
+    """Memory O(I·M·N): the backward keeps T^0..T^I and nothing from the Sinkhorn iterations,
+    whereas the unrolled reference saves tensors for every inner iteration."""
+    M, N, n_iter = 9, 7, 4
+    D0 = rand_metric(M, 2, 40).requires_grad_()
+    D, mu0, mu = rand_metric(N, 3, 41), rand_measure(M, 42), rand_measure(N, 43)
+
+    def find_gw_node(fn, seen=None):
+        seen = set() if seen is None else seen
+        if fn is None or fn in seen:
+            return None
+        seen.add(fn)
+        if hasattr(fn, "Ts"):
+            return fn
+        for nxt, _ in fn.next_functions:
+            hit = find_gw_node(nxt, seen)
+            if hit is not None:
+                return hit
+        return None
+
+    gamma = gw_solve(D0, D, mu0, mu, alpha=0.05, n_iter=n_iter, **SOLVE).gamma
+    node = find_gw_node(gamma.grad_fn)
+    assert node is not None
+    assert len(node.Ts) == n_iter + 1 and all(t.shape == (1, M, N) for t in node.Ts)
+
+    saved = []
+    with torch.autograd.graph.saved_tensors_hooks(
+        lambda t: saved.append(t.numel()) or t, lambda t: t
+    ):
+        sol = gw_solve(D0, D, mu0, mu, alpha=0.05, n_iter=n_iter, backward="unrolled", **SOLVE)
+    # At least one (M,N) tensor per inner iteration, several times the implicit mode's I + 1.
+    assert sum(saved) >= sum(sol.inner_iters) * M * N > 5 * (n_iter + 1) * M * N
