@@ -102,17 +102,26 @@ def bench_gw(args) -> str:
         W = torch.randn(M, N, generator=torch.Generator().manual_seed(0)).to(device, dtype)
 
         def fwd_bwd(it=iters, D0g=D0g, W=W):
+            t0 = time.perf_counter()
             g = gw_solve(D0g, D, mu0, mu, n_iter=it, **kw).gamma
             _sync(device)
-            t0 = time.perf_counter()
+            t1 = time.perf_counter()
             (g * W).sum().backward()
             _sync(device)
             D0g.grad = None
-            return time.perf_counter() - t0
+            return t1 - t0, time.perf_counter() - t1
 
-        bwd = min(fwd_bwd() for _ in range(r))
+        times = [fwd_bwd() for _ in range(r)]
+        fwd_g, bwd = min(t[0] for t in times), min(t[1] for t in times)
         results[f"ours_bwd_{iters}"] = bwd
-        rows.append(Row(f"ours backward (implicit), {iters} it", bwd, f"{bwd / fwd:.2f}x forward"))
+        rows.append(Row(f"ours forward with grad (keeps T^0..T^I), {iters} it", fwd_g))
+        rows.append(
+            Row(
+                f"ours backward (implicit), {iters} it",
+                bwd,
+                f"{bwd / fwd:.2f}x forward, {bwd / fwd_g:.2f}x forward with grad",
+            )
+        )
         if args.pot:
             rows += _bench_pot(D0, D, mu0, mu, iters, args, sol.coupling(mu0, mu), results)
 
