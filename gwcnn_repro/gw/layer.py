@@ -120,7 +120,8 @@ class MetricAlignment(nn.Module):
             and shape_ids[i] in self._store
             and self._store[shape_ids[i]][1].shape[0] == int(valid[i].sum())
         ]
-        cold = [i for i in range(B) if i not in set(warm)]
+        warm_set = set(warm)
+        cold = [i for i in range(B) if i not in warm_set]
         gammas: list[Tensor] = []
         order: list[int] = []
         self.last_solutions = []
