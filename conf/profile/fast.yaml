@@ -1,35 +1,37 @@
 # @package _global_
-# Tables 1-3 on the real SHREC'11 in about 2 h on 2 CPU cores (n = 500, 8 Siamese epochs).
-#   GWCNN_DATA=../shared/data gwcnn-run -m experiment=table1,table2,table3 ... (or one at a time:)
-#   GWCNN_DATA=../shared/data gwcnn-run -m experiment=table3 profile=fast
+# Tables 1-3 on the real SHREC'11 in about 2 h on 2 CPU cores (n = 500, 4 Siamese epochs, 1 seed).
+#   GWCNN_DATA=../shared/data gwcnn-run -m experiment=shrec profile=fast   (all three tables)
+#   GWCNN_DATA=../shared/data gwcnn-run -m experiment=table3 profile=fast  (one at a time)
 #
-# Estimate (wall seconds on the whole 2-core machine, from: at n = 500 a cold 50-iteration solve
-# is 0.44 s/shape, a warm Siamese step 0.11 s/shape forward + backward, 600 shapes):
-# - preprocessing, 600 shapes x 2 distance kinds (geodesic, Euclidean): ~200 s, once;
-# - cold maps at one D0, 600 shapes: 264 s. The fixed distorted grid is one D0 for four cells
-#   (distorted, GC+CF, GC, and the learned cells' grid tSNE): its maps are cached and shared;
-#   the regular grid, the Euclidean cell and every learned D0 (one per cell x seed) add 264 s;
-# - Siamese, split 10 (300 train shapes): first epoch cold 132 s, 7 warm epochs x 33 s, 9 cold
-#   validations x 16 pairs x 2 x 0.44 s = 127 s, auto margin 64 x 0.44 = 28 s: ~520 s;
-#   split 16 (480 train shapes): 211 + 7 x 53 + 127 + 28 = ~740 s;
-# - classifier, 100 epochs: ~10-20 s (x8 images with D4: ~100 s).
-# Seed 0: ~2,650 s; each further seed ~1,850 s (the learned cells redo their Siamese stage and
-# maps, the split-10 fixed-grid cells only re-train on cached maps) -> 3 seeds ~6,350 s ~ 1.8 h.
-# Use profile.n_seeds=1 for a ~45 min first look.
-# Measured with the same settings by scripts/shrec_tables.py (seed 0, cores shared with other
-# work, so upper bounds; reports/shrec_tables.md): split-10 learned 32 min, split-16 learned
-# 22 min (its maps were cached), split-10 distorted 6 min, D4-augmented 26 min. The estimate
-# above is optimistic by up to 2x on a loaded machine.
+# Where it departs from the paper, and why:
+# - n = 500 points (paper ~1000), 4 Siamese epochs (100), 100 classifier epochs (200), 1 seed
+#   (add seeds later with profile.n_seeds=3: the finished seed 0 is skipped).
+# - cold_refresh_every = 1: every Siamese epoch starts each shape's Γ cold (50 iterations, the
+#   last 5 differentiated) instead of warm-starting it from the previous epoch (§3.2). With
+#   warm starts the warm-chain loss fell (2.53 -> 1.38) while the cold maps that the
+#   classifier sees got worse at every learned D0 (validation 5.96 -> 7.7-9.8), so selection
+#   kept the initial grid (reports/shrec_tables.md). Refreshed epochs train the maps that are
+#   evaluated; an epoch costs ~2.4x a warm one, hence 4 epochs instead of 8.
+#
+# Estimate (wall seconds on the whole 2-core machine; at n = 500 a cold 50-iteration solve is
+# 0.44 s/shape and its 5-iteration backward 0.08 s): split-10 learned cell: auto margin 28 s,
+# 4 cold epochs x 300 x 0.52 s = 620 s, 5 cold validations x 32 x 0.44 s = 70 s, maps at the
+# kept D0 264 s, classifier 20 s: ~1,000 s; the split-16 cell ~1,400 s; four split-10 learned
+# cells (GC+CF+WKS geodesic and Euclidean, GC+CF, GC) ~4,000 s; the fixed-grid cells reuse
+# cached maps (~100 s, most of it the D4 row's 8x images). Preprocessing is cached once for all.
+# Total ~5,500 s ~ 1.5 h for seed 0 with the two joblib workers busy.
 profile:
   name: fast
-  n_seeds: 3
+  n_seeds: 1
   n_points: 500
   grid_size: 32
   alpha: 0.005
   n_iter_cold: 50
   n_iter_warm: 5
-  siamese_epochs: 8
+  siamese_epochs: 4
   siamese_epochs_modelnet: 2
   classifier_epochs: 100
   margin_shapes: 64
   val_pairs: 16
+metric_learning:
+  cold_refresh_every: 1
