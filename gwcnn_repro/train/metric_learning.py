@@ -22,6 +22,7 @@ optionally drops the warm store every k epochs, so the chain restarts cold.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Sequence
@@ -36,6 +37,8 @@ from tqdm.auto import tqdm
 from gwcnn_repro.data.dataset import ShapeBatch, ShapeDataset, collate_shapes
 from gwcnn_repro.errors import GWCNNError
 from gwcnn_repro.gw import MetricAlignment
+
+log = logging.getLogger(__name__)
 
 
 class ConfigError(GWCNNError):
@@ -318,6 +321,8 @@ def learn_metric(train: ShapeDataset, cfg: MetricLearningConfig) -> MetricLearni
     t_start = time.perf_counter()
     layer.reset_stats()
     history = [evaluate(0, math.nan, t_start, 0.0)]
+    log.info("metric learning: %d training shapes, margin %.2f, validation cold loss %.3f at "
+             "the initial D0", len(train), margin, history[0].val_loss_cold)
     best = (history[0].val_loss_cold, 0, layer.metric().detach().clone())
     bar = tqdm(range(1, cfg.epochs + 1), desc="metric learning", unit="epoch",
                disable=not cfg.progress)
@@ -349,6 +354,10 @@ def learn_metric(train: ShapeDataset, cfg: MetricLearningConfig) -> MetricLearni
             best = (rec.val_loss_cold, epoch, layer.metric().detach().clone())
         bar.set_postfix(warm=f"{rec.train_loss_warm:.2f}", cold_val=f"{rec.val_loss_cold:.2f}",
                         best=best[1])
+        log.info("metric learning epoch %d/%d: train loss %.3f, validation cold %.3f / warm "
+                 "%.3f, best epoch %d, %.0f s (%d cold / %d warm solves)", epoch, cfg.epochs,
+                 rec.train_loss_warm, rec.val_loss_cold, rec.val_loss_warm, best[1],
+                 rec.seconds, rec.n_cold, rec.n_warm)
     return MetricLearningResult(
         D0=best[2].float().cpu(),
         best_epoch=best[1],
