@@ -263,9 +263,12 @@ class _EntropicGW(torch.autograd.Function):
         valid_b = b > 0
         b_safe = torch.where(valid_b, b, torch.ones_like(b))
         W = Ts[-1] * gT  # ∂L/∂log T^I
+        # The Schur factor at T^I preconditions the systems at T^(I-1), ... (see _implicit).
+        factor = None
         for i in range(len(Ts) - 1, 0, -1):
-            gC, x, y = sinkhorn_implicit_vjp(
-                Ts[i], a, b, W, ctx.mask, cfg.solve_dtype, return_xy=True
+            gC, x, y, factor = sinkhorn_implicit_vjp(
+                Ts[i], a, b, W, ctx.mask, cfg.solve_dtype, return_xy=True, precond=factor,
+                return_factor=True,
             )
             if need_a:
                 ga += x
