@@ -21,6 +21,8 @@ defaults:
   - tracking: mlflow
   - paths: default
   - cell: split10_learned
+  # a figure of the paper (conf/figure/), drawn from the cell's data instead of running it
+  - figure: null
   - profile: paper
   - experiment: null
   - override hydra/launcher: local

@@ -39,6 +39,8 @@ class ToyResult:
         images_before, images_after: (2, k, k) mapped descriptor of both shapes.
         gamma_max_before, gamma_max_after: sharpness of the maps (max of Γ; 1 = uniform).
         d0_change: ‖D0* − D0‖_F / ‖D0‖_F.
+        D0_initial, D0_learned: (M, M) the initial and the kept D0 (to map other functions
+            through either domain, paper Fig. 4).
     """
 
     loss_before: float
@@ -53,6 +55,8 @@ class ToyResult:
     gamma_max_before: float = float("nan")
     gamma_max_after: float = float("nan")
     d0_change: float = float("nan")
+    D0_initial: torch.Tensor | None = None
+    D0_learned: torch.Tensor | None = None
 
 
 def _tensors(shapes: list[PreparedShape], features: list[np.ndarray], dtype: torch.dtype):
@@ -142,6 +146,7 @@ def run_toy_experiment(
     result.loss_after, result.images_after, result.gamma_max_after = cold_eval()
     D0 = layer.metric().detach()
     result.d0_change = float((D0 - D0_init).norm() / D0_init.norm())
+    result.D0_initial, result.D0_learned = D0_init, D0.clone()
     return result
 
 

@@ -7,3 +7,6 @@ experiment: gwcnn
 group: null
 # The command that reproduces this job; null: gwcnn-run fills it in.
 command: null
+# Figure cells (conf/figure/) only: the store whose split10_learned run lends Figs. 7-9 its
+# learned D0 (figure.d0=auto); null: uri. Not part of the config hash.
+d0_uri: null

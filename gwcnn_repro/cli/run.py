@@ -57,6 +57,7 @@ def run(cfg: DictConfig) -> dict:
     from gwcnn_repro.tracking.record import log_cell_result, log_config
     from gwcnn_repro.tracking.runs import (
         KIND_CELL,
+        KIND_FIGURE,
         ensure_parents,
         parent_key,
         process_tag,
@@ -71,8 +72,12 @@ def run(cfg: DictConfig) -> dict:
     cell_cfg = build_cell_config(conf)
     h = config_hash(conf)
     cell, seed = conf["cell"]["name"], int(conf["seed"])
-    tables = [int(t) for t in conf["cell"]["tables"]]
-    summary = {"cell": cell, "seed": seed, "config_hash": h}
+    # A figure cell (conf/figure/, experiment=figures) draws from the cell's data; it belongs to
+    # no table, and its run is a kind=figure child that the table reports skip.
+    figure = (conf.get("figure") or {}).get("name")
+    tables = [] if figure else [int(t) for t in conf["cell"]["tables"]]
+    summary = {"cell": cell, "seed": seed, "config_hash": h, **({"figure": figure} if figure
+                                                                 else {})}
 
     tr = conf["tracking"]
     uri = str(tr["uri"])
@@ -94,10 +99,11 @@ def run(cfg: DictConfig) -> dict:
     parents = ensure_parents(uri, exp_id, group, [key], {**common, "command": command})
     parent_id, parent_created = parents[key]
     run = client.create_run(exp_id, tags={
-        **common, "kind": KIND_CELL, "cell": cell, "tables": ",".join(map(str, tables)),
-        "seed": str(seed), "config_hash": h, "settings_hash": settings_hash(conf),
-        "command": command, "sweep_group": group, "process": process_tag(),
-        MLFLOW_PARENT_RUN_ID: parent_id, MLFLOW_RUN_NAME: f"{cell}/seed{seed}",
+        **common, "kind": KIND_FIGURE if figure else KIND_CELL, "cell": cell,
+        "tables": ",".join(map(str, tables)), "seed": str(seed), "config_hash": h,
+        "settings_hash": settings_hash(conf), "command": command, "sweep_group": group,
+        "process": process_tag(), MLFLOW_PARENT_RUN_ID: parent_id,
+        MLFLOW_RUN_NAME: f"{figure or cell}/seed{seed}", **({"figure": figure} if figure else {}),
     })
     run_id = run.info.run_id
     status = "FAILED"
@@ -115,6 +121,17 @@ def run(cfg: DictConfig) -> dict:
 
             with file_lock(cache_root() / "synthetic.lock"):
                 index_records(cell_cfg)
+        if figure:
+            from gwcnn_repro.cli.figure_job import run_figure_job
+            from gwcnn_repro.provenance import machine_summary
+
+            data_env = f"GWCNN_DATA={conf['paths']['data_dir']} "
+            metrics = run_figure_job(client, run_id, conf, cell_cfg, {
+                "command": command if "GWCNN_DATA=" in command else data_env + command,
+                "git_commit": commit, "profile": common["profile"],
+                "machine": machine_summary(cell_cfg.device)})
+            status = "FINISHED"
+            return {**summary, "status": "finished", "run_id": run_id, "metrics": metrics}
         from gwcnn_repro.train.experiment import run_cell
 
         t0 = time.perf_counter()

@@ -88,3 +88,19 @@ def log_cell_result(client, run_id: str, res, out_dir: str | Path | None) -> Non
         overrides = Path(out_dir) / ".hydra" / "overrides.yaml"
         if overrides.is_file():
             client.log_artifact(run_id, str(overrides), "hydra")
+
+
+def log_figure_result(client, run_id: str, res) -> None:
+    """A figure cell's run: its measured numbers as metrics, the PNGs under ``figures/``, the
+    caption as ``caption.md`` and the facts it notes (shapes, D0 source) as ``fig.*`` tags."""
+    from mlflow.entities import Metric
+
+    now = int(time.time() * 1000)
+    metrics = [Metric(k, float(v), now, 0) for k, v in res.metrics.items() if _is_number(v)]
+    for chunk in _chunks(metrics, 1000):
+        client.log_batch(run_id, metrics=chunk)
+    for path in res.pngs.values():
+        client.log_artifact(run_id, str(path), "figures")
+    client.log_text(run_id, res.caption, "caption.md")
+    for k, v in res.notes.items():
+        client.set_tag(run_id, f"fig.{k}", str(v)[:5000])

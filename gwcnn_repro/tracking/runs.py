@@ -7,7 +7,8 @@ Tags:
     child: ``kind=cell``, ``cell``, ``tables`` ("1,2,3" for a shared cell), ``seed``,
         ``profile``, ``config_hash``, ``settings_hash``, ``command``, ``git_commit``,
         ``sweep_group``, ``process`` (host:pid:start of the process running it),
-        ``mlflow.parentRunId``.
+        ``mlflow.parentRunId``. A figure's child has ``kind=figure`` and ``figure`` (its name)
+        instead, and ``fig.*`` tags (what it drew).
 
 Resume: a hash with a FINISHED child is skipped. A RUNNING child of that hash whose process is
 gone (same host, that pid no longer alive with the same start time) is marked KILLED and the
@@ -23,6 +24,8 @@ from collections.abc import Iterable, Sequence
 
 KIND_PARENT = "parent"
 KIND_CELL = "cell"
+#: A figure cell of ``experiment=figures``: a child like a cell's, which the table reports skip.
+KIND_FIGURE = "figure"
 
 
 def search_all(client, experiment_id: str, filter_string: str) -> list:

@@ -1,0 +1,197 @@
+"""One figure cell of ``experiment=figures``: the composed config -> a figure, logged to MLflow.
+
+``gwcnn-run`` (cli/run.py) hands a job whose config has a ``figure`` section here instead of to
+``run_cell``. The figure's settings are ``figure.*`` (conf/figure/<name>.yaml) minus the job
+keys below; the data, solver and training settings are the cell's (``build_cell_config``), so a
+figure is drawn from exactly the shapes and maps its table cell uses.
+
+Where Figs. 7-9 get their learned D0 (``figure.d0``):
+
+- ``auto``: the learned D0 of the table cell with the same settings (the config without
+  ``figure``: same config hash), FINISHED in the store ``tracking.d0_uri`` (default
+  ``tracking.uri``); failing that, the
+  newest FINISHED run tagged with the same cell, profile and seed; failing that, ``learn``;
+- ``learn``: run the Siamese stage here (``figure.learn_epochs`` epochs; null: the cell's);
+- ``grid``: the fixed distorted grid (Fig. 9 on the grid; Figs. 7/8 then show twice the same);
+- ``runs:/<run id>/model/learned_D0.pt`` (any MLflow artifact URI), or a file path written by
+  ``MetricLearningResult.save`` (or holding a bare (M,M) tensor).
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from gwcnn_repro.figures import FIGURES, load_cell_data, make_figure, write_readme, write_sidecar
+from gwcnn_repro.figures.shapes import CellData
+from gwcnn_repro.train.experiment import CellConfig
+
+log = logging.getLogger(__name__)
+
+#: Keys of ``figure`` that steer the job, not the figure function.
+JOB_KEYS = ("name", "version", "d0", "learn_epochs")
+D0_ARTIFACT = "model/learned_D0.pt"
+
+
+def _load_d0_file(path: str | Path) -> tuple[torch.Tensor, str]:
+    from gwcnn_repro.train.metric_learning import MetricLearningResult
+
+    try:
+        r = MetricLearningResult.load(path)
+    except (KeyError, TypeError, IndexError):  # not a MetricLearningResult: a bare tensor
+        return torch.as_tensor(torch.load(path, weights_only=True)).float(), "learned D0"
+    n = len(r.history) - 1
+    if r.best_epoch == 0:
+        return r.D0.float(), f"learned D0 (kept epoch 0 of {n}: the initial grid)"
+    return r.D0.float(), f"learned D0 (Siamese epoch {r.best_epoch} of {n})"
+
+
+def _learn_here(data: CellData, epochs: int | None, conf: dict) -> tuple[torch.Tensor, str, str]:
+    """Learn D0 as the table cell would (its Siamese settings; ``epochs`` if given), once per
+    settings: the result is kept under ``paths.figures_d0_dir`` (keyed by the table cell's
+    config hash and the epochs) and reused, under a lock, by the other figure jobs."""
+    import dataclasses
+
+    from gwcnn_repro.tracking import config_hash
+    from gwcnn_repro.tracking.store import file_lock
+    from gwcnn_repro.train.metric_learning import learn_metric
+
+    c = data.cell
+    ml = dataclasses.replace(c.metric_learning, grid_size=c.grid_size, alpha=c.alpha,
+                             n_iter_cold=c.n_iter_cold, seed=c.seed, device=c.device,
+                             progress=c.progress)
+    if epochs is not None:
+        ml = dataclasses.replace(ml, epochs=int(epochs))
+    key = config_hash({k: v for k, v in conf.items() if k != "figure"})
+    d0_dir = Path(conf["paths"].get("figures_d0_dir") or Path(c.out_dir or ".") / "figures")
+    d0_dir.mkdir(parents=True, exist_ok=True)
+    path = d0_dir / f"{key}_epochs{ml.epochs}.pt"
+    with file_lock(path.with_suffix(".lock")):
+        if not path.is_file():
+            log.info("learning D0 (%d Siamese epochs) into %s", ml.epochs, path)
+            learn_metric(data.data.split("train"), ml).save(path)
+            how = f"learned by this job ({ml.epochs} epochs), kept as {path}"
+        else:
+            how = f"learned by an earlier figure job ({ml.epochs} epochs), {path}"
+    D0, label = _load_d0_file(path)
+    return D0, label, how
+
+
+def _from_store(uri: str, conf: dict) -> tuple[str, str] | None:
+    """(run id, how it was found) of the table cell's FINISHED run in the store, or None."""
+    from mlflow import MlflowClient
+
+    from gwcnn_repro.tracking import config_hash
+    from gwcnn_repro.tracking.runs import KIND_CELL, finished_runs, search_all
+
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name(str(conf["tracking"]["experiment"]))
+    if exp is None:
+        return None
+    table_conf = {k: v for k, v in conf.items() if k != "figure"}
+    h = config_hash(table_conf)
+    runs = [r for r in finished_runs(client, exp.experiment_id, h)
+            if r.data.tags.get("kind") == KIND_CELL]
+    if runs:
+        return runs[0].info.run_id, f"table cell run with config hash {h}"
+    cell, profile = conf["cell"]["name"], conf["profile"]["name"]
+    runs = search_all(client, exp.experiment_id,
+                      f"tags.kind = '{KIND_CELL}' and tags.cell = '{cell}' and "
+                      f"tags.profile = '{profile}' and tags.seed = '{int(conf['seed'])}' and "
+                      "attributes.status = 'FINISHED'")
+    runs.sort(key=lambda r: r.info.end_time or 0, reverse=True)
+    if runs:
+        return runs[0].info.run_id, (f"newest FINISHED {cell}/{profile}/seed {conf['seed']} "
+                                     f"run (config hash {h} not found)")
+    return None
+
+
+def resolve_d0(spec: str, conf: dict, data: CellData, out_dir: Path,
+               learn_epochs: int | None = None) -> tuple[torch.Tensor, str, str]:
+    """(D0, its label for captions, where it came from) for ``figure.d0`` = ``spec``."""
+    import mlflow
+
+    spec = str(spec)
+    if spec == "grid":
+        return data.D0_grid, "distorted grid", "grid"
+    if spec == "learn":
+        D0, label, how = _learn_here(data, learn_epochs, conf)
+        return _snap(D0, label, data), label, how
+    uri = str(conf["tracking"].get("d0_uri") or conf["tracking"]["uri"])
+    if spec == "auto":
+        found = _from_store(uri, conf)
+        if found is None:
+            log.warning("no FINISHED %s run in %s: learning D0 here", conf["cell"]["name"], uri)
+            D0, label, how = _learn_here(data, learn_epochs, conf)
+            return _snap(D0, label, data), label, f"{how}; no table run in {uri}"
+        run_id, how = found
+        spec = f"runs:/{run_id}/{D0_ARTIFACT}"
+        source = f"{spec} in {uri} ({how})"
+    else:
+        source = spec
+    if spec.startswith(("runs:/", "mlflow-artifacts:/", "models:/")):
+        tmp = Path(tempfile.mkdtemp(prefix="d0-", dir=out_dir))
+        path = mlflow.artifacts.download_artifacts(artifact_uri=spec, dst_path=str(tmp),
+                                                   tracking_uri=uri)
+    else:
+        path = spec
+    D0, label = _load_d0_file(path)
+    return _snap(D0, label, data), label, source
+
+
+def _snap(D0: torch.Tensor, label: str, data: CellData) -> torch.Tensor:
+    """The grid itself when learning kept the initial grid: the stored D0 went through
+    LearnableMetric's softplus and back, so it differs in the last bits, which would move a
+    tSNE and miss the grid's cached maps."""
+    if "kept epoch 0" in label or (D0.shape == data.D0_grid.shape
+                                   and torch.allclose(D0, data.D0_grid, atol=1e-6)):
+        return data.D0_grid
+    return D0
+
+
+def run_figure_job(client, run_id: str, conf: dict, cell_cfg: CellConfig,
+                   provenance: dict[str, str]) -> dict[str, float]:
+    """Draw the figure of ``conf["figure"]``, log it to the run, copy it to
+    ``paths.figures_dir`` (when set) and rebuild that folder's README.
+
+    Returns:
+        The measured numbers.
+    """
+    from gwcnn_repro.tracking.record import log_figure_result
+
+    t0 = time.perf_counter()
+    fig = conf["figure"]
+    name = str(fig["name"])
+    if name not in FIGURES:
+        raise ValueError(f"figure.name must be one of {sorted(FIGURES)}, got {name!r}")
+    settings = {k: v for k, v in fig.items() if k not in JOB_KEYS}
+    paths = conf["paths"]
+    out = Path(cell_cfg.out_dir or ".") / "figures"
+    out.mkdir(parents=True, exist_ok=True)
+    data = load_cell_data(cell_cfg, gamma_dir=paths.get("gamma_dir"),
+                          gamma_readonly=paths.get("gamma_readonly") or ())
+    D0, label, source = None, "", ""
+    if FIGURES[name].needs_d0:
+        D0, label, source = resolve_d0(fig.get("d0", "auto"), conf, data, out,
+                                       fig.get("learn_epochs"))
+        log.info("%s: D0 from %s (%s)", name, source, label)
+    res = make_figure(name, data, settings, out, D0=D0, d0_label=label or "learned D0")
+    wall = time.perf_counter() - t0
+    res.metrics["wall_s"] = round(wall, 1)
+    if source:
+        res.notes["d0_source"] = source
+    log_figure_result(client, run_id, res)
+    target = paths.get("figures_dir")
+    if target:
+        target = Path(target)
+        target.mkdir(parents=True, exist_ok=True)
+        for p in res.pngs.values():
+            shutil.copyfile(p, target / Path(p).name)
+        write_sidecar(res, target, provenance)
+        write_readme(target)
+    return res.metrics
