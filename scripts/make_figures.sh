@@ -23,11 +23,12 @@
 #                   outputs/figures/gamma (e.g. GAMMA_READONLY=.cache/gwcnn/gamma while a sweep
 #                   owns that cache)
 #
-# Time on this 2-core Xeon (n = 500; measured with another 2-job sweep running): Fig. 2 5 s,
-# Figs. 3/4 45 s (20 Adam steps, 0.75 s each), each job also ~10 s start-up and dataset check.
-# Figs. 7-9 with the table run's D0 and its cached maps: ~1 min for 7 and 8, ~2 min for 9
-# (100 classifier epochs). Without a table run: + ~20 min to learn D0 (4 cold Siamese epochs)
-# and ~5 min of cold maps at it (600 shapes).
+# Time on this 2-core Xeon (n = 500), measured while another 2-job sweep held both cores:
+# Figs. 2-4 3 min in all (Fig. 2 5 s; Figs. 3/4 160 s, 20 Adam steps of 2.4 s with 2 threads
+# under that load, 0.75 s with 1 thread; each job also ~10 s of start-up and dataset check).
+# Figs. 7-9 with the table run's D0 and its cached maps: about a minute each for 7 and 8, 2-3
+# min for 9 (100 classifier epochs). Without a table run: + ~20 min to learn D0 (4 cold
+# Siamese epochs of 300 shapes) and ~5 min of cold maps at it (600 shapes), on a free machine.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 

@@ -140,7 +140,7 @@ def fig2_fuzzy_map(data: CellData, cfg: Fig2Config, out_dir: str | Path) -> Figu
     fig.suptitle(f"GW fuzzy map to the distorted {k}×{k} grid: two {cls} shapes "
                  f"(n = {len(A.mu)} points, α = {data.settings.alpha:g})", fontsize=12)
     caption = (
-        f"Fig. 2 (ours): two shapes of the {data.cell.dataset} class '{cls}' ({A.shape_id}, "
+        f"Fig. 2 (ours): two shapes of the {data.dataset_name} class '{cls}' ({A.shape_id}, "
         f"{B.shape_id}) with "
         f"{p} extremities marked (farthest-point sampling on the geodesic distances, paired "
         f"across the shapes by their pairwise distances), and each point's distribution on the "

@@ -34,6 +34,8 @@ from gwcnn_repro.settings import cache_root
 from gwcnn_repro.train.experiment import CellConfig, ChannelSubset, index_records
 from gwcnn_repro.train.mapping import GammaCache, MapSettings, map_images, map_key
 
+DATASET_NAMES = {"shrec": "SHREC'11", "modelnet": "ModelNet", "synthetic": "synthetic",
+                 "folder": "folder"}
 #: Marked points compared by exhaustive search over permutations up to this many.
 MAX_MATCHED_POINTS = 7
 #: Permutations within this share of Σ DA² of the best are "tied" (a mirror image of a pose
@@ -104,6 +106,11 @@ class CellData:
     @property
     def feature_names(self) -> tuple[str, ...]:
         return tuple(self.cell.features)
+
+    @property
+    def dataset_name(self) -> str:
+        """The dataset as captions name it."""
+        return DATASET_NAMES.get(self.cell.dataset, self.cell.dataset)
 
     def indices(self, class_name: str, split: str | None = "train") -> list[int]:
         """Dataset positions of a class's shapes (of one split, or all when None), in order."""
