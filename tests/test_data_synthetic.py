@@ -16,12 +16,14 @@ from scipy.sparse.csgraph import dijkstra
 
 from gwcnn_repro.data import (
     SYNTHETIC_CLASSES,
+    index_modelnet,
     index_shrec,
     make_synthetic_dataset,
     preprocess_dataset,
 )
 from gwcnn_repro.data.synthetic import make_synthetic_shape
-from gwcnn_repro.errors import DatasetError
+from gwcnn_repro.errors import DatasetError, SettingError
+from gwcnn_repro.geometry import load_mesh
 
 N_CLASSES, N_PER_CLASS, N_TRAIN = 5, 4, 2
 # Pose invariance: graph geodesics between corresponding vertices move by about 3-6% between
@@ -73,6 +75,44 @@ def test_writes_meshcnn_layout_that_the_shrec_loader_reads(synth_root):
     )
     assert again == recs
     assert {r.path: Path(r.path).stat().st_mtime_ns for r in again} == mtimes
+
+
+def test_writes_modelnet_layout_that_the_modelnet_loader_reads(synth_root, tmp_path):
+    root = tmp_path / "mn"
+    n_per_class, n_train = 6, 5
+    recs = make_synthetic_dataset(root, n_classes=2, n_per_class=n_per_class, n_train=n_train,
+                                  layout="modelnet")
+    assert recs == index_modelnet(root)
+    names = list(SYNTHETIC_CLASSES)[:2]
+    assert Counter((r.class_name, r.split) for r in recs) == {
+        **{(c, "train"): n_train for c in names}, **{(c, "test"): 1 for c in names}}
+    ref = {r.shape_id: r for r in index_shrec(synth_root)}
+    fused = 0
+    for r in recs:
+        c, j = names.index(r.class_name), int(r.shape_id.rsplit("_", 1)[1]) - 1
+        # ModelNet's naming: <class>/<split>/<class>_<NNNN>.off, numbered through train, test
+        assert Path(r.path) == root / r.class_name / r.split / f"{r.class_name}_{j + 1:04d}.off"
+        assert r.split == ("train" if j < n_train else "test")
+        head = Path(r.path).read_text().split("\n", 1)[0]
+        m = load_mesh(r.path)  # both header forms go through the OFF reader
+        assert head == (f"OFF{len(m.vertices)} {len(m.faces)} 0" if (j + 1) % 2 == 0 else "OFF")
+        fused += head != "OFF"
+        if j < N_PER_CLASS:  # the same pose as the SHREC layout's T<c * n + j>.obj
+            twin = load_mesh(ref[f"T{c * N_PER_CLASS + j}"].path)
+            assert np.array_equal(m.vertices, twin.vertices)
+            assert np.array_equal(m.faces, twin.faces)
+    assert fused == 2 * (n_per_class // 2)
+    # ModelNet's 5-fold cross-validation runs on it: each train shape is held out once
+    folds = [index_modelnet(root, fold=k, n_folds=5) for k in range(5)]
+    held = Counter(r.shape_id for recs_k in folds for r in recs_k if r.split == "val")
+    assert held == {r.shape_id: 1 for r in recs if r.split == "train"}
+    # the manifest records the layout: same arguments reuse, another layout rewrites
+    mtimes = {r.path: Path(r.path).stat().st_mtime_ns for r in recs}
+    again = make_synthetic_dataset(root, n_classes=2, n_per_class=n_per_class,
+                                   n_train=n_train, layout="modelnet")
+    assert {r.path: Path(r.path).stat().st_mtime_ns for r in again} == mtimes
+    shrec = make_synthetic_dataset(root, n_classes=2, n_per_class=n_per_class, n_train=n_train)
+    assert shrec == index_shrec(root) and not list(root.rglob("*.off"))
 
 
 def test_deterministic_under_seed(synth_root, tmp_path):
@@ -208,3 +248,5 @@ def test_errors(tmp_path):
         make_synthetic_dataset(tmp_path / "busy", n_classes=1, n_per_class=2, n_train=1)
     with pytest.raises(DatasetError, match="unknown synthetic class"):
         make_synthetic_shape("dragon")
+    with pytest.raises(SettingError, match="layout must be one of"):
+        make_synthetic_dataset(tmp_path / "y", layout="psb")

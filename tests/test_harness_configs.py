@@ -15,6 +15,7 @@ from gwcnn_repro.cli.run import CONF_DIR, resolved
 from gwcnn_repro.report.paper import ROWS, tables_of_cell
 from gwcnn_repro.tracking import config_hash, settings_hash
 from gwcnn_repro.tracking.runs import parent_key, process_alive, process_tag, sweep_parent_keys
+from gwcnn_repro.train.metric_learning import ConfigError
 
 CELLS = sorted(p.stem for p in (CONF_DIR / "cell").glob("*.yaml"))
 EXPERIMENTS = sorted(p.stem for p in (CONF_DIR / "experiment").glob("*.yaml"))
@@ -48,7 +49,7 @@ def test_the_layout_has_one_group_per_concern():
               "trainer", "tracking", "paths", "profile", "cell", "experiment"}
     assert groups <= {p.name for p in CONF_DIR.iterdir() if p.is_dir()}
     assert (CONF_DIR / "hydra" / "launcher").is_dir()
-    assert set(EXPERIMENTS) == {*TABLES, "figures", "paper"}
+    assert set(EXPERIMENTS) == {*TABLES, "figures", "paper", "shrec"}  # shrec: Tables 1-3
     assert len(CELLS) == 9  # T1 x2 (split 10 shared with T2, T3), T2 +2, T3 +3, T4 x2
 
 
@@ -80,6 +81,8 @@ def test_every_cell_builds_a_valid_cell_config(cell, profile, tmp_path):
     assert conf["cell"]["tables"] == tables_of_cell(cell)
     if profile == "smoke":
         assert cc.dataset == "synthetic" and cc.n_points <= 64 and cc.grid_size == 8
+        # the stand-in of the cell's real data: ModelNet's layout for the ModelNet cells
+        assert cc.synthetic_layout == ("modelnet" if cell.startswith("modelnet") else "shrec")
     else:
         assert cc.dataset == ("modelnet" if cell.startswith("modelnet") else "shrec")
     text = (CONF_DIR / "cell" / f"{cell}.yaml").read_text()
@@ -110,14 +113,48 @@ def test_cells_set_what_their_tables_compare(tmp_path):
     assert mn.classifier.weight_decay == 1e-4
 
 
+def test_folder_data_reads_root_and_train_fraction(tmp_path):
+    from omegaconf.errors import OmegaConfBaseException
+
+    root = str(tmp_path / "mine")
+    for cell in ("split10_learned", "split10_distorted"):  # data=folder beats the cell's data
+        cc = build_cell_config(_conf(["data=folder", f"data.root={root}", f"cell={cell}",
+                                      "profile=fast"], tmp_path))
+        assert (cc.dataset, cc.root, cc.train_fraction) == ("folder", root, 0.5)
+    conf = _conf(["data=folder", f"data.root={root}", "data.train_fraction=0.7"], tmp_path)
+    assert build_cell_config(conf).train_fraction == 0.7
+    # smoke swaps in the synthetic shapes unless data.dataset=folder comes after it
+    smoke = ["data=folder", f"data.root={root}", "profile=smoke"]
+    assert build_cell_config(_conf(smoke, tmp_path)).dataset == "synthetic"
+    cc = build_cell_config(_conf([*smoke, "data.dataset=folder"], tmp_path))
+    assert (cc.dataset, cc.root, cc.n_points) == ("folder", root, 50)
+    # two folders are two runs (data.name holds the root); a fixed data.name survives a move
+    h = config_hash(conf)
+    assert config_hash(_conf(["data=folder", f"data.root={root}2", "data.train_fraction=0.7"],
+                             tmp_path)) != h
+    named = ["data=folder", "data.name=mine"]
+    assert config_hash(_conf([*named, "data.root=/a"], tmp_path)) == config_hash(
+        _conf([*named, "data.root=/b"], tmp_path))
+    assert config_hash(_conf(["data=folder", f"data.root={root}"], tmp_path)) != h
+    with pytest.raises(OmegaConfBaseException, match="Missing mandatory value: data.root"):
+        _conf(["data=folder"], tmp_path)
+    with pytest.raises(ConfigError, match="train_fraction"):
+        build_cell_config(_conf(["data=folder", f"data.root={root}", "data.train_fraction=1"],
+                                tmp_path))
+    text = (CONF_DIR / "data" / "folder.yaml").read_text()
+    assert "gwcnn-run data=folder data.root=DIR" in text
+
+
 def test_profiles_hold_the_papers_settings(tmp_path):
     p = build_cell_config(_conf(["profile=paper"], tmp_path))
     assert (p.n_points, p.grid_size, p.alpha, p.n_iter_cold) == (1000, 32, 0.005, 50)
     assert (p.metric_learning.epochs, p.metric_learning.n_iter, p.classifier.epochs) == (
         100, 5, 200)
     f = build_cell_config(_conf(["profile=fast"], tmp_path))
-    assert f.n_points == 500 and f.metric_learning.epochs == 8 and f.classifier.epochs == 100
-    assert _sweep("table1", "fast")[1] == ["0", "1", "2"]
+    # fast (895269d): 4 cold-refreshed Siamese epochs, 1 seed
+    assert f.n_points == 500 and f.metric_learning.epochs == 4 and f.classifier.epochs == 100
+    assert f.metric_learning.cold_refresh_every == 1
+    assert _sweep("table1", "fast")[1] == ["0"]
     assert _sweep("table1", "smoke")[1] == ["0", "1"]
 
 

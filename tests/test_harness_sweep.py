@@ -100,6 +100,21 @@ def test_smoke_sweep_logs_every_cell_and_seed_once(smoke):
     assert smoke["seconds"] < 180 * 2  # the ≤ 3 min goal on 2 idle cores, with slack for load
 
 
+def test_modelnet_cells_read_the_synthetic_modelnet_layout(smoke, cache):
+    """Smoke runs the ModelNet cells on OFF files in ModelNet's layout (index_modelnet), the
+    SHREC cells on OBJ files in the SHREC layout (index_shrec): one set each, by layout."""
+    syn = cache / "synthetic"
+    assert sorted(p.name for p in syn.iterdir() if p.is_dir()) == [
+        "modelnet_c3_n6_t4", "shrec_c3_n6_t4"]
+    assert len(list((syn / "modelnet_c3_n6_t4").glob("*/*/*_[0-9][0-9][0-9][0-9].off"))) == 18
+    assert len(list((syn / "shrec_c3_n6_t4").glob("*/*/T*.obj"))) == 18
+    for r in _children(smoke["uri"]):
+        modelnet = r.data.tags["cell"].startswith("modelnet")
+        layout = r.data.params.get("data.synthetic.layout", "shrec")
+        assert layout == ("modelnet" if modelnet else "shrec"), r.data.tags["cell"]
+        assert r.data.params["data.dataset"] == "synthetic"
+
+
 def test_a_learned_cell_logs_params_metrics_curves_and_artifacts(smoke):
     from mlflow import MlflowClient
 

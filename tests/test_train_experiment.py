@@ -108,3 +108,20 @@ def test_modelnet_folds_hold_out_a_validation_split(modelnet10_dir):
     splits = {r.split for r in recs}
     assert splits == {"train", "val", "test"}
     _check_splits(recs, ("train", "val"), "ModelNet10")  # every class in both
+
+
+def test_synthetic_modelnet_layout_goes_through_index_modelnet_and_its_folds(cache):
+    from gwcnn_repro.settings import cache_root
+    from gwcnn_repro.train.experiment import index_records
+
+    cfg = dataclasses.replace(SMOKE, grid="distorted", synthetic_layout="modelnet",
+                              classifier=dataclasses.replace(SMOKE.classifier, epochs=5))
+    recs = index_records(cfg)
+    root = cache_root() / "synthetic" / "modelnet_c3_n6_t4"  # the layout names the folder
+    assert all(Path(r.path).parents[2] == root and r.path.endswith(".off") for r in recs)
+    official = run_cell(cfg)
+    assert (official.metrics["n_train"], official.metrics["n_test"]) == (12, 6)
+    # fold 0 of 2 holds out 2 of each class's 4 train shapes and evaluates on them
+    fold = run_cell(dataclasses.replace(cfg, fold=0, n_folds=2))
+    assert (fold.metrics["n_train"], fold.metrics["n_test"]) == (6, 6)
+    assert fold.metrics["maps_cached"] == 18  # the same OFF shapes, one cache

@@ -7,7 +7,9 @@ split: "16"
 fold: null
 n_folds: 5
 n_points: ${profile.n_points}
-# Used only when dataset is "synthetic" (the smoke profile).
+# Used only when dataset is "synthetic" (the smoke profile), in the SHREC layout (no
+# synthetic.layout key: it defaults to shrec, and leaving it out keeps the run hashes of the
+# SHREC cells those of the runs already tracked).
 synthetic:
   classes: 3
   per_class: 6

@@ -1,8 +1,11 @@
 # @package _global_
-# CI smoke: every cell on the project's synthetic shapes (3 classes x 6 poses, 4 train), 50
-# points, an 8x8 grid, 2 Siamese epochs, a small CNN. The whole `paper` experiment (10 cells x
-# 2 seeds) takes about a minute on 2 cores. Its numbers say the pipeline runs, nothing about
-# the paper. The cells keep their own data.name / data.split, so every cell stays its own run.
+# CI smoke: every cell on the project's synthetic shapes, 50 points, an 8x8 grid, 2 Siamese
+# epochs, a small CNN. Each data option names its stand-in in data.synthetic: the SHREC cells
+# read 3 classes x 6 poses (4 train) in the SHREC layout (.obj files) through index_shrec, the
+# ModelNet cells the same poses in the ModelNet layout (.off files) through index_modelnet. The
+# whole `paper` experiment (9 cells x 2 seeds) takes about a minute on 2 cores. Its numbers say
+# the pipeline runs, nothing about the paper. The cells keep their own data.name / data.split,
+# so every cell stays its own run.
 #   gwcnn-run -m experiment=paper profile=smoke hydra.sweep.dir=DIR
 profile:
   name: smoke

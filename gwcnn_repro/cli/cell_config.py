@@ -34,6 +34,9 @@ def build_cell_config(conf: dict, out_dir: str | None = None) -> CellConfig:
         split=str(data["split"]),
         fold=data["fold"],
         n_folds=int(data["n_folds"]),
+        # Only data=folder has a train_fraction, and data=shrec writes no synthetic.layout (it
+        # defaults to shrec): the SHREC cells' run hashes stay those of the runs already tracked.
+        train_fraction=float(data.get("train_fraction", 0.5)),
         seed=int(conf["seed"]),
         n_points=int(data["n_points"]),
         distance=conf["distance"]["kind"],
@@ -62,6 +65,7 @@ def build_cell_config(conf: dict, out_dir: str | None = None) -> CellConfig:
         synthetic_classes=int(syn["classes"]),
         synthetic_per_class=int(syn["per_class"]),
         synthetic_train=int(syn["train"]),
+        synthetic_layout=str(syn.get("layout", "shrec")),
         n_jobs=int(tr["n_jobs"]),
         device=tr["device"],
         out_dir=out_dir if out_dir is not None else conf["paths"]["output_dir"],

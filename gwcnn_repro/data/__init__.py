@@ -1,4 +1,5 @@
-"""Datasets (SHREC'11, ModelNet, synthetic articulated shapes) and the prepared-shape cache.
+"""Datasets (SHREC'11, ModelNet, any class-per-folder tree, synthetic articulated shapes) and the
+prepared-shape cache.
 
 Indexers read no mesh: they return ``ShapeRecord``s (path, label, class, id, split).
 ``preprocess_dataset`` turns records into ``PreparedShape``s in parallel through ``ShapeCache``;
@@ -13,6 +14,7 @@ Every entry point takes plain values (paths as ``str``), so configs can build th
 from typing import TYPE_CHECKING
 
 from gwcnn_repro.data.cache import ShapeCache, cache_key, file_sha256
+from gwcnn_repro.data.folder import FolderSplitError, index_folder
 from gwcnn_repro.data.modelnet import cv_folds, index_modelnet
 from gwcnn_repro.data.preprocess import (
     PreparedDataset,
@@ -32,6 +34,7 @@ __all__ = [
     "SHREC11_CLASS_ALIASES",
     "SYNTHETIC_CLASSES",
     "ClaFile",
+    "FolderSplitError",
     "PreparedDataset",
     "ShapeBatch",
     "ShapeCache",
@@ -45,6 +48,7 @@ __all__ = [
     "collate_shapes",
     "cv_folds",
     "file_sha256",
+    "index_folder",
     "index_modelnet",
     "index_shrec",
     "make_synthetic_dataset",

@@ -8,8 +8,15 @@ every joint by a random angle (forward kinematics) and moves the rest mesh by li
 skinning with smooth weights, so the poses of a class are near-isometric (geodesics change little,
 straight-line distances a lot) and share vertex order.
 
-``make_synthetic_dataset`` writes the MeshCNN SHREC layout (``<class>/{train,test}/T<id>.obj``),
-which ``index_shrec`` reads like the real data.
+``make_synthetic_dataset`` writes the poses in one of two layouts, read like the real data:
+
+- ``"shrec"``: MeshCNN's SHREC'11 layout, ``<class>/{train,test}/T<id>.obj`` (``index_shrec``);
+- ``"modelnet"``: ModelNet's, ``<class>/{train,test}/<class>_<NNNN>.off`` (``index_modelnet``),
+  numbered from 0001 through train then test as in ModelNet. Every even-numbered file carries
+  ModelNet's header quirk, the counts fused with the keyword (``OFF490 976 0``), so both header
+  forms go through the OFF reader.
+
+Both layouts hold the same poses (pose ``j`` of class ``c`` has the seed ``(seed, c, j)``).
 
 Shape legend: J joints, B bones, V vertices, F faces.
 """
@@ -27,13 +34,16 @@ from pathlib import Path
 
 import numpy as np
 
+from gwcnn_repro.data.modelnet import index_modelnet
 from gwcnn_repro.data.records import ShapeRecord
 from gwcnn_repro.data.shrec import index_shrec
-from gwcnn_repro.errors import DatasetError
+from gwcnn_repro.errors import DatasetError, SettingError
 from gwcnn_repro.geometry.types import Mesh
 
 #: Bump when the generated meshes change; it is written to the dataset manifest.
 SYNTHETIC_VERSION = 1
+#: The folder layouts ``make_synthetic_dataset`` writes.
+LAYOUTS = ("shrec", "modelnet")
 _MANIFEST = "SYNTHETIC.json"
 
 
@@ -416,12 +426,14 @@ def make_synthetic_dataset(
     seed: int = 0,
     n_vertices: int = 500,
     overwrite: bool = False,
+    layout: str = "shrec",
 ) -> list[ShapeRecord]:
-    """Write a synthetic dataset in the MeshCNN SHREC layout and index it.
+    """Write a synthetic dataset in the SHREC (MeshCNN) or ModelNet layout and index it.
 
-    Shape ``T<c * n_per_class + j>`` is pose ``j`` of class ``c``; the first ``n_train`` poses
-    of a class go to ``train/``, the rest to ``test/``. A ``SYNTHETIC.json`` manifest records the
-    arguments: calling again with the same ones reuses the folder.
+    Pose ``j`` of class ``c`` is shape ``T<c * n_per_class + j>`` (``"shrec"``) or
+    ``<class>_<j + 1:04d>`` (``"modelnet"``); the first ``n_train`` poses of a class go to
+    ``train/``, the rest to ``test/``. A ``SYNTHETIC.json`` manifest records the arguments:
+    calling again with the same ones reuses the folder.
 
     Args:
         root: output folder (created; must be empty or hold a synthetic dataset).
@@ -431,10 +443,14 @@ def make_synthetic_dataset(
         seed: dataset seed; pose ``j`` of class ``c`` uses the seed ``(seed, c, j)``.
         n_vertices: approximate vertex count of each shape.
         overwrite: replace a folder that holds a different dataset.
+        layout: ``"shrec"`` (OBJ files) or ``"modelnet"`` (OFF files); see the module doc.
 
     Returns:
-        ``index_shrec(root, split="16")`` of the written folder.
+        ``index_shrec(root, split="16")`` or ``index_modelnet(root)`` (the official split) of
+        the written folder.
     """
+    if layout not in LAYOUTS:
+        raise SettingError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     if not 1 <= n_classes <= len(SYNTHETIC_CLASSES):
         raise DatasetError(f"n_classes must be in [1, {len(SYNTHETIC_CLASSES)}], got {n_classes}")
     if not 1 <= n_train < n_per_class:
@@ -442,11 +458,11 @@ def make_synthetic_dataset(
     root = Path(root)
     params = {
         "version": SYNTHETIC_VERSION, "n_classes": n_classes, "n_per_class": n_per_class,
-        "n_train": n_train, "seed": seed, "n_vertices": n_vertices,
+        "n_train": n_train, "seed": seed, "n_vertices": n_vertices, "layout": layout,
     }
     manifest = root / _MANIFEST
     if manifest.exists() and json.loads(manifest.read_text()) == params:
-        return index_shrec(root, split="16")
+        return _index(root, layout)
     if root.exists() and any(root.iterdir()):
         if not (overwrite or manifest.exists()):
             raise DatasetError(f"{root}: not empty and not a synthetic dataset (use overwrite)")
@@ -458,9 +474,18 @@ def make_synthetic_dataset(
             pose_seed = np.random.SeedSequence([seed, c, j]).generate_state(1)[0]
             mesh = make_synthetic_shape(name, seed=int(pose_seed), n_vertices=n_vertices)
             split = "train" if j < n_train else "test"
-            write_obj(root / name / split / f"T{c * n_per_class + j}.obj", mesh)
+            if layout == "shrec":
+                write_obj(root / name / split / f"T{c * n_per_class + j}.obj", mesh)
+            else:
+                number = j + 1
+                write_off(root / name / split / f"{name}_{number:04d}.off", mesh,
+                          fused_header=number % 2 == 0)
     _atomic_write_text(manifest, json.dumps(params, indent=1, sort_keys=True))
-    return index_shrec(root, split="16")
+    return _index(root, layout)
+
+
+def _index(root: Path, layout: str) -> list[ShapeRecord]:
+    return index_shrec(root, split="16") if layout == "shrec" else index_modelnet(root)
 
 
 def write_obj(path: str | Path, mesh: Mesh) -> None:
@@ -468,6 +493,20 @@ def write_obj(path: str | Path, mesh: Mesh) -> None:
     lines = [f"# {mesh.source}"]
     lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in mesh.vertices]
     lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in mesh.faces]
+    _atomic_write_text(Path(path), "\n".join(lines) + "\n")
+
+
+def write_off(path: str | Path, mesh: Mesh, fused_header: bool = False) -> None:
+    """Write a mesh as ASCII OFF (6 decimals, ``3 a b c`` faces), atomically.
+
+    Args:
+        fused_header: write ModelNet's quirky first line ``OFF<V> <F> 0`` instead of ``OFF``
+            followed by a ``<V> <F> 0`` line.
+    """
+    counts = f"{len(mesh.vertices)} {len(mesh.faces)} 0"
+    lines = [f"OFF{counts}"] if fused_header else ["OFF", counts]
+    lines += [f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in mesh.vertices]
+    lines += [f"3 {a} {b} {c}" for a, b, c in mesh.faces]
     _atomic_write_text(Path(path), "\n".join(lines) + "\n")
 
 

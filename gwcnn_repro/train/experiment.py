@@ -31,6 +31,7 @@ import torch
 from torch.utils.data import Dataset
 
 from gwcnn_repro.data import (
+    index_folder,
     index_modelnet,
     index_shrec,
     make_synthetic_dataset,
@@ -38,6 +39,7 @@ from gwcnn_repro.data import (
 )
 from gwcnn_repro.data.dataset import ShapeDataset, ShapeItem
 from gwcnn_repro.data.records import ShapeRecord, class_names_of
+from gwcnn_repro.data.synthetic import LAYOUTS
 from gwcnn_repro.errors import DatasetError
 from gwcnn_repro.gw import make_grid_metric
 from gwcnn_repro.settings import cache_root, data_root
@@ -52,7 +54,7 @@ from gwcnn_repro.train.metric_learning import (
 log = logging.getLogger(__name__)
 
 GRIDS = ("learned", "distorted", "regular")
-DATASETS = ("shrec", "modelnet", "synthetic")
+DATASETS = ("shrec", "modelnet", "synthetic", "folder")
 
 
 @dataclass
@@ -62,15 +64,20 @@ class CellConfig:
     Attributes:
         dataset: "shrec" (SHREC'11 under ``root``, default ``$GWCNN_DATA/shrec_16``),
             "modelnet" (``<root>/<class>/{train,test}/*.off``, default
-            ``$GWCNN_DATA/modelnet10``) or "synthetic" (the project's articulated shapes,
-            written under the cache).
+            ``$GWCNN_DATA/modelnet10``), "synthetic" (the project's articulated shapes,
+            written under the cache in the ``synthetic_layout``) or "folder" (any
+            ``<root>/<class>/**/*.{obj,off,ply}`` tree, :func:`gwcnn_repro.data.index_folder`;
+            ``root`` is required).
         root: dataset folder; None for the default.
         split: SHREC'11 split "16" (the folders) or "10" (seeded 10/10).
-        fold: ModelNet only: None trains on the official train split and evaluates on its test
-            split; k in [0, n_folds) holds out the k-th stratified fold of the train split and
-            evaluates on it (5-fold cross-validation, §5).
+        fold: ModelNet (and the synthetic ModelNet layout) only: None trains on the official
+            train split and evaluates on its test split; k in [0, n_folds) holds out the k-th
+            stratified fold of the train split and evaluates on it (5-fold cross-validation,
+            §5).
         n_folds: number of cross-validation folds.
-        seed: the cell's seed: the 10/10 split draw, the Siamese pairings and the CNN.
+        train_fraction: "folder" only: the share of each class drawn as training shapes.
+        seed: the cell's seed: the 10/10 or folder split draw, the Siamese pairings and the
+            CNN.
         n_points: points per shape (paper: about 1000).
         distance: "geodesic" or "euclidean".
         prepare_features: the descriptors computed for every shape (shared cache).
@@ -85,6 +92,9 @@ class CellConfig:
             fine-tuned D0 and evaluate on those images.
         finetune_lr: its Adam step size.
         synthetic_classes, synthetic_per_class, synthetic_train: the synthetic set's size.
+        synthetic_layout: "shrec" (indexed by ``index_shrec``, split "16") or "modelnet"
+            (indexed by ``index_modelnet`` with ``fold`` / ``n_folds``), the stand-in for the
+            cell's real dataset.
         n_jobs: preprocessing workers.
         device: "cpu" or "cuda" for the GW solves and the networks.
         out_dir: where artifacts go (None: no files).
@@ -96,6 +106,7 @@ class CellConfig:
     split: str = "10"
     fold: int | None = None
     n_folds: int = 5
+    train_fraction: float = 0.5
     seed: int = 0
     n_points: int = 1000
     distance: str = "geodesic"
@@ -113,6 +124,7 @@ class CellConfig:
     synthetic_classes: int = 5
     synthetic_per_class: int = 10
     synthetic_train: int = 6
+    synthetic_layout: str = "shrec"
     n_jobs: int = 2
     device: str = "cpu"
     out_dir: str | None = None
@@ -121,6 +133,14 @@ class CellConfig:
     def validate(self) -> None:
         if self.dataset not in DATASETS:
             raise ConfigError(f"data.dataset must be one of {DATASETS}, got {self.dataset!r}")
+        if self.dataset == "folder" and not self.root:
+            raise ConfigError("data.root must name the folder of data=folder (<class>/*.off ...)")
+        if not 0.0 < self.train_fraction < 1.0:
+            raise ConfigError(f"data.train_fraction must be in (0, 1), got {self.train_fraction}")
+        if self.synthetic_layout not in LAYOUTS:
+            raise ConfigError(
+                f"data.synthetic.layout must be one of {LAYOUTS}, got {self.synthetic_layout!r}"
+            )
         if self.grid not in GRIDS:
             raise ConfigError(f"grid.kind must be one of {GRIDS}, got {self.grid!r}")
         unknown = [f for f in self.features if f not in self.prepare_features]
@@ -134,6 +154,14 @@ class CellConfig:
         bad = [f for f in self.prepare_features if f not in FEATURES]
         if bad:
             raise ConfigError(f"features: unknown feature names {bad}; known: {sorted(FEATURES)}")
+
+    @property
+    def eval_split(self) -> str:
+        """The split the cell evaluates on: "val" for a ModelNet fold, else "test"."""
+        folds = self.dataset == "modelnet" or (
+            self.dataset == "synthetic" and self.synthetic_layout == "modelnet"
+        )
+        return "val" if folds and self.fold is not None else "test"
 
 
 @dataclass
@@ -196,13 +224,21 @@ def index_records(cfg: CellConfig) -> list[ShapeRecord]:
     if cfg.dataset == "modelnet":
         root = Path(cfg.root) if cfg.root else data_root() / "modelnet10"
         return index_modelnet(root, fold=cfg.fold, n_folds=cfg.n_folds, seed=cfg.seed)
+    if cfg.dataset == "folder":
+        if not cfg.root:
+            raise ConfigError("data.root must name the folder of data=folder")
+        return index_folder(cfg.root, train_fraction=cfg.train_fraction, seed=cfg.seed)
     root = Path(cfg.root) if cfg.root else cache_root() / "synthetic" / (
-        f"c{cfg.synthetic_classes}_n{cfg.synthetic_per_class}_t{cfg.synthetic_train}"
+        f"{cfg.synthetic_layout}_c{cfg.synthetic_classes}_n{cfg.synthetic_per_class}"
+        f"_t{cfg.synthetic_train}"
     )
-    return make_synthetic_dataset(
+    records = make_synthetic_dataset(
         root, n_classes=cfg.synthetic_classes, n_per_class=cfg.synthetic_per_class,
-        n_train=cfg.synthetic_train,
+        n_train=cfg.synthetic_train, layout=cfg.synthetic_layout,
     )
+    if cfg.synthetic_layout == "modelnet":  # the ModelNet path: official split or a CV fold
+        return index_modelnet(root, fold=cfg.fold, n_folds=cfg.n_folds, seed=cfg.seed)
+    return records
 
 
 def _gw_timings(ds, D0: torch.Tensor, cfg: CellConfig, n_shapes: int = 4) -> dict:
@@ -248,7 +284,7 @@ def run_cell(cfg: CellConfig) -> CellResult:
         out.mkdir(parents=True, exist_ok=True)
 
     records = index_records(cfg)
-    eval_split = "val" if cfg.dataset == "modelnet" and cfg.fold is not None else "test"
+    eval_split = cfg.eval_split
     _check_splits(records, ("train", eval_split), "the index")
     t0 = time.perf_counter()
     ds, skipped = prepare_lazy_dataset(

@@ -2,7 +2,12 @@
 # seed. The MLflow store must be reachable from the nodes (a shared-filesystem SQLite file works
 # for a few jobs; a team `mlflow server` for many: tracking.uri=http://HOST:5000).
 #   gwcnn-run -m experiment=paper profile=fast hydra/launcher=slurm hydra.launcher.partition=P
-# (hydra/launcher=submitit_local runs the same jobs as local processes, for testing.)
+# hydra/launcher=submitit_local runs the same jobs as local submitit processes, for testing
+# (tests/test_harness_launchers.py), with the plugin's defaults as they are: a conf file of that
+# name would shadow the plugin's schema, which Hydra 1.3 still merges with a deprecation warning
+# on every run. Its timeout_min is 60 (a `fast` cell takes up to ~25 min; a `paper` cell hours:
+# add hydra.launcher.timeout_min=720), and it starts every job of the sweep at once (no
+# parallelism limit; cpus_per_task / mem_gb are not enforced locally), so sweep a few jobs.
 defaults:
   - submitit_slurm
 
