@@ -220,18 +220,20 @@ def _draw_fig4(A, B, ind_a, ind_b, moved, grids, k, cfg, pa, pb, path, caption) 
     colours = ["#2ca02c" if j == cfg.region_point else "white" for j in range(len(pa))]
     render.mark_points(ax, A.points[pa], colours, va, size=35, labels=labels)
     tnorm = Normalize(0.0, float(max(m.max() for m in moved.values())))
+    gnorm = Normalize(0.0, float(max(g.max() for g in grids.values())))
     for col, when, title in ((1, "before", "initial D0"), (2, "after", "learned D0")):
         ax = render.mesh_axes(fig, gs[0, col])
         render.draw_mesh(ax, B.vertices, B.faces, B.points, moved[when], cmap="inferno",
                          norm=tnorm, view=vb, title=f"on {B.label}, through the {title}")
         render.mark_points(ax, B.points[pb], colours, vb, size=35, labels=labels)
         bx = fig.add_subplot(gs[1, col])
-        render.grid_heatmap(bx, grids[when].reshape(k, k), cmap="inferno",
-                            norm=Normalize(0.0, float(max(g.max() for g in grids.values()))),
+        render.grid_heatmap(bx, grids[when].reshape(k, k), cmap="inferno", norm=gnorm,
                             title=f"indicator on the grid, {title}", axis_labels=(col == 1))
     render.colorbar(fig, None, tnorm, "inferno",
                     "transferred indicator Γ_Bᵀ·diag(μ0)·Γ_A·diag(μ)·1_R",
                     cax=fig.add_subplot(gs[0, 3]))
+    render.colorbar(fig, None, gnorm, "inferno", "Γ_A·diag(μ)·1_R on the grid",
+                    cax=fig.add_subplot(gs[1, 3]))
     ax = render.mesh_axes(fig, gs[1, 0])
     render.draw_mesh(ax, B.vertices, B.faces, B.points, ind_b, cmap="inferno", norm=inorm,
                      view=vb, title=f"{B.label}: matched region (reference)")
