@@ -54,4 +54,5 @@ if [ "${ONLY:-}" != "cheap" ]; then
     "$RUN" -m experiment=figures figure=fig7,fig8,fig9 tracking.d0_uri="$D0_STORE" \
         "${common[@]}" hydra.sweep.dir="outputs/figures/sweep-$PROFILE-learned"
 fi
-"$PY" -m gwcnn_repro.figures.readme "$FIGURES_DIR"
+"$PY" -c "import sys; from gwcnn_repro.figures import write_readme; write_readme(sys.argv[1])" \
+    "$FIGURES_DIR"
