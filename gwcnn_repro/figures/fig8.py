@@ -52,7 +52,9 @@ class Fig8Config:
 
 def knn1_accuracy(x: np.ndarray, labels: np.ndarray) -> float:
     """Leave-one-out 1-nearest-neighbour accuracy (Euclidean) of rows x (S,d)."""
-    d = ((x[:, None, :] - x[None, :, :]) ** 2).sum(-1)
+    from scipy.spatial.distance import cdist
+
+    d = cdist(x, x)  # (S,S), without an (S,S,d) intermediate (1 GB for SHREC's 200 x 3072)
     np.fill_diagonal(d, np.inf)
     return float((labels[np.argmin(d, 1)] == labels).mean())
 
