@@ -50,7 +50,8 @@ def test_the_layout_has_one_group_per_concern():
     assert groups <= {p.name for p in CONF_DIR.iterdir() if p.is_dir()}
     assert (CONF_DIR / "hydra" / "launcher").is_dir()
     assert set(EXPERIMENTS) == {*TABLES, "figures", "paper", "shrec"}  # shrec: Tables 1-3
-    assert len(CELLS) == 9  # T1 x2 (split 10 shared with T2, T3), T2 +2, T3 +3, T4 x2
+    # T1 x2 (split 10 shared with T2, T3) + 2 no-map baselines, T2 +2, T3 +3, T4 x2
+    assert len(CELLS) == 11
 
 
 @pytest.mark.parametrize("experiment", EXPERIMENTS)
@@ -88,7 +89,7 @@ def test_every_cell_builds_a_valid_cell_config(cell, profile, tmp_path):
     text = (CONF_DIR / "cell" / f"{cell}.yaml").read_text()
     assert text.startswith("# @package _global_") and "gwcnn-run" in text
     for r in ROWS:  # the header quotes the paper's value of every row the cell reproduces
-        if r.cell == cell:
+        if r.cell == cell and r.gwcnn[0] is not None:
             assert f"{r.gwcnn[0]:g}" in text and f"{r.gwcnn[1]:.2f}" in text
 
 
@@ -100,6 +101,10 @@ def test_cells_set_what_their_tables_compare(tmp_path):
     assert (shared.split, shared.grid, shared.distance, shared.features) == (
         "10", "learned", "geodesic", ("gc", "cf", "wks"))
     assert cc("split16_learned").split == "16"
+    base = cc("split10_baseline")  # the no-map row: the shared cell's data, no map
+    assert (base.method, base.split, base.distance, base.features) == (
+        "histogram", "10", "geodesic", ("gc", "cf", "wks"))
+    assert shared.method == "gwcnn" and cc("split16_baseline").split == "16"
     assert cc("split10_distorted").grid == "distorted"
     aug = cc("split10_augmented")
     assert aug.grid == "regular" and aug.classifier.augment_d4

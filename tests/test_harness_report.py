@@ -40,8 +40,21 @@ def test_table1_rows_carry_the_paper_and_ours():
     assert "`split16_learned`) | 96.6 | 0.96 | not run | not run | – | – | 0 |" in md
     assert "commit `abc123`" in md and "gwcnn-run -m experiment=table1" in md
     assert "Profile `smoke`" not in md
+    # our no-map rows (not in the paper) sit under each split's GWCNN row, without paper values
+    assert "| **no map: histograms + logistic regression (ours)** (`split10_baseline`) | – | – " \
+        "| not run |" in md.replace("| 10 train / 10 test ", "")
     parsed = list(csv.DictReader(io.StringIO(render_csv(rows))))
-    assert len(parsed) == 8 and parsed[-1]["ours_accuracy_mean"] == "90.0"
+    assert [r["method"] for r in parsed].count("GWCNN") == 2 and len(parsed) == 10
+    assert parsed[-2]["ours_accuracy_mean"] == "90.0" and parsed[-1]["cell"] == "split10_baseline"
+
+
+def test_the_no_map_rows_report_ours_without_a_difference():
+    cells = {"split16_baseline": _runs("split16_baseline", [0.99, 0.97], [0.88, 0.86])}
+    rows = table_rows(1, cells)
+    r = next(r for r in rows if r["cell"] == "split16_baseline")
+    assert r["ours_accuracy_mean"] == pytest.approx(98.0) and r["n_seeds"] == 2
+    assert r["diff_accuracy"] is None and r["paper_accuracy"] is None
+    assert "| 98.0 ± 1.4 | 0.87 ± 0.01 | – | – | 2 |" in render_markdown(1, rows, cells)
 
 
 def test_one_seed_has_no_spread_and_smoke_is_flagged():

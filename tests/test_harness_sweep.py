@@ -18,7 +18,7 @@ from gwcnn_repro.report.paper import ROWS
 pytestmark = pytest.mark.slow
 
 BIN = Path(sys.executable).parent
-N_CELLS, N_SEEDS = 9, 2  # experiment=paper, profile=smoke
+N_CELLS, N_SEEDS = 11, 2  # experiment=paper (9 paper cells, 2 no-map baselines), smoke
 CREATED = "Creating initial MLflow database tables"
 
 
@@ -157,7 +157,7 @@ def test_report_has_the_papers_values_and_ours(smoke):
     for t in (1, 2, 3, 4):
         rows = list(csv.DictReader((out / f"table{t}.csv").open()))
         ours = [r for r in rows if r["method"] == "GWCNN"]
-        paper = [r for r in ROWS if r.table == t]
+        paper = [r for r in ROWS if r.table == t and r.method == "GWCNN"]
         assert [(r["cell"], float(r["paper_accuracy"]), float(r["paper_map"])) for r in ours] == [
             (r.cell, r.gwcnn[0], r.gwcnn[1]) for r in paper]
         for r in ours:
@@ -169,7 +169,8 @@ def test_report_has_the_papers_values_and_ours(smoke):
     t2 = (out / "table2.md").read_text()  # the shared cell reported by Tables 1, 2 and 3
     assert all("`split10_learned`" in (out / f"table{t}.md").read_text() for t in (1, 3))
     assert "| learned metric | **GWCNN** (`split10_learned`) | 90.3 | 0.87 |" in t2
-    assert "4 / 4" in (out / "README.md").read_text()
+    assert "4 / 4" in (out / "README.md").read_text()  # Table 1: 2 GWCNN + 2 no-map rows
+    assert "**no map: histograms + logistic regression (ours)** (`split10_baseline`)" in t1
 
 
 def test_rerun_skips_every_finished_run(smoke, cache):

@@ -55,6 +55,20 @@ def test_fixed_grid_cells_share_the_gamma_cache(cache):
     assert b.metrics["test_accuracy"] >= 0
 
 
+def test_the_no_map_baseline_cell_classifies_without_any_gw_solve(cache):
+    res = run_cell(dataclasses.replace(SMOKE, method="histogram", out_dir=str(cache / "out")))
+    m = res.metrics
+    assert m["n_train"] == 12 and m["n_test"] == 6
+    assert m["test_accuracy"] > 1 / 3 + 0.2 and 0 < m["test_map"] <= 1  # chance is 1/3
+    assert m["histogram_features"] == 4 * 32  # three descriptors and D, 32 bins each
+    assert "gw_initial_s" not in res.timings and "siamese" not in res.history  # no map at all
+    assert not (Path(cache) / "cache" / "gamma").exists()
+    assert res.confusion.sum() == 6
+    assert Path(res.artifacts["confusion"]).stat().st_size > 100
+    with pytest.raises(ConfigError, match="model.kind"):
+        run_cell(dataclasses.replace(SMOKE, method="svm"))
+
+
 def test_bad_cell_settings_name_the_setting(cache):
     with pytest.raises(ConfigError, match="features"):
         run_cell(dataclasses.replace(SMOKE, features=("gc", "sdf")))

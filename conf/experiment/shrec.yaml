@@ -10,5 +10,5 @@ sweep:
 hydra:
   sweeper:
     params:
-      cell: split16_learned,split10_learned,split10_euclidean,split10_gc_cf,split10_gc,split10_augmented,split10_distorted
+      cell: split16_learned,split10_learned,split10_euclidean,split10_gc_cf,split10_gc,split10_augmented,split10_distorted,split16_baseline,split10_baseline
       seed: range(${profile.n_seeds})

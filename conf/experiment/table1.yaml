@@ -1,5 +1,6 @@
 # @package _global_
-# Table 1: SHREC'11 classification / retrieval, GWCNN on split 16 / 4 and split 10 / 10.
+# Table 1: SHREC'11 classification / retrieval, GWCNN on split 16 / 4 and split 10 / 10, and
+# our no-map baseline (histograms + logistic regression) on both splits as extra rows.
 #   gwcnn-run -m experiment=table1 profile=fast          (real SHREC'11 under $GWCNN_DATA)
 #   gwcnn-run -m experiment=table1 profile=smoke         (synthetic, seconds)
 # Seeds: 0 … profile.n_seeds - 1 (override with profile.n_seeds=5; seeds are 0 … n_seeds - 1).
@@ -10,5 +11,5 @@ sweep:
 hydra:
   sweeper:
     params:
-      cell: split16_learned,split10_learned
+      cell: split16_learned,split10_learned,split16_baseline,split10_baseline
       seed: range(${profile.n_seeds})

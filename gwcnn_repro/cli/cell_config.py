@@ -28,6 +28,7 @@ def build_cell_config(conf: dict, out_dir: str | None = None) -> CellConfig:
     data, feat, grid, solver = conf["data"], conf["features"], conf["grid"], conf["solver"]
     ml, model, tr = conf["metric_learning"], conf["model"], conf["trainer"]
     syn = data["synthetic"]
+    cnn = ClassifierConfig()
     cfg = CellConfig(
         dataset=data["dataset"],
         root=data["root"],
@@ -57,8 +58,10 @@ def build_cell_config(conf: dict, out_dir: str | None = None) -> CellConfig:
         classifier=ClassifierConfig(
             epochs=int(tr["epochs"]), batch_size=int(tr["batch_size"]), lr=float(tr["lr"]),
             l1=float(tr["l1"]), l2=float(tr["l2"]), weight_decay=float(tr["weight_decay"]),
-            channels=tuple(int(c) for c in model["channels"]), hidden=int(model["hidden"]),
-            dropout=float(model["dropout"]), augment_d4=bool(tr["augment_d4"]),
+            # model=histogram (the no-map baseline) has no CNN: the defaults stand in, unused
+            channels=tuple(int(c) for c in model.get("channels", cnn.channels)),
+            hidden=int(model.get("hidden", cnn.hidden)),
+            dropout=float(model.get("dropout", cnn.dropout)), augment_d4=bool(tr["augment_d4"]),
         ),
         finetune_epochs=int(tr["finetune_epochs"]),
         finetune_lr=float(tr["finetune_lr"]),
@@ -66,6 +69,9 @@ def build_cell_config(conf: dict, out_dir: str | None = None) -> CellConfig:
         synthetic_per_class=int(syn["per_class"]),
         synthetic_train=int(syn["train"]),
         synthetic_layout=str(syn.get("layout", "shrec")),
+        method=str(model.get("kind", "gwcnn")),
+        baseline_bins=int(model.get("bins", 32)),
+        baseline_C=float(model.get("C", 1.0)),
         n_jobs=int(tr["n_jobs"]),
         device=tr["device"],
         out_dir=out_dir if out_dir is not None else conf["paths"]["output_dir"],

@@ -23,6 +23,8 @@ class PaperRow:
         cell: our cell (``conf/cell/<cell>.yaml``) that reproduces the GWCNN entry.
         gwcnn: the paper's GWCNN (accuracy %, mAP).
         baselines: the other methods of the row, by name (Tables 1 and 4).
+        method: the name of the row's measured method: GWCNN, or an extra method of ours
+            (the no-map baseline) that the paper does not have (its ``gwcnn`` is then empty).
     """
 
     table: int
@@ -30,6 +32,7 @@ class PaperRow:
     cell: str
     gwcnn: Score
     baselines: dict[str, Score] = field(default_factory=dict)
+    method: str = "GWCNN"
 
 
 TITLES = {
@@ -39,11 +42,18 @@ TITLES = {
     4: "Table 4: ModelNet classification accuracy % / retrieval mAP",
 }
 
+#: The extra method of ours in Table 1: no GW map at all (gwcnn_repro.baseline).
+NO_MAP = "no map: histograms + logistic regression (ours)"
+
 ROWS: tuple[PaperRow, ...] = (
     PaperRow(1, "16 train / 4 test", "split16_learned", (96.6, 0.96),
              {"SG": (70.8, 0.74), "SN": (48.4, 0.13), "GI": (96.6, 0.72)}),
+    # Extra rows (ours, not in the paper), below each split's GWCNN row: what the descriptors'
+    # distributions alone achieve without any map, so readers see what the GW map adds.
+    PaperRow(1, "16 train / 4 test", "split16_baseline", (None, None), method=NO_MAP),
     PaperRow(1, "10 train / 10 test", "split10_learned", (90.3, 0.87),
              {"SG": (62.6, None), "SN": (52.7, None), "GI": (88.6, None)}),
+    PaperRow(1, "10 train / 10 test", "split10_baseline", (None, None), method=NO_MAP),
     PaperRow(2, "learned metric", "split10_learned", (90.3, 0.87)),
     PaperRow(2, "distorted grid, no learning", "split10_distorted", (88.66, 0.85)),
     PaperRow(2, "plain grid + D4 augmentation, no learning", "split10_augmented", (86.66, 0.87)),

@@ -116,15 +116,17 @@ def table_rows(table: int, cells: dict[str, CellRuns]) -> list[dict]:
     out = []
     for pr in rows_of(table):
         for method, (acc, mp) in pr.baselines.items():
-            out.append(_row(pr, method, acc, mp, None))
-        out.append(_row(pr, "GWCNN", *pr.gwcnn, cells.get(pr.cell)))
+            out.append(_row(pr, method, acc, mp, None, measured=False))
+        out.append(_row(pr, pr.method, *pr.gwcnn, cells.get(pr.cell)))
     return out
 
 
-def _row(pr: PaperRow, method: str, acc, mp, cr: CellRuns | None) -> dict:
+def _row(pr: PaperRow, method: str, acc, mp, cr: CellRuns | None, measured: bool = True
+         ) -> dict:
+    """A row; ``measured`` rows (GWCNN, or an extra method of ours) carry our runs."""
     r = {k: None for k in CSV_COLUMNS}
     r.update(table=pr.table, row=pr.label, method=method, paper_accuracy=acc, paper_map=mp)
-    if method != "GWCNN":
+    if not measured:
         return r
     r["cell"] = pr.cell
     if cr is None:
@@ -144,7 +146,7 @@ def _row(pr: PaperRow, method: str, acc, mp, cr: CellRuns | None) -> dict:
 
 
 def _ours(r: dict) -> tuple[str, str, str, str, str]:
-    if r["method"] != "GWCNN":
+    if not r["cell"]:  # a method the paper reports and we do not rerun
         return "", "", "", "", ""
     if not r["n_seeds"]:
         return "not run", "not run", "–", "–", "0"
@@ -166,13 +168,14 @@ def render_markdown(table: int, rows: list[dict], cells: dict[str, CellRuns]) ->
     lines += [
         "Accuracy in %, mAP in [0, 1]. Ours: mean ± sample std over seeds (– for one seed); "
         "Δ = ours − paper. "
-        "Only GWCNN is reproduced; the other methods are the paper's numbers.", "",
+        "Only GWCNN is reproduced; the other methods are the paper's numbers, except rows "
+        "marked (ours), which the paper does not have.", "",
         "| row | method | paper acc. | paper mAP | ours acc. | ours mAP | Δ acc. | Δ mAP | seeds |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         acc, mp, da, dm, n = _ours(r)
-        method = f"**GWCNN** (`{r['cell']}`)" if r["method"] == "GWCNN" else r["method"]
+        method = f"**{r['method']}** (`{r['cell']}`)" if r["cell"] else r["method"]
         lines.append(
             f"| {r['row']} | {method} | {_paper(r['paper_accuracy'], 'acc')} | "
             f"{_paper(r['paper_map'], 'map')} | {acc} | {mp} | {da} | {dm} | {n} |"
@@ -219,7 +222,7 @@ def write_reports(uri: str, out: str | Path, experiment: str = "gwcnn",
                            (f"table{t}.csv", render_csv(rows))):
             (out / name).write_text(text)
             written.append(out / name)
-        ours = [r for r in rows if r["method"] == "GWCNN"]
+        ours = [r for r in rows if r["cell"]]
         ran = [r for r in ours if r["n_seeds"]]
         seeds = sorted({int(r["n_seeds"]) for r in ran})
         profiles = sorted({r["profile"] for r in ran})

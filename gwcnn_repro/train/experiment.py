@@ -54,6 +54,9 @@ from gwcnn_repro.train.metric_learning import (
 log = logging.getLogger(__name__)
 
 GRIDS = ("learned", "distorted", "regular")
+#: "gwcnn": the GW map and the CNN; "histogram": no map at all, the no-map baseline of
+#: gwcnn_repro.baseline (histograms of the descriptors and of D, logistic regression).
+METHODS = ("gwcnn", "histogram")
 DATASETS = ("shrec", "modelnet", "synthetic", "folder")
 
 
@@ -95,6 +98,10 @@ class CellConfig:
         synthetic_layout: "shrec" (indexed by ``index_shrec``, split "16") or "modelnet"
             (indexed by ``index_modelnet`` with ``fold`` / ``n_folds``), the stand-in for the
             cell's real dataset.
+        method: "gwcnn", or "histogram" for the no-map baseline (Table 1's extra rows): the
+            grid, Siamese and CNN settings are then unused.
+        baseline_bins, baseline_C: the baseline's bins per histogram and the inverse L2
+            strength of its logistic regression.
         n_jobs: preprocessing workers.
         device: "cpu" or "cuda" for the GW solves and the networks.
         out_dir: where artifacts go (None: no files).
@@ -125,6 +132,9 @@ class CellConfig:
     synthetic_per_class: int = 10
     synthetic_train: int = 6
     synthetic_layout: str = "shrec"
+    method: str = "gwcnn"
+    baseline_bins: int = 32
+    baseline_C: float = 1.0
     n_jobs: int = 2
     device: str = "cpu"
     out_dir: str | None = None
@@ -143,6 +153,13 @@ class CellConfig:
             )
         if self.grid not in GRIDS:
             raise ConfigError(f"grid.kind must be one of {GRIDS}, got {self.grid!r}")
+        if self.method not in METHODS:
+            raise ConfigError(f"model.kind must be one of {METHODS}, got {self.method!r}")
+        if self.method == "histogram" and (self.baseline_bins < 2 or not self.baseline_C > 0):
+            raise ConfigError(
+                f"model.bins must be >= 2 and model.C > 0, got {self.baseline_bins}, "
+                f"{self.baseline_C}"
+            )
         unknown = [f for f in self.features if f not in self.prepare_features]
         if unknown or not self.features:
             raise ConfigError(
@@ -302,6 +319,8 @@ def run_cell(cfg: CellConfig) -> CellResult:
     channels = [cfg.prepare_features.index(f) for f in cfg.features]
     data = ChannelSubset(ds, channels)
     train = data.split("train")
+    if cfg.method == "histogram":
+        return _run_histogram_cell(cfg, res, data, names, out, t_start)
 
     D0_grid = make_grid_metric(cfg.grid_size, "regular" if cfg.grid == "regular" else "distorted")
     if cfg.grid == "learned":
@@ -381,6 +400,38 @@ def run_cell(cfg: CellConfig) -> CellResult:
     if out is not None:
         res.artifacts.update(_write_artifacts(out, cfg, res, images, labels, te, D0_grid, D0,
                                               data, settings))
+        (out / "metrics.json").write_text(json.dumps(
+            {"metrics": res.metrics, "timings": res.timings, "skipped": res.skipped},
+            indent=2))
+        res.artifacts["metrics"] = str(out / "metrics.json")
+    res.timings["total_s"] = time.perf_counter() - t_start
+    return res
+
+
+def _run_histogram_cell(cfg: CellConfig, res: CellResult, data: ChannelSubset,
+                        names: list[str], out: Path | None, t_start: float) -> CellResult:
+    """The no-map baseline on the cell's data: the same shapes, splits and normalised
+    descriptors as the GWCNN cells, but no Γ; the standardised histogram vectors stand in for
+    the CNN's penultimate layer in the retrieval mAP."""
+    from gwcnn_repro.baseline import run_histogram_baseline
+    from gwcnn_repro.evaluation import confusion_matrix, plot_confusion
+
+    t0 = time.perf_counter()
+    b = run_histogram_baseline(data.split("train"), data.split(cfg.eval_split),
+                               bins=cfg.baseline_bins, C=cfg.baseline_C, seed=cfg.seed,
+                               progress=cfg.progress)
+    res.timings["baseline_s"] = time.perf_counter() - t0
+    res.confusion = confusion_matrix(b.predictions, b.labels, len(names))
+    train_labels = data.split("train").labels
+    res.metrics.update(
+        test_accuracy=float(b.accuracy), test_map=float(b.retrieval_map),
+        n_train=int(len(train_labels)), n_test=int(len(b.labels)),
+        n_skipped=len(res.skipped), histogram_features=int(b.model.n_features),
+    )
+    if out is not None:
+        res.artifacts["confusion"] = str(plot_confusion(
+            res.confusion, names, out / "confusion.png",
+            title=f"no-map baseline, split {cfg.split}: accuracy {100 * b.accuracy:.1f} %"))
         (out / "metrics.json").write_text(json.dumps(
             {"metrics": res.metrics, "timings": res.timings, "skipped": res.skipped},
             indent=2))

@@ -1,0 +1,16 @@
+# @package _global_
+# SHREC'11 split 10, GC + CF + WKS and geodesic D, NO map: histograms + logistic regression.
+# An extra row of Table 1 (ours; the paper has no such row), on the same shapes, split and
+# normalised descriptors as split10_learned, so readers see what the GW map adds.
+#   gwcnn-run cell=split10_baseline profile=fast
+defaults:
+  - override /data: shrec
+  - override /features: gc_cf_wks
+  - override /distance: geodesic
+  - override /grid: regular
+  - override /model: histogram
+cell:
+  name: split10_baseline
+  tables: [1]
+data:
+  split: "10"

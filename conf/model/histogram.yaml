@@ -1,0 +1,6 @@
+# The no-map baseline (ours, gwcnn_repro.baseline): per-shape histograms of the normalised
+# descriptors and of D's entries, classified by multinomial logistic regression. No Γ, no CNN:
+# it shows what the GW map adds over the descriptors' distributions alone (Table 1's extra rows).
+kind: histogram
+bins: 32
+C: 1.0
