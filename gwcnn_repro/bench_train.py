@@ -58,6 +58,7 @@ def bench_train(args) -> str:
                   f"GW layer forward+backward {ft.gw_seconds[-1]:.1f} s; epoch 1 (cold) "
                   f"{ft.epoch_seconds[0]:.1f} s; vs a fixed-image classifier epoch "
                   f"{np.median(clf.epoch_seconds):.2f} s")
+    timing = _paper_timings(train, res.D0, args, h, float(np.median(clf.epoch_seconds)))
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     rows = [
         ("preprocessing (cache hits or misses), all shapes", f"{t_prep:.1f} s",
@@ -88,7 +89,64 @@ def bench_train(args) -> str:
     lines.append("")
     lines.append("Paper (2017 GPU): about 430 s per Siamese epoch (12 h for 100), classifier 6 min "
                  "for 200 epochs (1.8 s per epoch).")
+    lines += ["", "## The paper's timing section (§5), beside ours", "",
+              "Per-shape figures are medians over batches of 8 shapes (one batched solve divided "
+              "by 8); the totals scale our measured epochs to the paper's 100 Siamese and 200 "
+              "classifier epochs (one cold epoch, then warm ones).", "",
+              "| what | paper (2017 GPU) | ours | note |", "|---|---:|---:|---|"]
+    lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in timing]
     return "\n".join(lines)
+
+
+def _paper_timings(train, D0, args, history, clf_epoch_s: float) -> list[tuple]:
+    """The five figures of the paper's timing paragraph, measured here."""
+    from gwcnn_repro.data import collate_shapes
+    from gwcnn_repro.gw import MetricAlignment
+    from gwcnn_repro.gw.grid import LearnableMetric
+
+    cold, warm, grad = [], [], []
+    for rep in range(3):
+        idx = [(rep * 8 + i) % len(train) for i in range(8)]
+        layer = MetricAlignment(grid_size=args.grid, metric=LearnableMetric(D0.clone()))
+        layer = layer.to(args.device)
+        b = collate_shapes([train[i] for i in idx]).to(args.device)
+        kw = dict(shape_ids=b.shape_ids, mask=b.mask, fingerprints=b.keys)
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            layer(b.D, b.mu, b.features, **kw)
+        _sync(args.device)
+        t1 = time.perf_counter()
+        img = layer(b.D, b.mu, b.features, **kw)
+        _sync(args.device)
+        t2 = time.perf_counter()
+        (img**2).sum().backward()
+        _sync(args.device)
+        t3 = time.perf_counter()
+        cold.append((t1 - t0) / 8)
+        warm.append((t2 - t1) / 8)
+        grad.append((t3 - t2) / 8)
+    cold_epoch = history[1].seconds
+    warm_epoch = float(np.median([r.seconds for r in history[2:]]))
+    siamese_100 = cold_epoch + 99 * warm_epoch
+    n = len(train)
+    return [
+        ("Γ, 50 iterations from a cold start, per shape", "1 s", f"{np.median(cold):.2f} s",
+         f"n = {args.n}, {args.grid}x{args.grid} grid, no gradient"),
+        ("Γ, 5 iterations warm-started, per shape", "0.2 s", f"{np.median(warm):.2f} s",
+         "from the cold Γ, with the graph for the backward"),
+        ("gradient of Γ with respect to D0, per shape", "1 s", f"{np.median(grad):.2f} s",
+         "implicit backward through the 5 warm iterations"),
+        ("Siamese metric learning, 100 epochs", "12 h", f"{siamese_100 / 3600:.1f} h",
+         f"1 cold epoch {cold_epoch:.0f} s + 99 warm epochs x {warm_epoch:.0f} s, "
+         f"{n} training shapes"),
+        ("classifier, 200 epochs", "6 min", f"{200 * clf_epoch_s / 60:.1f} min",
+         f"200 x {clf_epoch_s:.2f} s, {n} images"),
+    ]
+
+
+def _sync(device: str) -> None:
+    if str(device).startswith("cuda"):
+        torch.cuda.synchronize()
 
 
 def add_parser(sub) -> None:
