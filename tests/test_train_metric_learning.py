@@ -20,7 +20,13 @@ from gwcnn_repro.train import (
     learn_metric,
     map_images,
 )
-from gwcnn_repro.train.metric_learning import _pair_loss, cold_images, validation_pairs
+from gwcnn_repro.train.metric_learning import (
+    _pair_loss,
+    balanced_epoch_pairs,
+    cold_images,
+    epoch_pairs,
+    validation_pairs,
+)
 
 # float16 Γ on disk: images from it differ from a float32 solve by the rounding of Γ (~5e-4
 # relative per entry), averaged over the cells' ~60 points.
@@ -99,7 +105,8 @@ def test_save_and_load_the_selected_metric(learned, tmp_path):
 @pytest.mark.parametrize(
     "change,name",
     [({"margin": 0.0}, "margin"), ({"margin": "mean"}, "margin"), ({"epochs": 0}, "epochs"),
-     ({"lr": -1.0}, "lr"), ({"cold_refresh_every": -2}, "cold_refresh_every")],
+     ({"lr": -1.0}, "lr"), ({"cold_refresh_every": -2}, "cold_refresh_every"),
+     ({"pairs": "random"}, "pairs")],
 )
 def test_bad_settings_name_the_setting(data, change, name):
     ds, _ = data
@@ -152,3 +159,21 @@ def test_siamese_learning_lowers_the_cold_loss_and_pulls_classes_together(data):
     same_learned, diff_learned = class_distances(res.D0)
     assert same_learned < same_grid
     assert same_learned / diff_learned < same_grid / diff_grid
+
+
+def test_balanced_pairs_are_half_same_class_where_permutation_pairs_are_rare():
+    labels = np.repeat(np.arange(30), 10)  # SHREC'11 split 10: 30 classes x 10 shapes
+    same = lambda p: float(np.mean(labels[p[:, 0]] == labels[p[:, 1]]))  # noqa: E731
+    rng = np.random.default_rng(0)
+    perm = np.concatenate([epoch_pairs(len(labels), rng) for _ in range(20)])
+    bal = np.concatenate([balanced_epoch_pairs(labels, rng) for _ in range(20)])
+    assert same(perm) < 0.1  # ~ 9/299
+    assert 0.5 <= same(bal) < 0.55  # every second pair, plus the permutation's own
+    assert (bal[:, 0] != bal[:, 1]).all() and len(bal) == 20 * 150
+
+
+def test_balanced_pairing_trains(data):
+    ds, _ = data
+    res = learn_metric(ds.split("train"), dataclasses.replace(CFG, pairs="balanced", epochs=2))
+    assert len(res.history) == 3 and np.isfinite(res.history[-1].train_loss_warm)
+    assert res.config["pairs"] == "balanced"

@@ -53,6 +53,9 @@ def build_cell_config(conf: dict, out_dir: str | None = None) -> CellConfig:
             margin_shapes=int(ml["margin_shapes"]), lr=float(ml["lr"]),
             pairs_per_step=int(ml["pairs_per_step"]), val_pairs=int(ml["val_pairs"]),
             cold_refresh_every=int(ml["cold_refresh_every"]), grid=grid["init"],
+            # not in conf/metric_learning/siamese.yaml, so that adding it changed no config
+            # hash: +metric_learning.pairs=balanced
+            pairs=str(ml.get("pairs", "permutation")),
             n_iter=int(solver["n_iter_warm"]), store_dtype=solver["store_dtype"],
         ),
         classifier=ClassifierConfig(

@@ -40,6 +40,9 @@ from gwcnn_repro.gw import MetricAlignment
 
 log = logging.getLogger(__name__)
 
+#: How each epoch pairs the training shapes (MetricLearningConfig.pairs).
+PAIRINGS = ("permutation", "balanced")
+
 
 class ConfigError(GWCNNError):
     """A training setting is invalid; the message names the setting."""
@@ -61,6 +64,11 @@ class MetricLearningConfig:
         val_pairs: size of the fixed subset of training pairs scored on cold maps each epoch
             (half same-class, half different-class, drawn once from ``seed``).
         cold_refresh_every: drop the warm store every k epochs (0: never).
+        pairs: "permutation" (§4: consecutive shapes of a random permutation; with C classes
+            about 1/C of the pairs are same-class, so the loss is dominated by the hinge of
+            different-class pairs) or "balanced" (every second pair's partner is replaced by a
+            random shape of the first one's class: half the pairs same-class, as in the cold
+            validation pairs that select D0).
         grid_size, grid, alpha, n_iter, n_iter_cold: the layer's (paper: 32, distorted, 0.005,
             5, 50).
         store_dtype: dtype of the warm-start store.
@@ -76,6 +84,7 @@ class MetricLearningConfig:
     pairs_per_step: int = 8
     val_pairs: int = 32
     cold_refresh_every: int = 0
+    pairs: str = "permutation"
     grid_size: int = 32
     grid: str = "distorted"
     alpha: float = 0.005
@@ -108,6 +117,9 @@ class MetricLearningConfig:
             )
         if not self.alpha > 0:
             raise ConfigError(f"metric_learning.alpha must be > 0, got {self.alpha!r}")
+        if self.pairs not in PAIRINGS:
+            raise ConfigError(f"metric_learning.pairs must be one of {PAIRINGS}, got "
+                              f"{self.pairs!r}")
 
 
 @dataclass
@@ -187,6 +199,20 @@ def epoch_pairs(n: int, rng: np.random.Generator) -> np.ndarray:
     """(n//2, 2) consecutive elements of a random permutation (§4); an odd one out rests."""
     perm = rng.permutation(n)
     return perm[: 2 * (n // 2)].reshape(-1, 2)
+
+
+def balanced_epoch_pairs(labels: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """:func:`epoch_pairs`, with every second pair's partner replaced by a random other shape
+    of the first shape's class (where the class has one): about half the pairs same-class."""
+    pairs = epoch_pairs(len(labels), rng)
+    by_class = {c: np.flatnonzero(labels == c) for c in np.unique(labels)}
+    for k in range(1, len(pairs), 2):
+        i = pairs[k, 0]
+        mates = by_class[labels[i]]
+        mates = mates[mates != i]
+        if len(mates):
+            pairs[k, 1] = mates[rng.integers(len(mates))]
+    return pairs
 
 
 def validation_pairs(labels: np.ndarray, n_pairs: int, rng: np.random.Generator) -> np.ndarray:
@@ -331,7 +357,8 @@ def learn_metric(train: ShapeDataset, cfg: MetricLearningConfig) -> MetricLearni
         if cfg.cold_refresh_every and epoch > 1 and (epoch - 1) % cfg.cold_refresh_every == 0:
             layer.reset_warm_starts()
         layer.reset_stats()
-        pairs = epoch_pairs(len(train), rng)
+        pairs = (balanced_epoch_pairs(labels, rng) if cfg.pairs == "balanced"
+                 else epoch_pairs(len(train), rng))
         losses, gw_s = [], 0.0
         for s in range(0, len(pairs), cfg.pairs_per_step):
             step = pairs[s : s + cfg.pairs_per_step]
