@@ -144,6 +144,18 @@ def experiment_id(tracking_uri: str, name: str) -> str:
     return exp.experiment_id
 
 
+def run_id(tracking_uri: str, exp_id: str, name: str) -> str:
+    """The id of the newest run named ``name``."""
+    from mlflow import MlflowClient
+
+    runs = MlflowClient(tracking_uri).search_runs(
+        [exp_id], f"attributes.run_name = '{name}'", order_by=["attributes.start_time DESC"],
+        max_results=1)
+    if not runs:
+        raise SystemExit(f"no run named {name!r} in {tracking_uri}")
+    return runs[0].info.run_id
+
+
 def capture(base: str, exp_id: str, out: Path, dom: Path | None = None,
             window: str = "1400,900") -> str:
     """Screenshot the runs page of ``exp_id`` into ``out`` (and its DOM into ``dom``); one
@@ -169,6 +181,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, required=True, help="the PNG to write")
     ap.add_argument("--dom", type=Path, help="also write the rendered DOM here")
     ap.add_argument("--window-size", default="1400,900")
+    ap.add_argument("--run", help="also screenshot this child run's page (its run name, e.g. "
+                    "split10_learned/seed0) into OUT with the suffix _run")
     args = ap.parse_args(argv)
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
     if args.server:
@@ -181,6 +195,13 @@ def main(argv: list[str] | None = None) -> None:
             t0 = time.perf_counter()
             capture(srv["url"], exp_id, args.out, args.dom, args.window_size)
             print(f"chromium: {time.perf_counter() - t0:.1f} s")
+            if args.run:
+                run_out = args.out.with_name(args.out.stem + "_run" + args.out.suffix)
+                rid = run_id(args.tracking_uri, exp_id, args.run)
+                url = f"{runs_url(srv['url'], exp_id)}/{rid}"
+                chromium(url, f"--screenshot={run_out.absolute()}",
+                         f"--window-size={args.window_size}")
+                print(f"wrote {run_out}")
     print(f"wrote {args.out}")
 
 
