@@ -68,3 +68,14 @@ def test_every_cell_of_the_paper_is_in_a_table():
     assert {r.table for r in ROWS} == set(TITLES)
     assert tables_of_cell("split10_learned") == [1, 2, 3]
     assert tables_of_cell("modelnet40") == [4]
+
+
+def test_made_by_says_how_the_siamese_stage_ran():
+    cr = _runs("split16_learned", [0.94], [0.92])
+    cr.siamese_epochs, cr.kept_epoch, cr.val_cold, cr.wall_s = [4], [3], [(6.855, 6.505)], [5872.0]
+    md = render_markdown(1, table_rows(1, {"split16_learned": cr}), {"split16_learned": cr})
+    assert ("4 Siamese epochs, kept epoch 3 (a learned D0; cold validation loss 6.86 at the "
+            "initial D0, 6.50 at the kept one); wall time per seed 98 min") in md
+    cr.kept_epoch = [0]
+    md = render_markdown(1, table_rows(1, {"split16_learned": cr}), {"split16_learned": cr})
+    assert "kept epoch 0 (the initial grid;" in md

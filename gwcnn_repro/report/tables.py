@@ -41,6 +41,12 @@ class CellRuns:
     git_commits: list[str] = field(default_factory=list)
     commands: list[str] = field(default_factory=list)
     last_end: int = 0
+    #: per seed: Siamese epochs run, the kept epoch (0: the initial grid), the cold validation
+    #: loss at the initial and the kept D0, and the run's wall seconds (empty when unknown)
+    siamese_epochs: list[int] = field(default_factory=list)
+    kept_epoch: list[int] = field(default_factory=list)
+    val_cold: list[tuple[float, float]] = field(default_factory=list)
+    wall_s: list[float] = field(default_factory=list)
 
 
 def mean_std(values: list[float]) -> tuple[float, float]:
@@ -85,6 +91,14 @@ def collect(uri: str, experiment: str = "gwcnn", profile: str | None = None
             cr.accuracy.append(run.data.metrics["test_accuracy"])
             cr.map.append(run.data.metrics["test_map"])
             cr.run_ids.append(run.info.run_id)
+            m, par = run.data.metrics, run.data.params
+            if "siamese_best_epoch" in m:
+                cr.siamese_epochs.append(int(par.get("metric_learning.epochs", -1)))
+                cr.kept_epoch.append(int(m["siamese_best_epoch"]))
+                cr.val_cold.append((m.get("siamese_val_cold_initial", math.nan),
+                                    m.get("siamese_val_cold_best", math.nan)))
+            if run.info.end_time and run.info.start_time:
+                cr.wall_s.append((run.info.end_time - run.info.start_time) / 1000)
             cr.last_end = max(cr.last_end, run.info.end_time or 0)
             if t.get("git_commit") and t["git_commit"] not in cr.git_commits:
                 cr.git_commits.append(t["git_commit"])
@@ -188,7 +202,22 @@ def render_markdown(table: int, rows: list[dict], cells: dict[str, CellRuns]) ->
                      f"`{c.settings_hash}`, commit {', '.join(f'`{g}`' for g in c.git_commits)}")
         for cmd in c.commands:
             lines.append(f"  - command: `{cmd}`")
+        how = _how_it_ran(c)
+        if how:
+            lines.append(f"  - {how}")
     return "\n".join(lines) + "\n"
+
+
+def _how_it_ran(c: CellRuns) -> str:
+    """Siamese epochs, the kept epoch and its cold validation loss, wall time per seed."""
+    parts = []
+    for ep, kept, (v0, vk) in zip(c.siamese_epochs, c.kept_epoch, c.val_cold, strict=False):
+        what = "the initial grid" if kept == 0 else "a learned D0"
+        parts.append(f"{ep} Siamese epochs, kept epoch {kept} ({what}; cold validation loss "
+                     f"{v0:.2f} at the initial D0, {vk:.2f} at the kept one)")
+    if c.wall_s:
+        parts.append("wall time per seed " + ", ".join(f"{w / 60:.0f} min" for w in c.wall_s))
+    return "; ".join(parts)
 
 
 def render_csv(rows: list[dict]) -> str:
