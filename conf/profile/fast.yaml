@@ -2,6 +2,7 @@
 # Tables 1-3 on the real SHREC'11 in about 2 h on 2 CPU cores (n = 500, 4 Siamese epochs, 1 seed).
 #   GWCNN_DATA=../shared/data gwcnn-run -m experiment=shrec profile=fast   (all three tables)
 #   GWCNN_DATA=../shared/data gwcnn-run -m experiment=table3 profile=fast  (one at a time)
+#   ... profile.siamese_epochs=2                                          (the T3 rows below)
 #
 # Where it departs from the paper, and why:
 # - n = 500 points (paper ~1000), 4 Siamese epochs (100), 100 classifier epochs (200), 1 seed
@@ -13,13 +14,15 @@
 #   kept the initial grid (reports/shrec_tables.md). Refreshed epochs train the maps that are
 #   evaluated; an epoch costs ~2.4x a warm one, hence 4 epochs instead of 8.
 #
-# Estimate (wall seconds on the whole 2-core machine; at n = 500 a cold 50-iteration solve is
-# 0.44 s/shape and its 5-iteration backward 0.08 s): split-10 learned cell: auto margin 28 s,
-# 4 cold epochs x 300 x 0.52 s = 620 s, 5 cold validations x 32 x 0.44 s = 70 s, maps at the
-# kept D0 264 s, classifier 20 s: ~1,000 s; the split-16 cell ~1,400 s; four split-10 learned
-# cells (GC+CF+WKS geodesic and Euclidean, GC+CF, GC) ~4,000 s; the fixed-grid cells reuse
-# cached maps (~100 s, most of it the D4 row's 8x images). Preprocessing is cached once for all.
-# Total ~5,500 s ~ 1.5 h for seed 0 with the two joblib workers busy.
+# Measured (reports/table1-3.md, 2026-12-15; one torch thread per job, two jobs at a time, the
+# first 45 min shared with other work): the whole of Tables 1-3 took 1 h 46 min of wall time:
+#   split16_learned 98 min (4 epochs of 480 shapes ~17 min each, then 600 cold maps at the
+#   kept D0, 16 min); split10_learned 55 min (4 epochs of 300 ~12 min each; kept the initial
+#   grid, so its maps were cached); split10_euclidean 59 min, split10_gc_cf 32 min, split10_gc
+#   24 min, all three with profile.siamese_epochs=2 (the time left in the session: +~25 min each
+#   for 4); split10_augmented 7 min (the D4 row's 8x images), split10_distorted 1 min (cached
+#   maps); the no-map baselines under 1 min. A cold solve at n = 500 measured ~1.5 s/shape on
+#   one thread under that load (0.44 s on an idle machine with two threads).
 profile:
   name: fast
   n_seeds: 1
