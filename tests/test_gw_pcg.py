@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from test_gw_solver import rand_measure, rand_metric
 
 from gwcnn_repro.gw import _implicit, gw_solve, make_grid_metric
 from gwcnn_repro.gw._implicit import _pcg
@@ -17,19 +18,6 @@ FLOAT64_PCG_VS_DIRECT_RTOL = 1e-9
 # the PCG gradient may be at most twice as far from the float64 one as the direct gradient,
 # plus 1e-5 of its norm.
 FLOAT32_ERROR_FACTOR, FLOAT32_ERROR_FLOOR = 2.0, 1e-5
-
-
-def rand_metric(n: int, dim: int, seed: int, dtype=torch.float64) -> torch.Tensor:
-    g = torch.Generator().manual_seed(seed)
-    X = torch.rand(n, dim, generator=g, dtype=torch.float64)
-    D = torch.cdist(X, X)
-    return (D / D.max()).to(dtype)
-
-
-def rand_measure(n: int, seed: int, dtype=torch.float64) -> torch.Tensor:
-    g = torch.Generator().manual_seed(seed)
-    mu = torch.rand(n, generator=g, dtype=torch.float64) + 0.3
-    return (mu / mu.sum()).to(dtype)
 
 
 def grads(D0, D, mu0, mu, w, mask=None, **kw):

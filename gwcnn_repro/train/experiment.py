@@ -400,12 +400,16 @@ def run_cell(cfg: CellConfig) -> CellResult:
     if out is not None:
         res.artifacts.update(_write_artifacts(out, cfg, res, images, labels, te, D0_grid, D0,
                                               data, settings))
-        (out / "metrics.json").write_text(json.dumps(
-            {"metrics": res.metrics, "timings": res.timings, "skipped": res.skipped},
-            indent=2))
-        res.artifacts["metrics"] = str(out / "metrics.json")
+        _write_metrics(out, res)
     res.timings["total_s"] = time.perf_counter() - t_start
     return res
+
+
+def _write_metrics(out: Path, res: CellResult) -> None:
+    """``metrics.json``: the cell's metrics, timings and skipped shapes."""
+    (out / "metrics.json").write_text(json.dumps(
+        {"metrics": res.metrics, "timings": res.timings, "skipped": res.skipped}, indent=2))
+    res.artifacts["metrics"] = str(out / "metrics.json")
 
 
 def _run_histogram_cell(cfg: CellConfig, res: CellResult, data: ChannelSubset,
@@ -432,10 +436,7 @@ def _run_histogram_cell(cfg: CellConfig, res: CellResult, data: ChannelSubset,
         res.artifacts["confusion"] = str(plot_confusion(
             res.confusion, names, out / "confusion.png",
             title=f"no-map baseline, split {cfg.split}: accuracy {100 * b.accuracy:.1f} %"))
-        (out / "metrics.json").write_text(json.dumps(
-            {"metrics": res.metrics, "timings": res.timings, "skipped": res.skipped},
-            indent=2))
-        res.artifacts["metrics"] = str(out / "metrics.json")
+        _write_metrics(out, res)
     res.timings["total_s"] = time.perf_counter() - t_start
     return res
 
