@@ -20,6 +20,17 @@ FLOAT64_PCG_VS_DIRECT_RTOL = 1e-9
 FLOAT32_ERROR_FACTOR, FLOAT32_ERROR_FLOOR = 2.0, 1e-5
 
 
+@pytest.fixture(autouse=True)
+def pcg_on(monkeypatch):
+    """The path is off by default (_implicit.PCG_ENABLED); these tests switch it on."""
+    monkeypatch.setattr(_implicit, "PCG_ENABLED", True)
+
+
+def test_pcg_is_off_by_default(monkeypatch):
+    monkeypatch.undo()
+    assert _implicit.PCG_ENABLED is False
+
+
 def grads(D0, D, mu0, mu, w, mask=None, **kw):
     D0 = D0.clone().requires_grad_()
     D = D.clone().requires_grad_()

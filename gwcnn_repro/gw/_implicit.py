@@ -20,6 +20,7 @@ ones, which touch S only through two (M,N) matrix-vector products per iteration.
 (n = 1000, 32x32 grid, cond(S) ~ 4e3) CG met its tolerance in 1–2 iterations, and the solution
 differed from a fresh Cholesky solve by 1.7e-5 relative, the float32 direct solve's own error.
 A system that CG does not solve within ``PCG_MAX_ITER`` falls back to the direct solve.
+In Siamese training that happened on every system, so the path is off (``PCG_ENABLED``).
 """
 
 from __future__ import annotations
@@ -30,6 +31,12 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+#: Off by default. In Siamese training (D0 changing each step, warm starts from the previous
+#: epoch), CG missed its float32 tolerance on every system and fell back (16 of 16 on SHREC'11
+#: at n = 1000), so a warm step cost 0.623 s/shape against 0.347 s with the direct solve
+#: (same run, /tmp A/B of 2 x 16 shapes). It met the tolerance in 1 iteration only on
+#: converged cold solves at a fixed D0. Kept, tested, for a better stopping rule later.
+PCG_ENABLED = False
 #: CG iterations allowed on a preconditioned system before the direct solve takes over.
 PCG_MAX_ITER = 25
 #: CG stops at this relative residual ‖r − S·z‖/‖r‖, in units of the solve dtype's machine
@@ -199,7 +206,7 @@ def sinkhorn_implicit_vjp(
             return _chol_solve(S, r)
 
     z = None
-    if precond is not None:
+    if precond is not None and PCG_ENABLED:
         z = _pcg(matvec, r, precond.L, rtol, PCG_MAX_ITER)
         if z is None:
             SOLVE_STATS.fallback += 1
