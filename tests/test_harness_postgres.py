@@ -6,7 +6,6 @@ user (`runuser`), in a temporary directory owned by it; otherwise as the current
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import pwd
 import shutil
@@ -17,23 +16,14 @@ import time
 from pathlib import Path
 
 import pytest
+from test_harness_ui import ui  # scripts/ui_screenshot.py: free_port, mlflow_server
 
 pytestmark = pytest.mark.slow
 
-ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 PG_BIN = Path("/usr/lib/postgresql/15/bin")  # Debian's postgresql-15 (dpkg -L postgresql-15)
 
 
-def _ui_module():
-    path = ROOT / "scripts" / "ui_screenshot.py"
-    spec = importlib.util.spec_from_file_location("ui_screenshot", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-ui = _ui_module()
 
 
 def _pg_bin() -> Path | None:

@@ -320,7 +320,7 @@ def run_cell(cfg: CellConfig) -> CellResult:
     data = ChannelSubset(ds, channels)
     train = data.split("train")
     if cfg.method == "histogram":
-        return _run_histogram_cell(cfg, res, data, names, out, t_start)
+        return _run_histogram_cell(cfg, res, data, train, names, out, t_start)
 
     D0_grid = make_grid_metric(cfg.grid_size, "regular" if cfg.grid == "regular" else "distorted")
     if cfg.grid == "learned":
@@ -413,7 +413,8 @@ def _write_metrics(out: Path, res: CellResult) -> None:
 
 
 def _run_histogram_cell(cfg: CellConfig, res: CellResult, data: ChannelSubset,
-                        names: list[str], out: Path | None, t_start: float) -> CellResult:
+                        train: ChannelSubset, names: list[str], out: Path | None,
+                        t_start: float) -> CellResult:
     """The no-map baseline on the cell's data: the same shapes, splits and normalised
     descriptors as the GWCNN cells, but no Γ; the standardised histogram vectors stand in for
     the CNN's penultimate layer in the retrieval mAP."""
@@ -421,15 +422,14 @@ def _run_histogram_cell(cfg: CellConfig, res: CellResult, data: ChannelSubset,
     from gwcnn_repro.evaluation import confusion_matrix, plot_confusion
 
     t0 = time.perf_counter()
-    b = run_histogram_baseline(data.split("train"), data.split(cfg.eval_split),
+    b = run_histogram_baseline(train, data.split(cfg.eval_split),
                                bins=cfg.baseline_bins, C=cfg.baseline_C, seed=cfg.seed,
                                progress=cfg.progress)
     res.timings["baseline_s"] = time.perf_counter() - t0
     res.confusion = confusion_matrix(b.predictions, b.labels, len(names))
-    train_labels = data.split("train").labels
     res.metrics.update(
         test_accuracy=float(b.accuracy), test_map=float(b.retrieval_map),
-        n_train=int(len(train_labels)), n_test=int(len(b.labels)),
+        n_train=int(len(train.labels)), n_test=int(len(b.labels)),
         n_skipped=len(res.skipped), histogram_features=int(b.model.n_features),
     )
     if out is not None:
