@@ -37,9 +37,10 @@ def bench_train(args) -> str:
     train = ds.split("train")
     cfg = MetricLearningConfig(
         epochs=args.epochs, margin=50.0, grid_size=args.grid, pairs_per_step=args.pairs,
-        val_pairs=args.val_pairs, device=args.device,
+        val_pairs=args.val_pairs, device=args.device, store_backing=args.store,
     )
     res = learn_metric(train, cfg)
+    rss_siamese = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     h = res.history
     C = int(ds.labels.max()) + 1
     imgs = torch.randn(len(train), 3, args.grid, args.grid)
@@ -77,6 +78,10 @@ def bench_train(args) -> str:
                  f"{len(train)} images of 3x{args.grid}x{args.grid}"))
     if ft_row:
         rows.append(ft_row)
+    store_mb = len(train) * args.grid**2 * args.n * 2 / 2**20  # float16 Γ, (M,n) each
+    rows.append(("peak RSS after the Siamese stage", f"{rss_siamese:.0f} MiB",
+                 f"warm-start store on {args.store}: {len(train)} float16 maps of "
+                 f"{args.grid**2}x{args.n}, {store_mb:.0f} MiB in all"))
     rows.append(("peak RSS of the whole run", f"{rss:.0f} MiB", ""))
     lines = [
         f"SHREC'11 split {args.split}: {len(train)} training shapes, n={args.n}, "
@@ -162,6 +167,8 @@ def add_parser(sub) -> None:
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--finetune", action="store_true",
                    help="also time end-to-end fine-tuning of the CNN and D0 through the layer")
+    p.add_argument("--store", choices=("disk", "memory"), default="disk",
+                   help="where the warm-start store keeps Γ (metric_learning.store_backing)")
     p.add_argument("--report", default=None)
 
 

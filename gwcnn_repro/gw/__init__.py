@@ -6,7 +6,8 @@ Public API:
   implicit backward (or the unrolled reference); :class:`GWSolution`, :class:`WarmStart`.
 - :mod:`gwcnn_repro.gw.grid`: grid metrics (regular, distorted), D4, :class:`LearnableMetric`.
 - :class:`MetricAlignment`: the nn.Module of paper Fig. 5; :class:`WarmStartStore`, its
-  per-shape warm starts keyed by a fingerprint of the problem.
+  per-shape warm starts keyed by a fingerprint of the problem (:class:`DiskWarmStartStore`
+  keeps them in files).
 - :func:`gw_alg1_reference`: a slow numpy transcription of Alg. 1, the test oracle for η < 1.
 """
 
@@ -21,9 +22,10 @@ from gwcnn_repro.gw.grid import (
 )
 from gwcnn_repro.gw.layer import MetricAlignment
 from gwcnn_repro.gw.reference import gw_alg1_reference
-from gwcnn_repro.gw.warm_store import WarmStartStore, tensor_fingerprint
+from gwcnn_repro.gw.warm_store import DiskWarmStartStore, WarmStartStore, tensor_fingerprint
 
 __all__ = [
+    "DiskWarmStartStore",
     "GWSolution",
     "LearnableMetric",
     "MetricAlignment",

@@ -16,7 +16,7 @@ from torch import Tensor, nn
 from gwcnn_repro.errors import GWInputError
 from gwcnn_repro.gw._solver import Backward, GWSolution, WarmStart, gw_solve
 from gwcnn_repro.gw.grid import LearnableMetric, images_from_cells, make_grid_metric
-from gwcnn_repro.gw.warm_store import WarmStartStore, tensor_fingerprint
+from gwcnn_repro.gw.warm_store import make_store, tensor_fingerprint
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +53,10 @@ class MetricAlignment(nn.Module):
         alpha_x, alpha_y: grid distortion factors (paper: 1.1, 1.2).
         metric: share this :class:`LearnableMetric` (and then grid, grid_size and the
             distortion are taken from it; see :meth:`twin`).
+        store_backing: "memory" (default) keeps the stored Γ in RAM; "disk" writes each to a
+            file (:class:`~gwcnn_repro.gw.warm_store.DiskWarmStartStore`), so a long training
+            run holds O(batch) maps. Identical values either way.
+        store_dir: parent folder of a disk store's temporary files (default: ``$TMPDIR``).
 
     Attributes:
         stats: counts since construction (or :meth:`reset_stats`): ``solves`` (shapes solved),
@@ -79,6 +83,8 @@ class MetricAlignment(nn.Module):
         alpha_x: float = 1.1,
         alpha_y: float = 1.2,
         metric: LearnableMetric | None = None,
+        store_backing: str = "memory",
+        store_dir: str | None = None,
     ):
         super().__init__()
         if cold_grad not in ("last", "all"):
@@ -109,7 +115,7 @@ class MetricAlignment(nn.Module):
         self._settings_tag = (
             f"k={grid_size};grid={grid};ax={alpha_x};ay={alpha_y};alpha={alpha};eta={eta}"
         )
-        self.store = WarmStartStore(dtype, metric.W.device)
+        self.store = make_store(store_backing, dtype, metric.W.device, store_dir)
         self._owns_store = True
         self.stats: Counter[str] = Counter()
         self.last_solutions: list[GWSolution] = []

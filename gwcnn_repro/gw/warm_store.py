@@ -13,9 +13,15 @@ Measured before fingerprints: such stale starts were accepted silently and left 
 from __future__ import annotations
 
 import hashlib
+import os
+import shutil
+import tempfile
+import weakref
 from collections.abc import Callable, Hashable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -152,3 +158,114 @@ class WarmStartStore:
             e.gamma.numel() * e.gamma.element_size() + e.G.numel() * e.G.element_size()
             for e in self._entries.values()
         )
+
+
+STORE_BACKINGS = ("memory", "disk")
+
+
+class DiskWarmStartStore(WarmStartStore):
+    """A :class:`WarmStartStore` whose Γ entries live in files, so the process holds none of them.
+
+    Why: at n = 1000 and M = 1024 a float16 Γ is 2 MB, so the in-memory store of SHREC'11 split
+    16 (480 training shapes) is 0.98 GB and that of ModelNet40 (9,843) 20 GB; the training
+    process should hold O(batch) maps (issue 7's ≤ 2.5 GB and issue 10's ≤ 4 GB peak RSS).
+    Each entry is one raw file ``<slot>.bin`` of Γ's bytes in the store's dtype, written at
+    :meth:`put` and read back at :meth:`lookup`; reads come from the OS page cache, which is not
+    part of the process's RSS. The column potentials G (n float32, 4 kB a shape) and the
+    fingerprints stay in memory. The values are bit-identical to the in-memory store's (the same
+    cast to ``dtype``; tested), so switching the backing never changes a result.
+
+    Args:
+        dtype, device: as for :class:`WarmStartStore`; looked-up entries are moved to ``device``.
+        directory: parent folder of the store's private temporary folder (default: the system's
+            temp folder, ``$TMPDIR``). The folder is deleted when the store is garbage-collected
+            or the interpreter exits.
+    """
+
+    def __init__(
+        self,
+        dtype: torch.dtype = torch.float16,
+        device: torch.device | str = "cpu",
+        directory: str | os.PathLike | None = None,
+    ):
+        super().__init__(dtype, device)
+        if directory is not None:
+            Path(directory).mkdir(parents=True, exist_ok=True)
+        self.directory = Path(tempfile.mkdtemp(prefix="gwcnn-warm-", dir=directory))
+        self._finalizer = weakref.finalize(self, shutil.rmtree, str(self.directory), True)
+        self._slots: dict[Hashable, int] = {}
+        self._shapes: dict[Hashable, tuple[int, int]] = {}
+
+    def _path(self, shape_id: Hashable) -> Path:
+        return self.directory / f"{self._slots[shape_id]}.bin"
+
+    def _read(self, shape_id: Hashable) -> Tensor:
+        raw = np.fromfile(self._path(shape_id), dtype=np.uint8)
+        gamma = torch.from_numpy(raw).view(self.dtype).reshape(self._shapes[shape_id])
+        return gamma.to(self.device)
+
+    def clear(self) -> None:
+        for sid in list(self._slots):
+            self._path(sid).unlink(missing_ok=True)
+        self._entries.clear()
+        self._slots.clear()
+        self._shapes.clear()
+
+    def lookup(self, shape_id: Hashable, fingerprint: str, n_points: int) -> WarmEntry | None:
+        e = super().lookup(shape_id, fingerprint, n_points)
+        return None if e is None else WarmEntry(e.fingerprint, self._read(shape_id), e.G)
+
+    def put(self, shape_id: Hashable, fingerprint: str, gamma: Tensor, G: Tensor) -> None:
+        g = gamma.detach().to("cpu", self.dtype).contiguous()
+        if shape_id not in self._slots:
+            self._slots[shape_id] = len(self._slots)
+        g.view(torch.uint8).numpy().tofile(self._path(shape_id))
+        self._shapes[shape_id] = tuple(g.shape)
+        # The entry keeps an empty placeholder for Γ with the right column count for lookup's
+        # point-count check; the bytes are on disk.
+        placeholder = torch.empty(0, g.shape[1], dtype=self.dtype)
+        self._entries[shape_id] = WarmEntry(
+            fingerprint, placeholder, G.detach().to(self.device, torch.float32)
+        )
+
+    def apply(self, fn: Callable[[Tensor], Tensor]) -> None:
+        for e in self._entries.values():
+            e.G = fn(e.G).to(torch.float32)
+        self.device = fn(torch.empty(0, device=self.device)).device
+
+    def state_dict(self) -> dict:
+        """As :meth:`WarmStartStore.state_dict`; this reads every Γ into memory."""
+        state = super().state_dict()
+        state["gammas"] = [self._read(i) for i in self._entries]
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        plain = WarmStartStore(self.dtype, self.device)
+        plain.load_state_dict(state)  # validates
+        self.clear()
+        for sid, e in plain._entries.items():
+            self.put(sid, e.fingerprint, e.gamma, e.G)
+
+    def nbytes(self) -> int:
+        """Bytes held in memory (the potentials); :meth:`disk_bytes` counts the files."""
+        return sum(e.G.numel() * e.G.element_size() for e in self._entries.values())
+
+    def disk_bytes(self) -> int:
+        return sum(
+            int(np.prod(s)) * torch.empty(0, dtype=self.dtype).element_size()
+            for s in self._shapes.values()
+        )
+
+
+def make_store(
+    backing: str = "memory",
+    dtype: torch.dtype = torch.float16,
+    device: torch.device | str = "cpu",
+    directory: str | os.PathLike | None = None,
+) -> WarmStartStore:
+    """A warm-start store with the named backing ("memory" or "disk", see STORE_BACKINGS)."""
+    if backing == "memory":
+        return WarmStartStore(dtype, device)
+    if backing == "disk":
+        return DiskWarmStartStore(dtype, device, directory)
+    raise GWInputError(f"store backing must be one of {STORE_BACKINGS}, got {backing!r}")

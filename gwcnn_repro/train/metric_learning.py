@@ -37,6 +37,7 @@ from tqdm.auto import tqdm
 from gwcnn_repro.data.dataset import ShapeBatch, ShapeDataset, collate_shapes
 from gwcnn_repro.errors import GWCNNError
 from gwcnn_repro.gw import MetricAlignment
+from gwcnn_repro.gw.warm_store import STORE_BACKINGS
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +73,10 @@ class MetricLearningConfig:
         grid_size, grid, alpha, n_iter, n_iter_cold: the layer's (paper: 32, distorted, 0.005,
             5, 50).
         store_dtype: dtype of the warm-start store.
+        store_backing: "disk" (default) or "memory": where the warm-start store keeps Γ. On
+            disk the process holds none of the maps (2 MB a shape at n = 1000): measured on
+            SHREC'11 split 16 at n = 1000 (``reports/train_benchmark.md``). Never changes a result.
+        store_dir: parent folder of the disk store's temporary files (default ``$TMPDIR``).
         seed: seeds the pairings, the validation subset and the initialisation.
         device: "cpu" or "cuda".
         progress: show tqdm bars.
@@ -91,6 +96,8 @@ class MetricLearningConfig:
     n_iter: int = 5
     n_iter_cold: int = 50
     store_dtype: str = "float16"
+    store_backing: str = "disk"
+    store_dir: str | None = None
     seed: int = 0
     device: str = "cpu"
     progress: bool = True
@@ -117,6 +124,9 @@ class MetricLearningConfig:
             )
         if not self.alpha > 0:
             raise ConfigError(f"metric_learning.alpha must be > 0, got {self.alpha!r}")
+        if self.store_backing not in STORE_BACKINGS:
+            raise ConfigError(f"metric_learning.store_backing must be one of {STORE_BACKINGS}, "
+                              f"got {self.store_backing!r}")
         if self.pairs not in PAIRINGS:
             raise ConfigError(f"metric_learning.pairs must be one of {PAIRINGS}, got "
                               f"{self.pairs!r}")
@@ -246,6 +256,8 @@ def _layer(cfg: MetricLearningConfig, device: torch.device) -> MetricAlignment:
         n_iter=cfg.n_iter,
         n_iter_cold=cfg.n_iter_cold,
         store_dtype=cfg.store_dtype,
+        store_backing=cfg.store_backing,
+        store_dir=cfg.store_dir,
     ).to(device)
 
 
