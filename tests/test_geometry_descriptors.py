@@ -251,14 +251,56 @@ def test_absolute_curvature_of_sphere_and_vs_meshlab(icosphere, ellipsoid):
     r = 2.0
     s = icosphere(3, r)
     diag = np.linalg.norm(np.ptp(s.vertices, axis=0))
-    assert np.median(absolute_curvature(s)) == pytest.approx(2.0 / r * diag, rel=GC_MEDIAN_RTOL)
+    logged = absolute_curvature(s)  # log1p of the scale-free |k1| + |k2|
+    assert np.median(np.expm1(logged)) == pytest.approx(2.0 / r * diag, rel=GC_MEDIAN_RTOL)
+    # d log1p(x) = dx / (1 + x) <= dx / x: the raw relative tolerance bounds the log's error.
+    assert np.median(logged) == pytest.approx(np.log1p(2.0 / r * diag), abs=GC_MEDIAN_RTOL)
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=ellipsoid.vertices, face_matrix=ellipsoid.faces))
     ms.compute_scalar_by_discrete_curvature_per_vertex(curvaturetype="ABS Curvature")
     ref = ms.current_mesh().vertex_scalar_array()
-    ours = absolute_curvature(ellipsoid) / np.linalg.norm(np.ptp(ellipsoid.vertices, axis=0))
+    # MeshLab gives the raw |k1| + |k2|: undo our log and diagonal scaling to compare.
+    ours = np.expm1(absolute_curvature(ellipsoid)) / np.linalg.norm(
+        np.ptp(ellipsoid.vertices, axis=0)
+    )
     assert np.median(np.abs(ours / ref - 1.0)) < ABS_CURV_MEDIAN_RTOL
     assert np.corrcoef(ours, ref)[0, 1] > ABS_CURV_MIN_CORR
+
+
+# Raw crease curvature is ~ dihedral angle / edge length: one midpoint subdivision halves the
+# edges, so it doubles (measured 19.6 -> 39.2 on the cube's edges, 2.000x), and its log1p grows by
+# about log 2 (measured 0.669). 5 % / 0.05 leave room for the corners' slightly uneven rings.
+CREASE_REFINE_RTOL = 0.05
+
+
+def _subdivided_cube(levels: int):
+    import trimesh
+
+    tm = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    for _ in range(levels):
+        tm = tm.subdivide()
+    mesh = clean_mesh(tm.vertices, tm.faces, f"cube{levels}")
+    on_sides = np.isclose(np.abs(mesh.vertices), 0.5).sum(axis=1)  # 1 face, 2 edge, 3 corner
+    return mesh, on_sides
+
+
+def test_absolute_curvature_is_log_scaled_and_ordered_on_a_cube():
+    coarse, fine = {}, {}
+    for levels, out in ((3, coarse), (4, fine)):
+        mesh, on_sides = _subdivided_cube(levels)
+        a = absolute_curvature(mesh)
+        kinds = ((1, "face"), (2, "edge"), (3, "corner"))
+        out.update({kind: a[on_sides == c] for c, kind in kinds})
+        np.testing.assert_allclose(out["face"], 0.0, atol=1e-9)  # flat: log1p(0) = 0
+        # faces < crease edges < corners, with no overlap
+        assert out["face"].max() < out["edge"].min() <= out["edge"].max() < out["corner"].min()
+    # The raw value doubles under refinement, the logged one only moves by log 2.
+    ratio = np.expm1(fine["edge"]).mean() / np.expm1(coarse["edge"]).mean()
+    assert ratio == pytest.approx(2.0, rel=CREASE_REFINE_RTOL)
+    step = fine["edge"].mean() - coarse["edge"].mean()
+    assert step == pytest.approx(np.log(2.0), abs=CREASE_REFINE_RTOL * 2)
+    # So the crease values stay within a few units of the flat ones at both resolutions.
+    assert fine["corner"].max() < 5.0
 
 
 def test_shape_diameter_is_scale_free_and_bounded(icosphere):

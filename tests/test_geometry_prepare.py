@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from gwcnn_repro.errors import MeshError, SettingError
@@ -94,8 +95,10 @@ def test_point_cloud_mesh(small_mesh):
     cloud = clean_mesh(small_mesh.vertices, np.zeros((0, 3), dtype=np.int64), "cloud")
     shape = prepare_shape(cloud, n_points=80, features=("wks", "pca", "height", "dhist"))
     _check_prepared(shape, 80, 10)
-    np.testing.assert_allclose(shape.mu, 1.0 / 80)
-    with pytest.raises(ValueError, match="needs a triangle mesh"):
+    # mu: each sample's share of the V input points (their nearest sample), not uniform.
+    nearest = cKDTree(shape.points).query(normalize_frame(cloud)[0].vertices)[1]
+    np.testing.assert_allclose(shape.mu, np.bincount(nearest, minlength=80) / len(cloud.vertices))
+    with pytest.raises(MeshError, match=r"cloud: features \['gc'\] need a triangle mesh"):
         prepare_shape(cloud, n_points=80, features=("gc",))
 
 

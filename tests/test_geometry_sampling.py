@@ -130,11 +130,16 @@ def test_same_seed_same_output_different_seed_different_sample(torus):
     assert not np.allclose(np.sort(a.points, axis=0), np.sort(c.points, axis=0))
 
 
-def test_point_cloud_sampling_uniform_mu_subset():
+def test_point_cloud_sampling_mu_is_the_share_of_input_points():
     cloud = np.random.default_rng(0).normal(size=(600, 3))
     pc = clean_mesh(cloud, np.zeros((0, 3), dtype=np.int64), "cloud")
     s = sample_surface_points(pc, 100, seed=0)
-    np.testing.assert_allclose(s.mu, 1.0 / 100)
+    # mu: the fraction of the 600 input points whose nearest sample each one is.
+    nearest = cKDTree(s.points).query(cloud)[1]
+    np.testing.assert_array_equal(s.mu, np.bincount(nearest, minlength=100) / 600)
+    assert s.mu.sum() == pytest.approx(1.0, abs=1e-12)
+    assert s.mu.min() >= 1.0 / 600  # each sample is its own nearest
+    assert s.mu.std() > 0.1 / 100  # a Gaussian blob is not uniform: the mu differ
     np.testing.assert_array_equal(s.points, cloud[s.vertex_index])
     assert np.unique(s.vertex_index).size == 100
     assert (s.face_index == -1).all()
@@ -152,6 +157,7 @@ def test_all_points_of_a_small_cloud():
     pc = clean_mesh(cloud, np.zeros((0, 3), dtype=np.int64), "small")
     s = sample_surface_points(pc, 50, seed=0)
     assert sorted(s.vertex_index.tolist()) == list(range(50))
+    np.testing.assert_array_equal(s.mu, np.full(50, 1.0 / 50))  # every point a sample: uniform
 
 
 def test_bad_arguments(torus):

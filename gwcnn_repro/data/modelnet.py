@@ -1,6 +1,8 @@
 """ModelNet10/40 (Wu et al. 2015), the paper's §5.2 benchmark.
 
-Layout: ``<root>/<class>/{train,test}/*.off``.
+Layout: ``<root>/<class>/{train,test}/*.off`` (meshes, ModelNet10) or ``*.npy`` (point clouds:
+ModelNet40 as (1024, 3) float16 arrays, ``$GWCNN_DATA/modelnet40_points``). Both suffixes are
+indexed; ``prepare_shape`` reads either.
 
 The official test split is kept as is. Model selection uses stratified k-fold cross-validation
 over the official train split (``fold`` turns one fold's share of it into ``"val"``).
@@ -16,7 +18,8 @@ import numpy as np
 from gwcnn_repro.data.records import ShapeRecord, class_index
 from gwcnn_repro.errors import DatasetError
 
-MODELNET_SUFFIXES = (".off",)
+#: Shape files indexed: OFF meshes and NumPy point clouds (``geometry.load_shape`` reads both).
+MODELNET_SUFFIXES = (".off", ".npy")
 
 
 def index_modelnet(
@@ -72,7 +75,9 @@ def index_modelnet(
                 seen[p.stem] = p
                 records.append(ShapeRecord(str(p), labels[c], c, p.stem, s))
         if len(records) == n_before:
-            raise DatasetError(f"{cdirs[c]}: class folder holds no .off file")
+            raise DatasetError(
+                f"{cdirs[c]}: class folder holds no .off file or .npy point cloud"
+            )
 
     if fold is None:
         return records

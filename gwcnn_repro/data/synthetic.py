@@ -8,17 +8,21 @@ every joint by a random angle (forward kinematics) and moves the rest mesh by li
 skinning with smooth weights, so the poses of a class are near-isometric (geodesics change little,
 straight-line distances a lot) and share vertex order.
 
-``make_synthetic_dataset`` writes the poses in one of two layouts, read like the real data:
+``make_synthetic_dataset`` writes the poses in one of three layouts, read like the real data:
 
 - ``"shrec"``: MeshCNN's SHREC'11 layout, ``<class>/{train,test}/T<id>.obj`` (``index_shrec``);
 - ``"modelnet"``: ModelNet's, ``<class>/{train,test}/<class>_<NNNN>.off`` (``index_modelnet``),
   numbered from 0001 through train then test as in ModelNet. Every even-numbered file carries
   ModelNet's header quirk, the counts fused with the keyword (``OFF490 976 0``), so both header
   forms go through the OFF reader.
+- ``"modelnet_points"``: the same names with ``.npy``, each a (P, 3) float16 point cloud of P
+  area-uniform random points on the pose, centred on their mean and scaled into the unit sphere
+  (largest norm 1), like ``$GWCNN_DATA/modelnet40_points``: the ModelNet40 code path on
+  synthetic data.
 
-Both layouts hold the same poses (pose ``j`` of class ``c`` has the seed ``(seed, c, j)``).
+All layouts hold the same poses (pose ``j`` of class ``c`` has the seed ``(seed, c, j)``).
 
-Shape legend: J joints, B bones, V vertices, F faces.
+Shape legend: J joints, B bones, V vertices, F faces, P points of a cloud.
 """
 
 from __future__ import annotations
@@ -43,7 +47,7 @@ from gwcnn_repro.geometry.types import Mesh
 #: Bump when the generated meshes change; it is written to the dataset manifest.
 SYNTHETIC_VERSION = 1
 #: The folder layouts ``make_synthetic_dataset`` writes.
-LAYOUTS = ("shrec", "modelnet")
+LAYOUTS = ("shrec", "modelnet", "modelnet_points")
 _MANIFEST = "SYNTHETIC.json"
 
 
@@ -427,13 +431,14 @@ def make_synthetic_dataset(
     n_vertices: int = 500,
     overwrite: bool = False,
     layout: str = "shrec",
+    cloud_points: int = 1024,
 ) -> list[ShapeRecord]:
-    """Write a synthetic dataset in the SHREC (MeshCNN) or ModelNet layout and index it.
+    """Write a synthetic dataset in the SHREC (MeshCNN) or a ModelNet layout and index it.
 
     Pose ``j`` of class ``c`` is shape ``T<c * n_per_class + j>`` (``"shrec"``) or
-    ``<class>_<j + 1:04d>`` (``"modelnet"``); the first ``n_train`` poses of a class go to
-    ``train/``, the rest to ``test/``. A ``SYNTHETIC.json`` manifest records the arguments:
-    calling again with the same ones reuses the folder.
+    ``<class>_<j + 1:04d>`` (``"modelnet"``, ``"modelnet_points"``); the first ``n_train`` poses
+    of a class go to ``train/``, the rest to ``test/``. A ``SYNTHETIC.json`` manifest records the
+    arguments: calling again with the same ones reuses the folder.
 
     Args:
         root: output folder (created; must be empty or hold a synthetic dataset).
@@ -443,7 +448,9 @@ def make_synthetic_dataset(
         seed: dataset seed; pose ``j`` of class ``c`` uses the seed ``(seed, c, j)``.
         n_vertices: approximate vertex count of each shape.
         overwrite: replace a folder that holds a different dataset.
-        layout: ``"shrec"`` (OBJ files) or ``"modelnet"`` (OFF files); see the module doc.
+        layout: ``"shrec"`` (OBJ files), ``"modelnet"`` (OFF files) or ``"modelnet_points"``
+            (``.npy`` point clouds); see the module doc.
+        cloud_points: P, points per cloud (``"modelnet_points"`` only; ModelNet40 has 1024).
 
     Returns:
         ``index_shrec(root, split="16")`` or ``index_modelnet(root)`` (the official split) of
@@ -451,6 +458,10 @@ def make_synthetic_dataset(
     """
     if layout not in LAYOUTS:
         raise SettingError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    points_layout = layout == "modelnet_points"
+    if points_layout and (isinstance(cloud_points, bool) or not isinstance(cloud_points, int)
+                          or cloud_points < 1):
+        raise SettingError(f"cloud_points must be a positive integer, got {cloud_points!r}")
     if not 1 <= n_classes <= len(SYNTHETIC_CLASSES):
         raise DatasetError(f"n_classes must be in [1, {len(SYNTHETIC_CLASSES)}], got {n_classes}")
     if not 1 <= n_train < n_per_class:
@@ -460,6 +471,8 @@ def make_synthetic_dataset(
         "version": SYNTHETIC_VERSION, "n_classes": n_classes, "n_per_class": n_per_class,
         "n_train": n_train, "seed": seed, "n_vertices": n_vertices, "layout": layout,
     }
+    if points_layout:  # only here, so the other layouts' manifests stay as they were
+        params["cloud_points"] = cloud_points
     manifest = root / _MANIFEST
     if manifest.exists() and json.loads(manifest.read_text()) == params:
         return _index(root, layout)
@@ -476,12 +489,46 @@ def make_synthetic_dataset(
             split = "train" if j < n_train else "test"
             if layout == "shrec":
                 write_obj(root / name / split / f"T{c * n_per_class + j}.obj", mesh)
+            elif points_layout:
+                cloud_rng = np.random.default_rng([seed, c, j])
+                write_npy(root / name / split / f"{name}_{j + 1:04d}.npy",
+                          sample_point_cloud(mesh, cloud_points, cloud_rng))
             else:
                 number = j + 1
                 write_off(root / name / split / f"{name}_{number:04d}.off", mesh,
                           fused_header=number % 2 == 0)
     _atomic_write_text(manifest, json.dumps(params, indent=1, sort_keys=True))
     return _index(root, layout)
+
+
+def sample_point_cloud(mesh: Mesh, n_points: int, rng: np.random.Generator) -> np.ndarray:
+    """(P, 3) float16 area-uniform random surface points, in the unit sphere like ModelNet40's.
+
+    Centred on their mean and divided by the largest norm (PointNet's normalisation), then
+    rounded to float16 as in ``$GWCNN_DATA/modelnet40_points``.
+    """
+    v, f = mesh.vertices, mesh.faces
+    tri = v[f]  # (F, 3, 3)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    face = rng.choice(len(f), size=n_points, p=area / area.sum())
+    uv = rng.random((n_points, 2))
+    flip = uv.sum(axis=1) > 1.0  # reflect into the triangle: uniform on it
+    uv[flip] = 1.0 - uv[flip]
+    t = tri[face]  # (P, 3, 3)
+    pts = t[:, 0] + uv[:, :1] * (t[:, 1] - t[:, 0]) + uv[:, 1:] * (t[:, 2] - t[:, 0])
+    pts -= pts.mean(axis=0)
+    pts /= np.linalg.norm(pts, axis=1).max()
+    return pts.astype(np.float16)
+
+
+def write_npy(path: str | Path, points: np.ndarray) -> None:
+    """Write one array as ``.npy`` (no pickle), atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    with os.fdopen(fd, "wb") as fh:
+        np.save(fh, np.ascontiguousarray(points), allow_pickle=False)
+    os.replace(tmp, path)
 
 
 def _index(root: Path, layout: str) -> list[ShapeRecord]:

@@ -1,4 +1,4 @@
-"""Geometry pipeline: mesh -> sampled points, area measure mu, distances D, descriptors f.
+"""Geometry pipeline: mesh or point cloud -> sampled points, measure mu, distances D, descriptors f.
 
 Paper §3.2 "Parameters". Shape legend used throughout: V vertices, F faces, N sampled points,
 K descriptor channels.
@@ -40,10 +40,10 @@ from gwcnn_repro.geometry.intrinsic import (
     laplacian,
     wave_kernel_signature,
 )
-from gwcnn_repro.geometry.mesh_io import load_mesh
+from gwcnn_repro.geometry.mesh_io import load_mesh, load_point_cloud, load_shape
 from gwcnn_repro.geometry.normalize import FeatureNormalizer
 from gwcnn_repro.geometry.prepare import GEOMETRY_VERSION, prepare_shape
-from gwcnn_repro.geometry.sampling import SurfaceSample, sample_surface_points
+from gwcnn_repro.geometry.sampling import SurfaceSample, point_shares, sample_surface_points
 from gwcnn_repro.geometry.types import Mesh, PreparedShape
 from gwcnn_repro.geometry.validate import clean_mesh
 
@@ -73,7 +73,10 @@ __all__ = [
     "laplace_spectrum",
     "laplacian",
     "load_mesh",
+    "load_point_cloud",
+    "load_shape",
     "local_pca_features",
+    "point_shares",
     "prepare_shape",
     "sample_surface_points",
     "shape_diameter",

@@ -118,7 +118,7 @@ def shape_diameter(mesh: Mesh) -> np.ndarray:
 
 
 def absolute_curvature(mesh: Mesh, L=None, M=None) -> np.ndarray:
-    """Absolute curvature |k1| + |k2| per vertex (Meyer et al. 2003 discrete operators).
+    """Log-scaled absolute curvature log(1 + (|k1| + |k2|) x diagonal) per vertex (Meyer et al.).
 
     The mean curvature comes from the mean-curvature normal |M^-1 L X| = 2 |H| with
     robust-laplacian's L and M, the Gaussian curvature K from angle defects; then
@@ -128,13 +128,24 @@ def absolute_curvature(mesh: Mesh, L=None, M=None) -> np.ndarray:
     filters drop faces or blow up (std::bad_alloc on airplane_0003); robust-laplacian's tufted cover
     handles them. Multiplied by the bounding-box diagonal so values do not depend on the units.
 
+    Log scale: at a crease (a CAD edge, ModelNet's common case) the discrete |k1| + |k2| is about
+    the dihedral angle over the local edge length, so it grows without bound as the mesh gets
+    finer. On the ten ModelNet10 meshes ``<class>_0001`` (train) the raw maximum is 5-500x the
+    median and 2-19 standard deviations above the mean: z-scored raw, a few crease vertices set
+    the spread and squash every other vertex near the mean. After ``log1p`` the maximum is 1-6
+    standard deviations above the mean. ``log1p`` keeps the order of the values and zero on flat
+    parts, is close to linear below 1, and turns a crease's resolution dependence into an
+    additive log(resolution). (The diagonal scaling leaves no unit, so the log needs no further
+    constant.)
+
     Args:
         mesh: a clean triangle mesh.
         L: (V, V) optional precomputed robust-laplacian stiffness.
         M: (V, V) optional precomputed lumped mass.
 
     Returns:
-        (V,) float64, non-negative; 2 / r x diagonal on a sphere of radius r.
+        (V,) float64, non-negative: log1p(2 / r x diagonal) on a sphere of radius r, 0 on flat
+        parts.
     """
     from gwcnn_repro.geometry.intrinsic import angle_defects, laplacian
 
@@ -146,4 +157,4 @@ def absolute_curvature(mesh: Mesh, L=None, M=None) -> np.ndarray:
     h = 0.5 * np.linalg.norm(L @ mesh.vertices, axis=1) / area  # (V,) |H|
     k = angle_defects(mesh) / area
     absk = np.where(k >= 0, 2.0 * h, 2.0 * np.sqrt(np.maximum(h * h - k, 0.0)))
-    return absk * bbox_diagonal(mesh.vertices)
+    return np.log1p(absk * bbox_diagonal(mesh.vertices))

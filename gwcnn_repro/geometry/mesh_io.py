@@ -1,12 +1,16 @@
-"""Reading meshes from OBJ, OFF and PLY files.
+"""Reading meshes from OBJ, OFF and PLY files, and point clouds from NumPy ``.npy`` files.
 
-Shape legend: V vertices, F faces.
+Shape legend: V vertices, F faces, P points of a point cloud.
 
 OBJ and OFF use our own parsers: they are simple, and owning them gives exact error messages, the
 ModelNet header quirk (``OFF8 6 0``: counts glued to the keyword) and speed on the 600 SHREC files.
 PLY, with its binary variants, goes through trimesh (``process=False``) after our own header check.
 No parser allocates from a header count before checking the file can hold that much data, so an
 OFF claiming 10^12 vertices in 100 bytes fails at once.
+
+``.npy`` files hold one (P, 3) array of point coordinates (ModelNet40's 1024-point clouds are
+float16): :func:`load_point_cloud` reads them without pickle and returns a :class:`Mesh` with no
+faces. :func:`load_shape` is the entry point of ``prepare_shape``: it picks the reader by extension.
 """
 
 from __future__ import annotations
@@ -23,6 +27,11 @@ from gwcnn_repro.geometry.types import Mesh
 from gwcnn_repro.geometry.validate import clean_mesh, logger
 
 SUPPORTED_EXTENSIONS = (".obj", ".off", ".ply")
+#: Point-cloud files: a NumPy array of shape (P, 3).
+POINT_CLOUD_EXTENSIONS = (".npy",)
+#: Everything :func:`load_shape` reads.
+SHAPE_EXTENSIONS = SUPPORTED_EXTENSIONS + POINT_CLOUD_EXTENSIONS
+_NPY_MAGIC = b"\x93NUMPY"
 
 
 def load_mesh(path: str | os.PathLike, *, allow_point_cloud: bool = False) -> Mesh:
@@ -61,6 +70,111 @@ def load_mesh(path: str | os.PathLike, *, allow_point_cloud: bool = False) -> Me
         text = _decode_text(data, src)
         vertices, faces = _parse_off(text, src) if ext == ".off" else _parse_obj(text, src)
     return clean_mesh(vertices, faces, src, allow_point_cloud=allow_point_cloud)
+
+
+def load_shape(path: str | os.PathLike, *, min_points: int = 1) -> Mesh:
+    """Load a shape file: a triangle mesh (OBJ/OFF/PLY) or a point cloud (``.npy``).
+
+    Mesh formats go through :func:`load_mesh` and must have faces (a PLY without faces is
+    refused, as before); ``.npy`` files through :func:`load_point_cloud`.
+
+    Args:
+        path: the file; the extension (case-insensitive) picks the reader.
+        min_points: point clouds only: fewer distinct points than this raise ``MeshError``
+            (``prepare_shape`` passes its ``n_points``). Meshes are sampled on their surface and
+            are not affected.
+
+    Returns:
+        A clean :class:`Mesh` (``is_point_cloud`` for ``.npy``) whose ``source`` is ``str(path)``.
+
+    Raises:
+        MeshError: unknown extension, or the reader's errors. The message starts with the path.
+    """
+    p = Path(path)
+    ext = p.suffix.lower()
+    if ext in POINT_CLOUD_EXTENSIONS:
+        return load_point_cloud(p, min_points=min_points)
+    if ext not in SUPPORTED_EXTENSIONS:
+        raise MeshError(
+            str(p),
+            f"unknown shape extension {p.suffix!r} (expected one of {', '.join(SHAPE_EXTENSIONS)})",
+        )
+    return load_mesh(p)
+
+
+def load_point_cloud(path: str | os.PathLike, *, min_points: int = 1) -> Mesh:
+    """Load a point cloud from a ``.npy`` file holding a (P, 3) array of coordinates.
+
+    The array is read with ``allow_pickle=False`` (a file is data, never code), may be of any
+    real integer or float dtype (ModelNet40's are float16) and is cast to float64. It then goes
+    through :func:`clean_mesh` with no faces, like every point cloud (finite coordinates).
+    Duplicate points are kept: each input point counts once in the measure mu (see
+    ``sampling.sample_surface_points``).
+
+    Args:
+        path: an ``.npy`` file.
+        min_points: fewer distinct points than this raise ``MeshError`` (at least 1).
+
+    Returns:
+        A :class:`Mesh` with (P, 3) float64 vertices and (0, 3) faces; ``source`` is ``str(path)``.
+
+    Raises:
+        MeshError: not an ``.npy`` file, unreadable, truncated, a pickled or object array, a
+            non-numeric dtype, a shape other than (P, 3), non-finite values, or fewer than
+            ``min_points`` distinct points. The message starts with the path.
+    """
+    p = Path(path)
+    src = str(p)
+    if p.suffix.lower() not in POINT_CLOUD_EXTENSIONS:
+        raise MeshError(src, f"not an .npy point-cloud file (extension {p.suffix!r})")
+    try:
+        with open(p, "rb") as fh:
+            magic = fh.read(len(_NPY_MAGIC))
+    except OSError as exc:
+        raise MeshError(src, f"cannot read file ({exc.strerror or exc})") from None
+    # Without this check np.load would take any other file for a pickle and say so.
+    if magic != _NPY_MAGIC:
+        raise MeshError(src, f"not an .npy file ({_npy_impostor(magic)})")
+    try:
+        a = np.load(p, allow_pickle=False)
+    except OSError as exc:
+        raise MeshError(src, f"cannot read file ({exc.strerror or exc})") from None
+    except (ValueError, EOFError) as exc:  # object arrays, truncated data, a bad header
+        text = str(exc)
+        pickled = "allow_pickle" in text or "pickled" in text
+        problem = (
+            "holds a pickled (object) array; refused (allow_pickle=False)"
+            if pickled
+            else f"malformed .npy data ({text})"
+        )
+        raise MeshError(src, problem) from None
+    if a.dtype.names is not None or a.dtype.kind not in "iuf":
+        raise MeshError(src, f"point coordinates must be real numbers, got dtype {a.dtype}")
+    if a.ndim != 2 or a.shape[1] != 3 or a.shape[0] == 0:
+        raise MeshError(src, f"expected a (P, 3) array of points, got shape {a.shape}")
+    mesh = clean_mesh(
+        a.astype(np.float64), np.zeros((0, 3), dtype=np.int64), src, allow_point_cloud=True
+    )
+    if min_points > 1:
+        n_distinct = np.unique(mesh.vertices, axis=0).shape[0]
+        if n_distinct < min_points:
+            raise MeshError(
+                src,
+                f"only {n_distinct} distinct points (of {a.shape[0]}), fewer than the "
+                f"{min_points} samples asked for",
+            )
+    return mesh
+
+
+def _npy_impostor(magic: bytes) -> str:
+    """What a file without the ``.npy`` magic looks like, for the error message."""
+    if not magic:
+        return "empty file"
+    if magic.startswith(b"PK"):
+        return "a zip archive, e.g. an .npz: save one array with np.save"
+    if magic[:1] == b"\x80":
+        return "a Python pickle"
+    return f"no \\x93NUMPY magic; starts with {magic!r}"
 
 
 def _decode_text(data: bytes, src: str) -> str:

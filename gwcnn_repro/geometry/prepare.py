@@ -1,4 +1,4 @@
-"""One call from a mesh file to the inputs of the metric alignment layer (paper §3.2, Fig. 5).
+"""One call from a shape file to the inputs of the metric alignment layer (paper §3.2, Fig. 5).
 
 Shape legend: N sampled points, K descriptor channels.
 
@@ -16,6 +16,11 @@ scaled by 10 have 0.01x the spread (both scale as 1 / size^2), which wrecks a no
 on shapes of mixed sizes (issue 6). Sampling only compares distances and area ratios, so a
 rotated, translated and scaled copy gives the same points moved by the rotation, the same mu, D
 and descriptors, up to rounding (tests/test_geometry_prepare.py).
+
+Point clouds (``.npy`` files, or a :class:`Mesh` without faces): the layer needs only D and mu
+(paper §3), so a point cloud goes through the same steps with mu its samples' shares of the input
+points (``sampling.point_shares``). Features that need faces (``Feature.needs_faces``: gc, cf,
+sdf, abscurv) are refused before any sampling, naming the file and the features.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ import numpy as np
 
 from gwcnn_repro.errors import MeshError, SettingError
 from gwcnn_repro.geometry.descriptors import (
+    FEATURES,
     NONRIGID_FEATURES,
     FeatureContext,
     compute_features,
@@ -35,15 +41,17 @@ from gwcnn_repro.geometry.descriptors import (
 )
 from gwcnn_repro.geometry.distances import euclidean_distances, geodesic_distances
 from gwcnn_repro.geometry.intrinsic import WKS_ENERGY_RANGE, check_energy_range
-from gwcnn_repro.geometry.mesh_io import load_mesh
+from gwcnn_repro.geometry.mesh_io import load_shape
 from gwcnn_repro.geometry.mesh_ops import face_areas
 from gwcnn_repro.geometry.sampling import sample_surface_points
 from gwcnn_repro.geometry.types import Mesh, PreparedShape
 from gwcnn_repro.geometry.validate import clean_mesh
 
 # Recorded in every shape's meta; bump whenever any output of prepare_shape changes (2: mu is the
-# Voronoi area share). The cache key also covers a hash of the geometry sources (data/cache.py).
-GEOMETRY_VERSION = "2"
+# Voronoi area share; 3: mu of a point cloud is each sample's share of the input points instead
+# of uniform, abscurv is log1p-scaled, and .npy point clouds are read). The cache key also covers
+# a hash of the geometry sources (data/cache.py).
+GEOMETRY_VERSION = "3"
 
 DISTANCES = ("geodesic", "euclidean")
 
@@ -61,8 +69,9 @@ def prepare_shape(
     """Sample a shape and compute (points, mu, D, f) as in paper §3.2 "Parameters".
 
     Args:
-        path_or_mesh: a mesh file (OBJ/OFF/PLY) or an in-memory :class:`Mesh` (re-validated; a
-            Mesh without faces is treated as a point cloud).
+        path_or_mesh: a mesh file (OBJ/OFF/PLY, faces required), a point-cloud file (``.npy``,
+            a (P, 3) array) or an in-memory :class:`Mesh` (re-validated; a Mesh without faces is
+            treated as a point cloud).
         n_points: N, number of evenly spread samples (about 1000 in the paper).
         distance: "geodesic" (5-NN graph Dijkstra) or "euclidean"; both normalised to max 1.
         features: names from ``FEATURES``, in channel order (default gc, cf, wks).
@@ -82,7 +91,9 @@ def prepare_shape(
     Raises:
         ValueError: bad arguments (:class:`SettingError` for ``scale_normalize`` and
             ``wks_energy_range``).
-        MeshError: unreadable or invalid mesh, too few distinct samples, or non-finite results.
+        MeshError: unreadable or invalid mesh or point cloud, too few distinct samples (a point
+            cloud with fewer than ``n_points`` distinct points), features that need faces on a
+            point cloud (raised before sampling), or non-finite results.
     """
     if isinstance(n_points, bool) or not isinstance(n_points, numbers.Integral) or n_points < 2:
         raise ValueError(f"n_points must be an integer >= 2, got {n_points!r}")
@@ -99,11 +110,12 @@ def prepare_shape(
     if isinstance(path_or_mesh, Mesh):
         mesh = clean_mesh(path_or_mesh.vertices, path_or_mesh.faces, path_or_mesh.source)
     elif isinstance(path_or_mesh, str | os.PathLike):
-        mesh = load_mesh(path_or_mesh)
+        mesh = load_shape(path_or_mesh, min_points=int(n_points))
     else:
         raise ValueError(
             f"path_or_mesh must be a path or a Mesh, got {type(path_or_mesh).__name__}"
         )
+    check_features_for(mesh, features)
 
     if scale_normalize:
         mesh, center, frame_scale = normalize_frame(mesh)
@@ -151,6 +163,29 @@ def prepare_shape(
         feature_names=names,
         meta=meta,
     )
+
+
+def check_features_for(mesh: Mesh, features: Sequence[str]) -> None:
+    """Refuse features that need faces on a point cloud, before any costly step.
+
+    Args:
+        mesh: the loaded shape.
+        features: registry names (already validated).
+
+    Raises:
+        MeshError: ``mesh`` is a point cloud and some of ``features`` need faces; the message
+            names the source and those features.
+    """
+    if not mesh.is_point_cloud:
+        return
+    bad = [name for name in features if FEATURES[name].needs_faces]
+    if bad:
+        ok = sorted(name for name, feat in FEATURES.items() if not feat.needs_faces)
+        raise MeshError(
+            mesh.source,
+            f"features {bad} need a triangle mesh, and this is a point cloud (no faces); "
+            f"features for points: {ok}",
+        )
 
 
 def normalize_frame(mesh: Mesh) -> tuple[Mesh, np.ndarray, float]:

@@ -18,6 +18,17 @@ noise). The previous estimator, each k-means cluster's count among the 10n clust
 k-means cell is not the chosen point's Voronoi cell. Sampling a SHREC mesh at N = 1000 takes
 0.08 s (0.04 s before the measure samples).
 
+Point clouds (P input points, e.g. ModelNet40's 1024): the N samples are a subset of the input
+points, chosen by the same k-means, and mu is the point-cloud analogue of the Voronoi area share:
+each sample's share of the input points, i.e. the fraction of the P points whose nearest sample
+it is (one cKDTree query). Every sample is its own nearest sample, so each share is at least 1/P;
+the shares sum to 1, and mu is exactly uniform (1/N) when every input point is a sample (N = P).
+The paper says "unit for point clouds" (§3.2), which is this measure when the cloud itself is
+the sample (N = P, ModelNet40 at N = 1024); at N < P the unit mass of each input point goes to
+its nearest sample, as a mesh's area goes to its Voronoi cell (issue 10). Until GEOMETRY_VERSION
+3 mu was uniform for every N, giving a sample that stands for a dense patch of the cloud the
+same mass as one that stands for a sparse patch.
+
 k-means choice (speed budget: one SHREC mesh in <= 0.35 s on one core, all steps included, and
 the all-pairs Dijkstra alone takes ~0.14 s of it). sklearn ``KMeans`` (greedy k-means++, one init)
 takes ~0.8 s CPU on 10000 x 3 -> 1000 clusters, mostly in its initialisation; Lloyd from a random
@@ -64,7 +75,8 @@ class SurfaceSample:
 
     Attributes:
         points: (N, 3) float64 positions.
-        mu: (N,) float64 positive area shares, summing to 1.
+        mu: (N,) float64 positive shares summing to 1: of the surface area (meshes) or of the
+            input points (point clouds), nearest-sample (Voronoi) cells in both cases.
         face_index: (N,) int64 face containing each point; -1 for point clouds.
         barycentric: (N, 3) float64 barycentric coordinates in that face; zeros for point clouds.
         vertex_index: (N,) int64 index of the chosen point in a point cloud; -1 for meshes.
@@ -115,7 +127,8 @@ def sample_surface_points(
     ``n_points`` clusters, and per cluster the member closest to the centroid; mu is each point's
     Voronoi area share, from ``mu_samples_per_point * n_points`` fresh area samples assigned to
     their nearest point (see the module docstring). Point clouds: k-means on the points themselves
-    (unit weights), mu uniform as in the paper.
+    (unit weights), and mu is each sample's share of the input points: the fraction of them whose
+    nearest sample it is (uniform when ``n_points`` equals the number of input points).
 
     Random choices depend on areas only through their ratios, and on positions only through
     nearest-point and farthest-point comparisons, so a rotated, translated or uniformly scaled
@@ -160,10 +173,10 @@ def sample_surface_points(
         raise MeshError(mesh.source, f"sampling gave repeated points for n_points={n_points}")
     n = n_points
     if mesh.is_point_cloud:
-        # Paper §3.2: "unit [measure] for point clouds", normalised to sum 1.
+        points = dense[chosen].copy()
         return SurfaceSample(
-            points=dense[chosen].copy(),
-            mu=np.full(n, 1.0 / n),
+            points=points,
+            mu=point_shares(points, dense),
             face_index=np.full(n, -1, dtype=np.int64),
             barycentric=np.zeros((n, 3)),
             vertex_index=chosen.astype(np.int64),
@@ -188,6 +201,22 @@ def _check_distinct(x: np.ndarray, n_points: int, source: str) -> None:
         raise MeshError(
             source, f"only {n_distinct} distinct sample positions, fewer than n_points={n_points}"
         )
+
+
+def point_shares(samples: np.ndarray, cloud: np.ndarray) -> np.ndarray:
+    """(N,) share of the cloud's points nearer to each sample than to the others.
+
+    The point-cloud analogue of the Voronoi area share of a mesh sample: ``counts / P``, where
+    ``counts[i]`` is how many of the P cloud points have sample i as their nearest (ties go to
+    cKDTree's pick). Sums to 1; equal to 1/N for every sample when the samples are the cloud.
+
+    Args:
+        samples: (N, 3) distinct sample positions, each one a point of ``cloud``.
+        cloud: (P, 3) the input points.
+    """
+    _, nearest = cKDTree(samples).query(cloud)  # (P,)
+    counts = np.bincount(nearest, minlength=samples.shape[0]).astype(np.float64)
+    return counts / cloud.shape[0]
 
 
 def _voronoi_area_shares(

@@ -34,8 +34,9 @@ class PreparedShape:
     """A shape ready for the metric alignment layer (paper §3.2 "Parameters").
 
     Attributes:
-        points: (N, 3) float64 sample positions on the surface.
-        mu: (N,) float64 area measure, sums to 1.
+        points: (N, 3) float64 sample positions on the surface (a subset of a point cloud).
+        mu: (N,) float64 measure, sums to 1: each sample's share of the surface area (meshes) or
+            of the input points (point clouds).
         D: (N, N) float64 symmetric distance matrix, zero diagonal, max 1.
         features: (N, K) float64 raw (un-normalised) per-point descriptors.
         feature_names: K names, e.g. ("gc", "cf", "wks").
