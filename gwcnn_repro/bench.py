@@ -285,10 +285,17 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     p.add_argument("--shape", default=None, help="mesh file (default: first SHREC'11 mesh)")
     p.add_argument("--report", default=None, help="also write the table to this markdown file")
-    from gwcnn_repro import bench_train
+    from gwcnn_repro import bench_modelnet, bench_train
 
     bench_train.add_parser(sub)
+    bench_modelnet.add_parser(sub)
     args = parser.parse_args(argv)
+    if args.cmd == "modelnet":
+        table = bench_modelnet.bench_modelnet(args)
+        print(table)
+        if args.report:
+            bench_modelnet.write_report(args, table)
+        return
     if args.cmd == "train":
         table = bench_train.bench_train(args)
         print(table)

@@ -82,10 +82,15 @@ def test_every_cell_builds_a_valid_cell_config(cell, profile, tmp_path):
     assert conf["cell"]["tables"] == tables_of_cell(cell)
     if profile == "smoke":
         assert cc.dataset == "synthetic" and cc.n_points <= 64 and cc.grid_size == 8
-        # the stand-in of the cell's real data: ModelNet's layout for the ModelNet cells
-        assert cc.synthetic_layout == ("modelnet" if cell.startswith("modelnet") else "shrec")
+        # the stand-in of the cell's real data: ModelNet's layout for the ModelNet cells, as
+        # point clouds for ModelNet40
+        want = {"modelnet10": "modelnet", "modelnet40": "modelnet_points"}.get(cell, "shrec")
+        assert cc.synthetic_layout == want
     else:
         assert cc.dataset == ("modelnet" if cell.startswith("modelnet") else "shrec")
+    if cell.startswith("modelnet"):  # §5's ModelNet settings, the rigid features
+        assert cc.features == ("dhist", "pca", "height") and cc.metric_learning.margin == "auto"
+        assert (cc.classifier.l2, cc.classifier.weight_decay) == (1e-3, 1e-4)
     text = (CONF_DIR / "cell" / f"{cell}.yaml").read_text()
     assert text.startswith("# @package _global_") and "gwcnn-run" in text
     for r in ROWS:  # the header quotes the paper's value of every row the cell reproduces
@@ -112,7 +117,11 @@ def test_cells_set_what_their_tables_compare(tmp_path):
     assert cc("split10_gc_cf").features == ("gc", "cf")
     assert cc("split10_gc").features == ("gc",)
     # Table 3's ablations share one preprocessing: every cell prepares all three features.
-    assert {cc(c).prepare_features for c in CELLS} == {("gc", "cf", "wks")}
+    # The SHREC ones all three intrinsic features; Table 4's two cells the rigid set of §5.
+    prepared = {c: cc(c).prepare_features for c in CELLS}
+    assert {p for c, p in prepared.items() if not c.startswith("modelnet")} == {
+        ("gc", "cf", "wks")}
+    assert prepared["modelnet10"] == prepared["modelnet40"] == ("dhist", "pca", "height")
     mn = cc("modelnet10")
     assert mn.metric_learning.epochs == 10 and mn.classifier.l2 == 1e-3
     assert mn.classifier.weight_decay == 1e-4

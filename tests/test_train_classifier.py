@@ -94,3 +94,24 @@ def test_bad_inputs_and_settings():
         train_classifier(x, y[:-1], 2, FAST)
     with pytest.raises(GWCNNError, match="expects images"):
         GWCNNClassifier(3, 4, grid_size=16)(torch.zeros(1, 2, 16, 16))
+
+
+def test_validation_selects_the_best_epoch_and_returns_its_weights():
+    """ModelNet's cross-validation (§5): with a held-out fold the model kept is that of the first
+    epoch with the best validation accuracy; its predictions on the fold reproduce that score."""
+    x, y = blob_images(8, 4, seed=3)
+    xv, yv = blob_images(5, 4, seed=4)
+    cfg = ClassifierConfig(epochs=12, batch_size=16, lr=3e-3, progress=False)
+    res = train_classifier(x, y, 4, cfg, val=(xv, yv))
+    assert len(res.val_accuracy) == 12
+    best = max(res.val_accuracy)
+    assert res.best_epoch == res.val_accuracy.index(best) + 1
+    pred, _ = predict(res.model, xv)
+    assert float((pred.numpy() == yv).mean()) == pytest.approx(best)
+    plain = train_classifier(x, y, 4, cfg)
+    assert plain.best_epoch == 12 and plain.val_accuracy == []
+    # The same seed gives the same training curve with or without validation (eval-mode
+    # scoring draws no random numbers).
+    assert plain.losses == res.losses
+    with pytest.raises(ConfigError, match="validation"):
+        train_classifier(x, y, 4, cfg, val=(xv[:, :1], yv))

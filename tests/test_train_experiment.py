@@ -135,7 +135,42 @@ def test_synthetic_modelnet_layout_goes_through_index_modelnet_and_its_folds(cac
     assert all(Path(r.path).parents[2] == root and r.path.endswith(".off") for r in recs)
     official = run_cell(cfg)
     assert (official.metrics["n_train"], official.metrics["n_test"]) == (12, 6)
-    # fold 0 of 2 holds out 2 of each class's 4 train shapes and evaluates on them
+    assert "val_accuracy" not in official.metrics
+    # fold 0 of 2 holds out 2 of each class's 4 train shapes: they select the classifier's
+    # epoch, and the cell still reports on the official test split
     fold = run_cell(dataclasses.replace(cfg, fold=0, n_folds=2))
-    assert (fold.metrics["n_train"], fold.metrics["n_test"]) == (6, 6)
-    assert fold.metrics["maps_cached"] == 18  # the same OFF shapes, one cache
+    m = fold.metrics
+    assert (m["n_train"], m["n_val"], m["n_test"]) == (6, 6, 6)
+    assert 1 <= m["classifier_best_epoch"] <= 5
+    assert m["val_accuracy"] == max(fold.history["classifier_val_accuracy"])
+    assert m["maps_cached"] == 18  # the same OFF shapes, one cache
+
+
+def test_per_class_subsets_are_fixed_across_folds_and_seeds(modelnet10_dir):
+    """data.train_per_class / test_per_class shrink ModelNet for a 2-core machine: at most k of
+    each class, the same shapes whatever the fold or seed (so folds share one cache), and the
+    folds partition exactly the kept train shapes."""
+    from collections import Counter
+
+    from gwcnn_repro.train.experiment import index_records
+
+    base = dataclasses.replace(SMOKE, dataset="modelnet", root=str(modelnet10_dir),
+                               train_per_class=3, test_per_class=2, n_folds=3)
+    full = index_records(dataclasses.replace(base, train_per_class=0, test_per_class=0))
+    recs = index_records(base)
+    for split, k in (("train", 3), ("test", 2)):
+        per = Counter(r.class_name for r in recs if r.split == split)
+        avail = Counter(r.class_name for r in full if r.split == split)
+        assert per == {c: min(k, n) for c, n in avail.items()}
+    kept = {r.shape_id for r in recs}
+    held = Counter()
+    for fold in range(3):
+        for seed in (0, 1):
+            rf = index_records(dataclasses.replace(base, fold=fold, seed=seed))
+            assert {r.shape_id for r in rf} == kept
+        rf = index_records(dataclasses.replace(base, fold=fold))
+        held.update(r.shape_id for r in rf if r.split == "val")
+    assert set(held) == {r.shape_id for r in recs if r.split == "train"}
+    assert set(held.values()) == {1}
+    with pytest.raises(ConfigError, match="train_per_class"):
+        run_cell(dataclasses.replace(base, train_per_class=-1))

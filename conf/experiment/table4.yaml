@@ -1,8 +1,12 @@
 # @package _global_
-# Table 4: ModelNet10 and ModelNet40.
-#   gwcnn-run -m experiment=table4 profile=smoke         (synthetic stand-ins: runs today)
-#   GWCNN_DATA=../shared/data gwcnn-run -m experiment=table4 profile=fast   (needs issue 10:
-#     point-cloud input for ModelNet40, rigid features, 5-fold CV; see the cells' headers)
+# Table 4: ModelNet10 and ModelNet40, one run per cross-validation fold (§5: "5-fold cross
+# validation during training"): fold k learns D0 and trains the CNN on the other folds of the
+# official train split, selects the classifier's epoch on fold k, and is scored on the official
+# test split; the report gives the mean ± std over the folds. Under SLURM each fold is one job:
+#   GWCNN_DATA=../shared/data gwcnn-run -m experiment=table4 profile=fast hydra/launcher=slurm
+#   gwcnn-run -m experiment=table4 profile=smoke        (synthetic stand-ins, 2 folds)
+#   GWCNN_DATA=../shared/data gwcnn-run -m experiment=table4 profile=fast   (2 CPU cores: the
+#     per-class subsets and n = 256 of conf/profile/fast.yaml)
 sweep:
   name: table4
   tables: [4]
@@ -10,4 +14,5 @@ hydra:
   sweeper:
     params:
       cell: modelnet10,modelnet40
-      seed: range(${profile.n_seeds})
+      data.fold: range(${profile.n_folds_modelnet})
+      seed: range(1)

@@ -32,6 +32,13 @@ profile:
   n_iter_cold: 50
   n_iter_warm: 5
   siamese_epochs: 4
+  n_points_modelnet: 256
+  n_folds_modelnet: 5
+  # ModelNet per-class subsets of the official train / test splits (0: all of them)
+  modelnet10_train_per_class: 40
+  modelnet10_test_per_class: 20
+  modelnet40_train_per_class: 15
+  modelnet40_test_per_class: 8
   siamese_epochs_modelnet: 2
   classifier_epochs: 100
   margin_shapes: 64

@@ -12,6 +12,13 @@ profile:
   n_iter_cold: 50
   n_iter_warm: 5
   siamese_epochs: 100
+  n_points_modelnet: 1000
+  n_folds_modelnet: 5
+  # ModelNet per-class subsets of the official train / test splits (0: all of them)
+  modelnet10_train_per_class: 0
+  modelnet10_test_per_class: 0
+  modelnet40_train_per_class: 0
+  modelnet40_test_per_class: 0
   siamese_epochs_modelnet: 10
   classifier_epochs: 200
   margin_shapes: 64

@@ -16,6 +16,13 @@ profile:
   n_iter_cold: 20
   n_iter_warm: 3
   siamese_epochs: 2
+  n_points_modelnet: ${profile.n_points}
+  n_folds_modelnet: 2
+  # ModelNet per-class subsets of the official train / test splits (0: all of them)
+  modelnet10_train_per_class: 0
+  modelnet10_test_per_class: 0
+  modelnet40_train_per_class: 0
+  modelnet40_test_per_class: 0
   siamese_epochs_modelnet: 2
   classifier_epochs: 20
   margin_shapes: 6

@@ -38,6 +38,9 @@ def build_cell_config(conf: dict, out_dir: str | None = None) -> CellConfig:
         # Only data=folder has a train_fraction, and data=shrec writes no synthetic.layout (it
         # defaults to shrec): the SHREC cells' run hashes stay those of the runs already tracked.
         train_fraction=float(data.get("train_fraction", 0.5)),
+        # ModelNet only (conf/data/modelnet*.yaml): the per-class subset of profile=fast
+        train_per_class=int(data.get("train_per_class", 0)),
+        test_per_class=int(data.get("test_per_class", 0)),
         seed=int(conf["seed"]),
         n_points=int(data["n_points"]),
         distance=conf["distance"]["kind"],

@@ -72,6 +72,8 @@ def run(cfg: DictConfig) -> dict:
     cell_cfg = build_cell_config(conf)
     h = config_hash(conf)
     cell, seed = conf["cell"]["name"], int(conf["seed"])
+    fold = conf["data"].get("fold")  # ModelNet's cross-validation fold, or None
+    what = cell if fold is None else f"{cell} fold {fold}"
     # A figure cell (conf/figure/, experiment=figures) draws from the cell's data; it belongs to
     # no table, and its run is a kind=figure child that the table reports skip.
     figure = (conf.get("figure") or {}).get("name")
@@ -85,7 +87,7 @@ def run(cfg: DictConfig) -> dict:
     client = MlflowClient(tracking_uri=uri)
     state, run_id = resume_state(client, exp_id, h)
     if state != "run":
-        log.info("%s seed %d (%s): %s as run %s", cell, seed, h, state, run_id)
+        log.info("%s seed %d (%s): %s as run %s", what, seed, h, state, run_id)
         return {**summary, "status": "skipped" if state == "done" else "running",
                 "run_id": run_id}
 
@@ -103,7 +105,9 @@ def run(cfg: DictConfig) -> dict:
         "tables": ",".join(map(str, tables)), "seed": str(seed), "config_hash": h,
         "settings_hash": settings_hash(conf), "command": command, "sweep_group": group,
         "process": process_tag(), MLFLOW_PARENT_RUN_ID: parent_id,
-        MLFLOW_RUN_NAME: f"{figure or cell}/seed{seed}", **({"figure": figure} if figure else {}),
+        MLFLOW_RUN_NAME: f"{figure or cell}/{'' if fold is None else f'fold{fold}/'}seed{seed}",
+        **({"figure": figure} if figure else {}), **({"fold": str(fold)} if fold is not None
+                                                      else {}),
     })
     run_id = run.info.run_id
     status = "FAILED"
@@ -137,7 +141,7 @@ def run(cfg: DictConfig) -> dict:
         t0 = time.perf_counter()
         res = run_cell(cell_cfg)
         log_cell_result(client, run_id, res, cell_cfg.out_dir)
-        log.info("%s seed %d: accuracy %.3f, mAP %.3f in %.1f s (run %s)", cell, seed,
+        log.info("%s seed %d: accuracy %.3f, mAP %.3f in %.1f s (run %s)", what, seed,
                  res.metrics["test_accuracy"], res.metrics["test_map"],
                  time.perf_counter() - t0, run_id)
         status = "FINISHED"

@@ -19,7 +19,7 @@ from gwcnn_repro.report.paper import TITLES, PaperRow, rows_of
 CSV_COLUMNS = (
     "table", "row", "method", "cell", "paper_accuracy", "paper_map", "ours_accuracy_mean",
     "ours_accuracy_std", "ours_map_mean", "ours_map_std", "diff_accuracy", "diff_map",
-    "n_seeds", "seeds", "profile", "settings_hash", "git_commits", "commands",
+    "n_seeds", "seeds", "profile", "settings_hash", "git_commits", "commands", "folds",
 )
 
 
@@ -38,6 +38,8 @@ class CellRuns:
     accuracy: list[float] = field(default_factory=list)
     map: list[float] = field(default_factory=list)
     run_ids: list[str] = field(default_factory=list)
+    #: the cross-validation fold of each run (ModelNet), empty for cells without folds
+    folds: list[int] = field(default_factory=list)
     git_commits: list[str] = field(default_factory=list)
     commands: list[str] = field(default_factory=list)
     last_end: int = 0
@@ -71,13 +73,14 @@ def collect(uri: str, experiment: str = "gwcnn", profile: str | None = None
     flt = f"tags.kind = '{KIND_CELL}' and attributes.status = 'FINISHED'"
     if profile:
         flt += f" and tags.profile = '{profile}'"
-    groups: dict[tuple[str, str], dict[int, object]] = {}
+    # Replicates of a cell: its seeds, and for ModelNet its cross-validation folds.
+    groups: dict[tuple[str, str], dict[tuple[int, int], object]] = {}
     for run in search_all(client, exp.experiment_id, flt):
         t = run.data.tags
         if "test_accuracy" not in run.data.metrics:
             continue
         by_seed = groups.setdefault((t["cell"], t["settings_hash"]), {})
-        seed = int(t["seed"])
+        seed = (int(t["seed"]), int(t.get("fold", -1)))
         if seed not in by_seed or run.info.end_time > by_seed[seed].info.end_time:
             by_seed[seed] = run
     parent_commands: dict[str, str] = {}
@@ -88,6 +91,8 @@ def collect(uri: str, experiment: str = "gwcnn", profile: str | None = None
         for run in runs:
             t = run.data.tags
             cr.seeds.append(int(t["seed"]))
+            if "fold" in t:
+                cr.folds.append(int(t["fold"]))
             cr.accuracy.append(run.data.metrics["test_accuracy"])
             cr.map.append(run.data.metrics["test_map"])
             cr.run_ids.append(run.info.run_id)
@@ -153,6 +158,7 @@ def _row(pr: PaperRow, method: str, acc, mp, cr: CellRuns | None, measured: bool
         diff_accuracy=None if acc is None else am - acc,
         diff_map=None if mp is None else mm - mp,
         n_seeds=len(cr.seeds), seeds=" ".join(map(str, cr.seeds)), profile=cr.profile,
+        folds=" ".join(map(str, cr.folds)) or None,
         settings_hash=cr.settings_hash, git_commits=" ".join(cr.git_commits),
         commands=" | ".join(cr.commands),
     )
@@ -169,6 +175,9 @@ def _ours(r: dict) -> tuple[str, str, str, str, str]:
     mp = f"{r['ours_map_mean']:.2f} ± " + ("–" if one else f"{r['ours_map_std']:.2f}")
     da = "–" if r["diff_accuracy"] is None else f"{r['diff_accuracy']:+.1f}"
     dm = "–" if r["diff_map"] is None else f"{r['diff_map']:+.2f}"
+    if r.get("folds"):  # ModelNet: one run per cross-validation fold
+        n_folds = len(r["folds"].split())
+        return acc, mp, da, dm, f"{n_folds} fold{'s' if n_folds > 1 else ''}"
     return acc, mp, da, dm, str(r["n_seeds"])
 
 
@@ -180,7 +189,8 @@ def render_markdown(table: int, rows: list[dict], cells: dict[str, CellRuns]) ->
         lines += ["> Profile `smoke`: synthetic shapes, tiny settings. These numbers show that "
                   "the pipeline runs end to end; they say nothing about the paper's.", ""]
     lines += [
-        "Accuracy in %, mAP in [0, 1]. Ours: mean ± sample std over seeds (– for one seed); "
+        "Accuracy in %, mAP in [0, 1]. Ours: mean ± sample std over seeds, or over the "
+        "cross-validation folds where the last column says folds (– for one run); "
         "Δ = ours − paper. "
         "Only GWCNN is reproduced; the other methods are the paper's numbers, except rows "
         "marked (ours), which the paper does not have.", "",
@@ -198,7 +208,8 @@ def render_markdown(table: int, rows: list[dict], cells: dict[str, CellRuns]) ->
     if not used:
         lines.append("- no finished run of this table's cells in the store")
     for c in used:
-        lines.append(f"- `{c.cell}`: profile `{c.profile}`, seeds {c.seeds}, settings hash "
+        folds = f", folds {c.folds}" if c.folds else ""
+        lines.append(f"- `{c.cell}`: profile `{c.profile}`, seeds {c.seeds}{folds}, settings hash "
                      f"`{c.settings_hash}`, commit {', '.join(f'`{g}`' for g in c.git_commits)}")
         for cmd in c.commands:
             lines.append(f"  - command: `{cmd}`")
@@ -216,7 +227,8 @@ def _how_it_ran(c: CellRuns) -> str:
         parts.append(f"{ep} Siamese epochs, kept epoch {kept} ({what}; cold validation loss "
                      f"{v0:.2f} at the initial D0, {vk:.2f} at the kept one)")
     if c.wall_s:
-        parts.append("wall time per seed " + ", ".join(f"{w / 60:.0f} min" for w in c.wall_s))
+        per = "run" if c.folds else "seed"
+        parts.append(f"wall time per {per} " + ", ".join(f"{w / 60:.0f} min" for w in c.wall_s))
     return "; ".join(parts)
 
 

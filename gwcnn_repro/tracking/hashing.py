@@ -47,7 +47,11 @@ def config_hash(conf: dict) -> str:
 
 
 def settings_hash(conf: dict) -> str:
-    """The same without the seed: the runs of one cell that a report averages."""
+    """The same without the seed, and without a cross-validation fold (``data.fold`` when set:
+    ModelNet's 5 folds are replicates like seeds): the runs of one cell that a report averages.
+    ``data.fold: null`` stays in, so the hashes of the cells without folds are unchanged."""
     s = result_settings(conf)
     s.pop("seed", None)
+    if s.get("data", {}).get("fold") is not None:
+        s["data"].pop("fold")
     return _digest(s)

@@ -80,6 +80,10 @@ class ClassifierResult:
         train_accuracy: accuracy on the (augmented) training batches per epoch, dropout on.
         epoch_seconds: wall time per epoch.
         n_train_images: images per epoch (8S with D4 augmentation).
+        val_accuracy: accuracy on the validation images after each epoch (eval mode), when
+            ``train_classifier`` was given some; empty otherwise.
+        best_epoch: the epoch (1-based) whose weights the model holds: the first epoch with
+            the highest validation accuracy, or the last epoch without validation images.
     """
 
     model: GWCNNClassifier
@@ -87,12 +91,25 @@ class ClassifierResult:
     train_accuracy: list[float] = field(default_factory=list)
     epoch_seconds: list[float] = field(default_factory=list)
     n_train_images: int = 0
+    val_accuracy: list[float] = field(default_factory=list)
+    best_epoch: int = 0
 
 
 def train_classifier(
-    images: Tensor, labels: np.ndarray | Tensor, n_classes: int, cfg: ClassifierConfig
+    images: Tensor,
+    labels: np.ndarray | Tensor,
+    n_classes: int,
+    cfg: ClassifierConfig,
+    val: tuple[Tensor, np.ndarray | Tensor] | None = None,
 ) -> ClassifierResult:
     """Train :class:`GWCNNClassifier` on fixed images (S,K,k,k) with labels (S,).
+
+    Args:
+        val: optional validation images (V,K,k,k) and labels (V,), e.g. the held-out fold of
+            ModelNet's 5-fold cross-validation (§5): after each epoch they are classified, and
+            the model returned is the one of the first epoch with the best validation accuracy
+            (model selection; the test split is never seen). Without them: the last epoch, as
+            on SHREC'11 ("no validation set", §5).
 
     Raises:
         ConfigError: a bad setting, or images and labels that do not match.
@@ -119,8 +136,15 @@ def train_classifier(
     loss_fn = torch.nn.CrossEntropyLoss()
     result = ClassifierResult(model=model, n_train_images=int(x.shape[0]))
     S = x.shape[0]
+    if val is not None:
+        xv = val[0].float().to(device)
+        yv = torch.as_tensor(np.asarray(val[1]), dtype=torch.long).to(device)
+        if xv.ndim != 4 or xv.shape[1:] != x.shape[1:] or yv.shape != (xv.shape[0],):
+            raise ConfigError(f"validation images {tuple(xv.shape)} / labels {tuple(yv.shape)} "
+                              f"do not match the training images {tuple(x.shape[1:])}")
+    best_state, best_acc = None, -1.0
     bar = tqdm(range(cfg.epochs), desc="classifier", unit="epoch", disable=not cfg.progress)
-    for _ in bar:
+    for epoch in bar:
         t0 = time.perf_counter()
         model.train()
         perm = torch.randperm(S, generator=gen).to(device)
@@ -139,8 +163,24 @@ def train_classifier(
         sched.step()
         result.losses.append(total / S)
         result.train_accuracy.append(correct / S)
+        post = dict(loss=f"{result.losses[-1]:.3f}", acc=f"{correct / S:.3f}")
+        if val is not None:
+            model.eval()
+            with torch.no_grad():
+                pred = torch.cat([model(xv[s : s + 256]).argmax(1)
+                                  for s in range(0, xv.shape[0], 256)])
+            acc = float((pred == yv).float().mean())
+            result.val_accuracy.append(acc)
+            post["val"] = f"{acc:.3f}"
+            if acc > best_acc:
+                best_acc, result.best_epoch = acc, epoch + 1
+                best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
         result.epoch_seconds.append(time.perf_counter() - t0)
-        bar.set_postfix(loss=f"{result.losses[-1]:.3f}", acc=f"{correct / S:.3f}")
+        bar.set_postfix(**post)
+    if best_state is not None:
+        model.load_state_dict(best_state)
+    else:
+        result.best_epoch = cfg.epochs
     model.eval()
     return result
 

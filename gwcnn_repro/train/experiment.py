@@ -66,19 +66,22 @@ class CellConfig:
 
     Attributes:
         dataset: "shrec" (SHREC'11 under ``root``, default ``$GWCNN_DATA/shrec_16``),
-            "modelnet" (``<root>/<class>/{train,test}/*.off``, default
-            ``$GWCNN_DATA/modelnet10``), "synthetic" (the project's articulated shapes,
+            "modelnet" (``<root>/<class>/{train,test}/*.{off,npy}``: meshes or point clouds,
+            default ``$GWCNN_DATA/modelnet10``), "synthetic" (the project's articulated shapes,
             written under the cache in the ``synthetic_layout``) or "folder" (any
             ``<root>/<class>/**/*.{obj,off,ply}`` tree, :func:`gwcnn_repro.data.index_folder`;
             ``root`` is required).
         root: dataset folder; None for the default.
         split: SHREC'11 split "16" (the folders) or "10" (seeded 10/10).
-        fold: ModelNet (and the synthetic ModelNet layout) only: None trains on the official
-            train split and evaluates on its test split; k in [0, n_folds) holds out the k-th
-            stratified fold of the train split and evaluates on it (5-fold cross-validation,
-            §5).
+        fold: ModelNet (and the synthetic ModelNet layouts) only: None trains on the whole
+            official train split; k in [0, n_folds) holds out the k-th stratified fold of it,
+            which selects the classifier's epoch (5-fold cross-validation, §5). Either way the
+            cell reports on the official test split, as the compared methods do.
         n_folds: number of cross-validation folds.
         train_fraction: "folder" only: the share of each class drawn as training shapes.
+        train_per_class, test_per_class: ModelNet only: keep at most this many shapes of each
+            class from the official train / test split (0: all), drawn once with SUBSET_SEED;
+            the settings that fit a 2-core machine (``profile=fast``).
         seed: the cell's seed: the 10/10 or folder split draw, the Siamese pairings and the
             CNN.
         n_points: points per shape (paper: about 1000).
@@ -114,6 +117,8 @@ class CellConfig:
     fold: int | None = None
     n_folds: int = 5
     train_fraction: float = 0.5
+    train_per_class: int = 0
+    test_per_class: int = 0
     seed: int = 0
     n_points: int = 1000
     distance: str = "geodesic"
@@ -147,6 +152,10 @@ class CellConfig:
             raise ConfigError("data.root must name the folder of data=folder (<class>/*.off ...)")
         if not 0.0 < self.train_fraction < 1.0:
             raise ConfigError(f"data.train_fraction must be in (0, 1), got {self.train_fraction}")
+        for name in ("train_per_class", "test_per_class"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ConfigError(f"data.{name} must be an integer >= 0 (0: all), got {v!r}")
         if self.synthetic_layout not in LAYOUTS:
             raise ConfigError(
                 f"data.synthetic.layout must be one of {LAYOUTS}, got {self.synthetic_layout!r}"
@@ -173,12 +182,22 @@ class CellConfig:
             raise ConfigError(f"features: unknown feature names {bad}; known: {sorted(FEATURES)}")
 
     @property
-    def eval_split(self) -> str:
-        """The split the cell evaluates on: "val" for a ModelNet fold, else "test"."""
-        folds = self.dataset == "modelnet" or (
-            self.dataset == "synthetic" and self.synthetic_layout == "modelnet"
+    def uses_folds(self) -> bool:
+        """ModelNet (or its synthetic layouts): the official split and 5-fold CV of its train."""
+        return self.dataset == "modelnet" or (
+            self.dataset == "synthetic" and self.synthetic_layout.startswith("modelnet")
         )
-        return "val" if folds and self.fold is not None else "test"
+
+    @property
+    def eval_split(self) -> str:
+        """The split the cell reports on: always the official "test" split."""
+        return "test"
+
+    @property
+    def select_split(self) -> str | None:
+        """"val" for a ModelNet fold (the held-out fold selects the classifier epoch, §5's
+        5-fold cross-validation; the test split is never seen), else None."""
+        return "val" if self.uses_folds and self.fold is not None else None
 
 
 @dataclass
@@ -234,13 +253,13 @@ class ChannelSubset(Dataset):
 
 
 def index_records(cfg: CellConfig) -> list[ShapeRecord]:
-    """The cell's dataset index (train and test records)."""
+    """The cell's dataset index (train and test records; "val" for a ModelNet fold)."""
     if cfg.dataset == "shrec":
         root = Path(cfg.root) if cfg.root else data_root() / "shrec_16"
         return index_shrec(root, split=cfg.split, seed=cfg.seed)
     if cfg.dataset == "modelnet":
         root = Path(cfg.root) if cfg.root else data_root() / "modelnet10"
-        return index_modelnet(root, fold=cfg.fold, n_folds=cfg.n_folds, seed=cfg.seed)
+        return _modelnet_records(root, cfg)
     if cfg.dataset == "folder":
         if not cfg.root:
             raise ConfigError("data.root must name the folder of data=folder")
@@ -253,9 +272,51 @@ def index_records(cfg: CellConfig) -> list[ShapeRecord]:
         root, n_classes=cfg.synthetic_classes, n_per_class=cfg.synthetic_per_class,
         n_train=cfg.synthetic_train, layout=cfg.synthetic_layout,
     )
-    if cfg.synthetic_layout == "modelnet":  # the ModelNet path: official split or a CV fold
-        return index_modelnet(root, fold=cfg.fold, n_folds=cfg.n_folds, seed=cfg.seed)
+    if cfg.uses_folds:  # the ModelNet path: official split or a CV fold
+        return _modelnet_records(root, cfg)
     return records
+
+
+#: Seed of the per-class subset draw (``train_per_class`` / ``test_per_class``): fixed, so that
+#: every fold, seed and cell of one dataset sees the same shapes (and shares their cache).
+SUBSET_SEED = 0
+
+
+def subset_per_class(records: list[ShapeRecord], split: str, k: int) -> list[ShapeRecord]:
+    """Keep at most ``k`` records of each class in ``split`` (0: all), drawn with SUBSET_SEED;
+    the other splits are untouched and the order is kept."""
+    if k <= 0:
+        return records
+    rng = np.random.default_rng(SUBSET_SEED)
+    keep: set[int] = set()
+    for c in sorted({r.label for r in records}):
+        pos = [i for i, r in enumerate(records) if r.label == c and r.split == split]
+        keep.update(pos if len(pos) <= k else rng.choice(pos, size=k, replace=False).tolist())
+    return [r for i, r in enumerate(records) if r.split != split or i in keep]
+
+
+def mark_fold(records: list[ShapeRecord], fold: int, n_folds: int, seed: int
+              ) -> list[ShapeRecord]:
+    """The ``fold``-th of ``n_folds`` stratified folds of the train records becomes "val"."""
+    from gwcnn_repro.data.modelnet import cv_folds
+
+    if not 0 <= fold < n_folds:
+        raise ConfigError(f"data.fold must be in [0, {n_folds}), got {fold}")
+    train_pos = [i for i, r in enumerate(records) if r.split == "train"]
+    _, val = cv_folds([records[i] for i in train_pos], n_folds=n_folds, seed=seed)[fold]
+    val_pos = {train_pos[i] for i in val.tolist()}
+    return [dataclasses.replace(r, split="val") if i in val_pos else r
+            for i, r in enumerate(records)]
+
+
+def _modelnet_records(root: Path, cfg: CellConfig) -> list[ShapeRecord]:
+    """The official split, shrunk per class if asked, then the CV fold marked (ModelNet, §5)."""
+    records = index_modelnet(root)
+    records = subset_per_class(records, "train", cfg.train_per_class)
+    records = subset_per_class(records, "test", cfg.test_per_class)
+    if cfg.fold is None:
+        return records
+    return mark_fold(records, cfg.fold, cfg.n_folds, cfg.seed)
 
 
 def _gw_timings(ds, D0: torch.Tensor, cfg: CellConfig, n_shapes: int = 4) -> dict:
@@ -302,7 +363,8 @@ def run_cell(cfg: CellConfig) -> CellResult:
 
     records = index_records(cfg)
     eval_split = cfg.eval_split
-    _check_splits(records, ("train", eval_split), "the index")
+    used_splits = ("train", eval_split) + ((cfg.select_split,) if cfg.select_split else ())
+    _check_splits(records, used_splits, "the index")
     t0 = time.perf_counter()
     ds, skipped = prepare_lazy_dataset(
         records, n_points=cfg.n_points, distance=cfg.distance,
@@ -312,7 +374,7 @@ def run_cell(cfg: CellConfig) -> CellResult:
     res.skipped = [(s.path, s.reason) for s in skipped]
     names = class_names_of(records)
     res.class_names = names
-    _check_splits(ds.records, ("train", eval_split), "the shapes left after skipping bad meshes",
+    _check_splits(ds.records, used_splits, "the shapes left after skipping bad meshes",
                   names)
     norm = ds.fit_normalizer("train", FeatureNormalizer(clip=cfg.normalize))
     ds = ds.with_normalizer(norm)
@@ -362,9 +424,18 @@ def run_cell(cfg: CellConfig) -> CellResult:
     cls_cfg = dataclasses.replace(
         cfg.classifier, seed=cfg.seed, device=cfg.device, progress=cfg.progress
     )
-    clf = train_classifier(images[tr], labels[tr], len(names), cls_cfg)
+    val = None
+    if cfg.select_split:
+        va = split_of == cfg.select_split
+        val = (images[va], labels[va])
+    clf = train_classifier(images[tr], labels[tr], len(names), cls_cfg, val=val)
     res.history["classifier_loss"] = clf.losses
     res.history["classifier_train_accuracy"] = clf.train_accuracy
+    if val is not None:
+        res.history["classifier_val_accuracy"] = clf.val_accuracy
+        res.metrics["val_accuracy"] = max(clf.val_accuracy)
+        res.metrics["classifier_best_epoch"] = clf.best_epoch
+        res.metrics["n_val"] = int(va.sum())
     res.timings["classifier_epoch_s"] = float(np.median(clf.epoch_seconds))
     res.timings["classifier_total_s"] = float(sum(clf.epoch_seconds))
     if cfg.finetune_epochs > 0:
