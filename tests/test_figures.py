@@ -106,6 +106,25 @@ def test_readme_lists_every_sidecar_with_its_provenance(tmp_path):
     assert "## Fig. 8" in text and "![fig8](fig8.png)" in text and "a caption" in text
     assert "`gwcnn-run figure=fig8`" in text and "`abc`" in text and "knn1_grid" in text
     assert "Not generated yet: fig2, fig3_4, fig7, fig9" in text
+    assert "## The timing section (§5)" in text and "Not measured yet" in text
+
+
+def test_readme_carries_the_timing_section_of_the_training_benchmark(tmp_path):
+    """Issue 9's timing section: the paper's five figures beside ours, copied with the
+    benchmark's provenance from ``../train_benchmark.md``, and only that section."""
+    figs = tmp_path / "figures"
+    figs.mkdir()
+    (tmp_path / "train_benchmark.md").write_text(
+        "# Training benchmark\n\n- command: `gwcnn-bench train`\n- git commit: `c0ffee`\n"
+        "- machine: m\n\n| what | value |\n|---|---|\n| epoch | 1 s |\n\n"
+        "## The paper's timing section (§5), beside ours\n\nIntro.\n\n"
+        "| what | paper (2017 GPU) | ours |\n|---|---:|---:|\n| Γ cold | 1 s | 1.06 s |\n"
+        "\n## Later\n\nnot copied\n")
+    text = write_readme(figs).read_text()
+    section = text.split("## The timing section (§5)")[1]
+    assert "`gwcnn-bench train`" in section and "`c0ffee`" in section
+    assert "| Γ cold | 1 s | 1.06 s |" in section and "Intro." in section
+    assert "not copied" not in section and "| epoch | 1 s |" not in section
 
 
 # --- the harness --------------------------------------------------------------------------------

@@ -99,10 +99,37 @@ def write_readme(out_dir: str | Path) -> Path:
         for k, v in (d.get("notes") or {}).items():
             lines.append(f"- {k.replace('_', ' ')}: {v}")
         lines.append("")
+    lines += timing_section(out.parent / "train_benchmark.md")
     path = out / "README.md"
     out.mkdir(parents=True, exist_ok=True)
     _atomic_write(path, "\n".join(lines))
     return path
+
+
+#: The heading of the timing table in ``gwcnn-bench train``'s report (gwcnn_repro/bench_train.py).
+TIMING_HEADING = "## The paper's timing section"
+
+
+def timing_section(bench_report: Path) -> list[str]:
+    """The paper's timing section (§5) beside ours: copied from the training benchmark's report
+    (``gwcnn-bench train --report reports/train_benchmark.md``) with its provenance lines, or a
+    line saying how to make it."""
+    try:
+        text = bench_report.read_text()
+    except OSError:
+        return ["## The timing section (§5)", "",
+                f"Not measured yet: run `gwcnn-bench train --report {bench_report}`.", ""]
+    if TIMING_HEADING not in text:
+        return []
+    head, section = text.split(TIMING_HEADING, 1)
+    prov = [ln for ln in head.splitlines()
+            if ln.startswith(("- command:", "- git commit:", "- machine:"))]
+    body = section.split("\n## ", 1)[0].splitlines()[1:]  # drop the heading's rest
+    while body and not body[0].strip():
+        body.pop(0)
+    return ["## The timing section (§5)", "",
+            f"From `{bench_report.name}` (the training benchmark), whose provenance is:", "",
+            *prov, "", *body, ""]
 
 
 def _fmt(v) -> str:
