@@ -34,16 +34,19 @@ profile:
   siamese_epochs: 4
   # Table 4 on 2 cores: n = 256 (paper ~1000), 5 folds as in the paper, and per-class subsets
   # of the official splits (0: all of them): ModelNet10 30 train / 15 test of each class (300 /
-  # 150 of 3,928 / 899), ModelNet40 10 / 5 (400 / 200 of 9,843 / 2,468). A cold Γ at n = 256
-  # costs ~0.3 s on one thread (M = 1024 dominates), so the full sets' maps alone would take
-  # ~1.4 h (ModelNet10) and ~3.5 h (ModelNet40) per learned D0 here.
+  # 150 of 3,928 / 899), ModelNet40 10 / 5 (400 / 200 of 9,843 / 2,468). Measured: a cold Γ at
+  # n = 256 costs ~1 s on one thread (the M^2 n products with M = 1024 dominate; ~26 Sinkhorn
+  # steps per outer iteration), so the full sets' cold maps alone would take ~1.3 h
+  # (ModelNet10) and ~3.4 h (ModelNet40) on 2 cores per D0, and each fold here gets 1 Siamese
+  # epoch (paper 10; with cold_refresh_every = 1 it is cold: 50 iterations, the last 5
+  # differentiated).
   n_points_modelnet: 256
   n_folds_modelnet: 5
   modelnet10_train_per_class: 30
   modelnet10_test_per_class: 15
   modelnet40_train_per_class: 10
   modelnet40_test_per_class: 5
-  siamese_epochs_modelnet: 2
+  siamese_epochs_modelnet: 1
   classifier_epochs: 100
   margin_shapes: 64
   val_pairs: 16
