@@ -32,6 +32,7 @@ from gwcnn_repro.data.dataset import ShapeDataset, collate_shapes
 from gwcnn_repro.gw import MetricAlignment
 from gwcnn_repro.gw.grid import LearnableMetric, images_from_cells
 from gwcnn_repro.gw.warm_store import tensor_fingerprint
+from gwcnn_repro.memory import release_memory
 from gwcnn_repro.settings import cache_root
 
 log = logging.getLogger(__name__)
@@ -180,6 +181,8 @@ def map_images(
                 # Images from the stored (rounded) Γ, so a rerun's cache hit gives these exactly.
                 images[i] = _image(g, item, k)
             bar.update(len(idx))
+            del b, groups, sol, gamma, items
+            release_memory()  # the batch's solver temporaries back to the OS
     bar.close()
     info = {
         "hits": hits,

@@ -38,6 +38,7 @@ from gwcnn_repro.data.dataset import ShapeBatch, ShapeDataset, collate_shapes
 from gwcnn_repro.errors import GWCNNError
 from gwcnn_repro.gw import MetricAlignment
 from gwcnn_repro.gw.warm_store import STORE_BACKINGS
+from gwcnn_repro.memory import release_memory
 
 log = logging.getLogger(__name__)
 
@@ -274,6 +275,8 @@ def cold_images(
     for s in range(0, len(idx), chunk):
         b = _batch(ds, idx[s : s + chunk], device)
         out.append(layer(b.D, b.mu, b.features, mask=b.mask))
+        del b
+        release_memory()
     return torch.cat(out)
 
 
@@ -286,6 +289,8 @@ def _warm_images(layer, ds, idx, device, chunk=16) -> Tensor:
             layer(b.D, b.mu, b.features, shape_ids=b.shape_ids, mask=b.mask,
                   fingerprints=b.keys, update_store=False)
         )
+        del b
+        release_memory()
     return torch.cat(out)
 
 
@@ -387,6 +392,8 @@ def learn_metric(train: ShapeDataset, cfg: MetricLearningConfig) -> MetricLearni
             opt.step()
             gw_s += time.perf_counter() - tg
             losses.append(float(loss.detach()) * len(step))
+            del f0, g0, loss, ba, bb
+            release_memory()  # the step's freed temporaries back to the OS (gwcnn_repro.memory)
         rec = evaluate(epoch, sum(losses) / len(pairs), t0, gw_s)
         history.append(rec)
         if rec.val_loss_cold < best[0]:
