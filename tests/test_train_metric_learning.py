@@ -177,3 +177,17 @@ def test_balanced_pairing_trains(data):
     res = learn_metric(ds.split("train"), dataclasses.replace(CFG, pairs="balanced", epochs=2))
     assert len(res.history) == 3 and np.isfinite(res.history[-1].train_loss_warm)
     assert res.config["pairs"] == "balanced"
+
+
+def test_keeping_epoch_0_returns_the_initial_grid_exactly(data):
+    """A run whose learning never beats the initial grid returns that grid bit for bit (not the
+    softplus parametrisation's rounded copy), so it maps at the same D0, and reads the same Γ
+    cache entries, as the fixed-grid cells. A huge step wrecks D0 in epoch 1 to force it."""
+    from gwcnn_repro.gw import make_grid_metric
+
+    ds, _ = data
+    res = learn_metric(ds.split("train"), dataclasses.replace(CFG, epochs=1, lr=50.0))
+    assert res.best_epoch == 0, [r.val_loss_cold for r in res.history]
+    assert torch.equal(res.D0, make_grid_metric(CFG.grid_size, CFG.grid))
+    rounded = LearnableMetric(make_grid_metric(CFG.grid_size, CFG.grid))().detach()
+    assert not torch.equal(rounded, res.D0)  # the copy it used to return

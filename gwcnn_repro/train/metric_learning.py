@@ -36,7 +36,7 @@ from tqdm.auto import tqdm
 
 from gwcnn_repro.data.dataset import ShapeBatch, ShapeDataset, collate_shapes
 from gwcnn_repro.errors import GWCNNError
-from gwcnn_repro.gw import MetricAlignment
+from gwcnn_repro.gw import MetricAlignment, make_grid_metric
 from gwcnn_repro.gw.warm_store import STORE_BACKINGS
 from gwcnn_repro.memory import release_memory
 
@@ -366,7 +366,11 @@ def learn_metric(train: ShapeDataset, cfg: MetricLearningConfig) -> MetricLearni
     history = [evaluate(0, math.nan, t_start, 0.0)]
     log.info("metric learning: %d training shapes, margin %.2f, validation cold loss %.3f at "
              "the initial D0", len(train), margin, history[0].val_loss_cold)
-    best = (history[0].val_loss_cold, 0, layer.metric().detach().clone())
+    # Epoch 0 is the initial grid itself, exactly (the layer's softplus parametrisation gives it
+    # back only to rounding): a run that keeps it maps its shapes at the same D0 as the fixed-
+    # grid cells, so they share the Γ cache (measured before: every ModelNet fold that kept
+    # the grid re-solved its 450 cold maps, 8 min, instead of reading them).
+    best = (history[0].val_loss_cold, 0, make_grid_metric(cfg.grid_size, cfg.grid).to(device))
     bar = tqdm(range(1, cfg.epochs + 1), desc="metric learning", unit="epoch",
                disable=not cfg.progress)
     for epoch in bar:
