@@ -287,20 +287,18 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--report", default=None, help="also write the table to this markdown file")
     from gwcnn_repro import bench_modelnet, bench_train
 
-    bench_train.add_parser(sub)
-    bench_modelnet.add_parser(sub)
+    # Subcommands in modules of their own: (run it -> the markdown table, write the report).
+    modules = {"train": (bench_train, bench_train.bench_train),
+               "modelnet": (bench_modelnet, bench_modelnet.bench_modelnet)}
+    for module, _ in modules.values():
+        module.add_parser(sub)
     args = parser.parse_args(argv)
-    if args.cmd == "modelnet":
-        table = bench_modelnet.bench_modelnet(args)
+    if args.cmd in modules:
+        module, bench = modules[args.cmd]
+        table = bench(args)
         print(table)
         if args.report:
-            bench_modelnet.write_report(args, table)
-        return
-    if args.cmd == "train":
-        table = bench_train.bench_train(args)
-        print(table)
-        if args.report:
-            bench_train.write_report(args, table)
+            module.write_report(args, table)
         return
     if args.cmd == "gw":
         table = bench_gw(args)

@@ -13,15 +13,21 @@ from test_harness_sweep import _children, _gwcnn_run
 pytestmark = pytest.mark.slow
 
 
-def test_submitit_local_runs_two_jobs_into_the_store(tmp_path):
+def _submitit_multirun(tmp_path, *overrides: str) -> tuple[str, Path]:
+    """A smoke multirun through submitit's local executor; the store URI and the sweep dir."""
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     sweep = tmp_path / "sweep"
-    p = _gwcnn_run(tmp_path, tmp_path / "cache", "-m", "cell=split10_distorted", "profile=smoke",
-                   "seed=0,1", "hydra/launcher=submitit_local", f"hydra.sweep.dir={sweep}",
+    p = _gwcnn_run(tmp_path, tmp_path / "cache", "-m", *overrides, "profile=smoke",
+                   "hydra/launcher=submitit_local", f"hydra.sweep.dir={sweep}",
                    f"tracking.uri={uri}")
     assert p.returncode == 0, p.stdout[-4000:]
     assert "Submitit 'local' sweep output dir" in p.stdout
+    return uri, sweep
+
+
+def test_submitit_local_runs_two_jobs_into_the_store(tmp_path):
+    uri, sweep = _submitit_multirun(tmp_path, "cell=split10_distorted", "seed=0,1")
     runs = _children(uri)
     assert sorted(r.data.tags["seed"] for r in runs) == ["0", "1"]
     assert {r.info.status for r in runs} == {"FINISHED"}
@@ -41,15 +47,9 @@ def test_table4_sweep_runs_one_submitit_job_per_fold(tmp_path):
     """``experiment=table4`` as a user would send it to SLURM (``hydra/launcher=slurm``), here
     through the local executor: ModelNet40's point clouds (the smoke stand-ins), one job per
     fold, each scored on the official test split, averaged over the folds by the report."""
-    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
     from gwcnn_repro.report.tables import collect
 
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    sweep = tmp_path / "sweep"
-    p = _gwcnn_run(tmp_path, tmp_path / "cache", "-m", "experiment=table4", "cell=modelnet40",
-                   "profile=smoke", "hydra/launcher=submitit_local", f"hydra.sweep.dir={sweep}",
-                   f"tracking.uri={uri}")
-    assert p.returncode == 0, p.stdout[-4000:]
+    uri, sweep = _submitit_multirun(tmp_path, "experiment=table4", "cell=modelnet40")
     runs = _children(uri)
     assert sorted(r.data.tags["fold"] for r in runs) == ["0", "1"]  # the smoke profile's folds
     assert {r.data.tags["cell"] for r in runs} == {"modelnet40"}
