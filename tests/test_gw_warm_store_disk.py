@@ -7,10 +7,10 @@ import gc
 
 import pytest
 import torch
+from test_gw_layer_safety import cloud_problem, small_layer
 
 from gwcnn_repro.errors import GWInputError
 from gwcnn_repro.gw.warm_store import DiskWarmStartStore, WarmStartStore, make_store
-from tests.test_gw_layer_safety import cloud_problem, small_layer
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32, torch.float64])
