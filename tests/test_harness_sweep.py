@@ -101,17 +101,20 @@ def test_smoke_sweep_logs_every_cell_and_seed_once(smoke):
 
 
 def test_modelnet_cells_read_the_synthetic_modelnet_layout(smoke, cache):
-    """Smoke runs the ModelNet cells on OFF files in ModelNet's layout (index_modelnet), the
-    SHREC cells on OBJ files in the SHREC layout (index_shrec): one set each, by layout."""
+    """Smoke runs ModelNet10 on OFF files and ModelNet40 on .npy point clouds in ModelNet's
+    layout (index_modelnet), the SHREC cells on OBJ files in the SHREC layout (index_shrec):
+    one set each, by layout."""
     syn = cache / "synthetic"
     assert sorted(p.name for p in syn.iterdir() if p.is_dir()) == [
-        "modelnet_c3_n6_t4", "shrec_c3_n6_t4"]
+        "modelnet_c3_n6_t4", "modelnet_points_c3_n6_t4", "shrec_c3_n6_t4"]
     assert len(list((syn / "modelnet_c3_n6_t4").glob("*/*/*_[0-9][0-9][0-9][0-9].off"))) == 18
+    assert len(list((syn / "modelnet_points_c3_n6_t4").glob("*/*/*_[0-9][0-9][0-9][0-9].npy"))
+               ) == 18
     assert len(list((syn / "shrec_c3_n6_t4").glob("*/*/T*.obj"))) == 18
+    want = {"modelnet10": "modelnet", "modelnet40": "modelnet_points"}
     for r in _children(smoke["uri"]):
-        modelnet = r.data.tags["cell"].startswith("modelnet")
         layout = r.data.params.get("data.synthetic.layout", "shrec")
-        assert layout == ("modelnet" if modelnet else "shrec"), r.data.tags["cell"]
+        assert layout == want.get(r.data.tags["cell"], "shrec"), r.data.tags["cell"]
         assert r.data.params["data.dataset"] == "synthetic"
 
 
