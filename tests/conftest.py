@@ -47,3 +47,9 @@ def icosphere():
 def modelnet10_dir() -> Path:
     """``$GWCNN_DATA/modelnet10``: the official ModelNet10 layout (decimated meshes)."""
     return _data_dir("modelnet10")
+
+
+@pytest.fixture(scope="session")
+def modelnet40_points_dir() -> Path:
+    """``$GWCNN_DATA/modelnet40_points``: ModelNet40 as (1024, 3) float16 .npy point clouds."""
+    return _data_dir("modelnet40_points")

@@ -22,17 +22,11 @@ def test_train_bench_writes_a_report(shrec_dir, tmp_path, monkeypatch, capsys):
 
 
 def test_modelnet_bench_writes_stage_times_rss_and_the_paper_size_estimate(
-        tmp_path, monkeypatch):
+        modelnet40_points_dir, tmp_path, monkeypatch):
     """gwcnn-bench modelnet on 1 + 1 real ModelNet40 point clouds per class of 3 classes' worth
     of the real folder (the subset flags), tiny settings: every stage, the RSS table, the
     estimate section."""
-    from gwcnn_repro.settings import data_root
-
-    root = data_root() / "modelnet40_points"
-    if not root.is_dir():
-        import pytest
-
-        pytest.skip(f"{root} absent (set GWCNN_DATA)")
+    root = modelnet40_points_dir
     sub = tmp_path / "mn40"
     for c in ("airplane", "bed", "chair"):  # a 3-class copy keeps the test small
         for split, k in (("train", 3), ("test", 1)):

@@ -49,21 +49,14 @@ PCA_FLAT_ATOL = 1e-10
 CLOUD_MEAN_ATOL = 2.5e-4
 
 
-def _real(name: str) -> Path:
-    path = data_root() / name
-    if not path.is_dir():
-        pytest.skip(f"real data folder {path} absent (set GWCNN_DATA to the folder of {name}/)")
-    return path
+@pytest.fixture(scope="module")
+def modelnet40_points(modelnet40_points_dir) -> Path:
+    return modelnet40_points_dir
 
 
 @pytest.fixture(scope="module")
-def modelnet40_points() -> Path:
-    return _real("modelnet40_points")
-
-
-@pytest.fixture(scope="module")
-def modelnet10() -> Path:
-    return _real("modelnet10")
+def modelnet10(modelnet10_dir) -> Path:
+    return modelnet10_dir
 
 
 def _per_class(root: Path, suffix: str, per_split: int) -> list[Path]:

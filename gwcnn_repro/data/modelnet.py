@@ -81,8 +81,18 @@ def index_modelnet(
 
     if fold is None:
         return records
+    return mark_fold(records, fold, n_folds, seed)
+
+
+def mark_fold(records: Sequence[ShapeRecord], fold: int, n_folds: int = 5, seed: int = 0
+              ) -> list[ShapeRecord]:
+    """The ``fold``-th of ``n_folds`` stratified folds of the train records becomes "val".
+
+    Raises:
+        DatasetError: a bad ``fold``, or a class with fewer than ``n_folds`` train records.
+    """
     if not 0 <= fold < n_folds:
-        raise DatasetError(f"fold must be in [0, {n_folds}), got {fold}")
+        raise DatasetError(f"data.fold must be in [0, {n_folds}), got {fold}")
     train_pos = [i for i, r in enumerate(records) if r.split == "train"]
     _, val = cv_folds([records[i] for i in train_pos], n_folds=n_folds, seed=seed)[fold]
     val_pos = {train_pos[i] for i in val.tolist()}

@@ -38,6 +38,7 @@ from gwcnn_repro.data import (
     prepare_lazy_dataset,
 )
 from gwcnn_repro.data.dataset import ShapeDataset, ShapeItem
+from gwcnn_repro.data.modelnet import mark_fold
 from gwcnn_repro.data.records import ShapeRecord, class_names_of
 from gwcnn_repro.data.synthetic import LAYOUTS
 from gwcnn_repro.errors import DatasetError
@@ -293,20 +294,6 @@ def subset_per_class(records: list[ShapeRecord], split: str, k: int) -> list[Sha
         pos = [i for i, r in enumerate(records) if r.label == c and r.split == split]
         keep.update(pos if len(pos) <= k else rng.choice(pos, size=k, replace=False).tolist())
     return [r for i, r in enumerate(records) if r.split != split or i in keep]
-
-
-def mark_fold(records: list[ShapeRecord], fold: int, n_folds: int, seed: int
-              ) -> list[ShapeRecord]:
-    """The ``fold``-th of ``n_folds`` stratified folds of the train records becomes "val"."""
-    from gwcnn_repro.data.modelnet import cv_folds
-
-    if not 0 <= fold < n_folds:
-        raise ConfigError(f"data.fold must be in [0, {n_folds}), got {fold}")
-    train_pos = [i for i, r in enumerate(records) if r.split == "train"]
-    _, val = cv_folds([records[i] for i in train_pos], n_folds=n_folds, seed=seed)[fold]
-    val_pos = {train_pos[i] for i in val.tolist()}
-    return [dataclasses.replace(r, split="val") if i in val_pos else r
-            for i, r in enumerate(records)]
 
 
 def _modelnet_records(root: Path, cfg: CellConfig) -> list[ShapeRecord]:
