@@ -1,23 +1,16 @@
-"""Smoke test of scripts/bench_preprocess.py on three meshes (the full run is a manual step)."""
+"""Smoke test of ``gwcnn-bench preprocess`` on three meshes (the full run is a manual step)."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 
+from gwcnn_repro.bench import preprocess as bench
 from gwcnn_repro.settings import data_root
-
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "bench_preprocess.py"
 
 
 def test_bench_script_writes_a_report(tmp_path, capsys):
     if not (data_root() / "shrec_16").exists():
         pytest.skip("real data not found (set GWCNN_DATA)")
-    spec = importlib.util.spec_from_file_location("bench_preprocess", SCRIPT)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
     report = tmp_path / "bench.md"
     argv = ["--limit", "3", "--n-points", "64", "--n-jobs", "2", "--report", str(report)]
     assert bench.main(argv) == 0

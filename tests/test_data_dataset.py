@@ -284,13 +284,9 @@ def test_read_members_reads_only_what_is_asked(lazy):
 
 
 def test_memory_bench_script_writes_a_report(synthetic, tmp_path):
-    """Smoke test of scripts/bench_dataset_memory.py (the full SHREC run is a manual step)."""
-    import importlib.util
+    """Smoke test of ``gwcnn-bench dataset-memory`` (the full SHREC run is a manual step)."""
+    from gwcnn_repro.bench import dataset_memory as bench
 
-    script = Path(__file__).resolve().parents[1] / "scripts" / "bench_dataset_memory.py"
-    spec = importlib.util.spec_from_file_location("bench_dataset_memory", script)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
     report = tmp_path / "mem.md"
     root = str(Path(synthetic[0].path).parents[2])
     argv = ["--root", root, "--n-points", str(N_POINTS), "--num-workers", "0,1",

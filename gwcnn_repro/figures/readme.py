@@ -106,7 +106,7 @@ def write_readme(out_dir: str | Path) -> Path:
     return path
 
 
-#: The heading of the timing table in ``gwcnn-bench train``'s report (gwcnn_repro/bench_train.py).
+#: The heading of the timing table in ``gwcnn-bench train``'s report (gwcnn_repro/bench/train.py).
 TIMING_HEADING = "## The paper's timing section"
 
 

@@ -2,7 +2,7 @@
 """Peak RSS over consecutive Siamese steps at n = 1000 (pairs of 8 SHREC'11 shapes, cold
 solves): it must grow only by the warm-start store (about 31 MiB a step), not by the graphs.
 
-    GWCNN_DATA=../shared/data python scripts/bench_step_memory.py
+    GWCNN_DATA=../shared/data gwcnn-bench step-memory
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ def peak_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def main(steps: int = 6, pairs: int = 8) -> None:
+def measure(steps: int = 6, pairs: int = 8) -> None:
     recs = [r for r in index_shrec(data_root() / "shrec_16", split="16") if r.split == "train"]
     recs = recs[::5][: 2 * pairs * steps]
     ds, _ = prepare_lazy_dataset(recs, n_points=1000, progress=False)
@@ -37,5 +37,8 @@ def main(steps: int = 6, pairs: int = 8) -> None:
               f"{layer.store.nbytes() / 2**20:.0f} MiB", flush=True)
 
 
-if __name__ == "__main__":
-    main()
+def add_parser(sub) -> None:
+    p = sub.add_parser("step-memory", help="peak RSS over consecutive Siamese steps at n = 1000")
+    p.add_argument("--steps", type=int, default=6)
+    p.add_argument("--pairs", type=int, default=8)
+    p.set_defaults(run=lambda args: measure(args.steps, args.pairs) or 0)

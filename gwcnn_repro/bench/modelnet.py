@@ -184,6 +184,7 @@ def add_parser(sub) -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--report", default=None)
+    p.set_defaults(run=run)
 
 
 def write_report(args, table: str) -> None:
@@ -193,3 +194,11 @@ def write_report(args, table: str) -> None:
                    "modelnet`; do not edit by hand.\n\n" + provenance_block(args.device) + "\n"
                    + table + "\n")
     print(f"\nwrote {out}")
+
+
+def run(args) -> int:
+    table = bench_modelnet(args)
+    print(table)
+    if args.report:
+        write_report(args, table)
+    return 0
