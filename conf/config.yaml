@@ -18,6 +18,7 @@ defaults:
   - metric_learning: siamese
   - model: gwcnn
   - trainer: default
+  - resources: default
   - tracking: mlflow
   - paths: default
   - cell: split10_learned

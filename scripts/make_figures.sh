@@ -41,7 +41,7 @@ RUN=.venv/bin/gwcnn-run
 PY=.venv/bin/python
 [ -x "$RUN" ] || { RUN=gwcnn-run; PY=python; }
 
-common=(profile="$PROFILE" hydra/launcher=basic trainer.torch_threads=2
+common=(profile="$PROFILE" hydra/launcher=basic resources.torch_threads=2
         paths.figures_dir="$FIGURES_DIR" tracking.uri="$STORE")
 if [ -n "${GAMMA_READONLY:-}" ]; then
     common+=(paths.gamma_dir=outputs/figures/gamma "paths.gamma_readonly=[$GAMMA_READONLY]"

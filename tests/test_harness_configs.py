@@ -192,8 +192,8 @@ def test_default_launcher_is_joblib_and_the_callback_is_installed():
 def test_config_hash_covers_results_not_paths_or_resources(tmp_path):
     base = _conf(["profile=smoke"], tmp_path)
     h = config_hash(base)
-    same = _conf(["profile=smoke", "paths.cache_dir=/elsewhere", "trainer.n_jobs=2",
-                  "trainer.torch_threads=2", "tracking.uri=sqlite:////tmp/other.db",
+    same = _conf(["profile=smoke", "paths.cache_dir=/elsewhere", "resources.n_jobs=2",
+                  "resources.torch_threads=2", "tracking.uri=sqlite:////tmp/other.db",
                   "data.root=/moved", "profile.n_seeds=4"], tmp_path / "other")
     assert config_hash(same) == h
     assert config_hash(_conf(["profile=smoke", "seed=1"], tmp_path)) != h

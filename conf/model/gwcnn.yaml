@@ -1,4 +1,5 @@
 # The CNN of Fig. 6 (GWCNNClassifier): conv/BN/ReLU/pool per entry of `channels`, dropout, FC.
+kind: gwcnn
 channels: [16, 32, 64]
 hidden: 128
 dropout: 0.5

@@ -1,4 +1,5 @@
 # Classifier training with D0 fixed (paper §5: l1 1e-4, l2 1e-5, weight decay 1e-5, 200 epochs).
+# The keys are the fields of gwcnn_repro.train.config.TrainerConfig.
 epochs: ${profile.classifier_epochs}
 batch_size: 32
 lr: 1e-3
@@ -10,8 +11,3 @@ augment_d4: false
 # >0: train CNN and D0 end to end for this many epochs after the CNN (the paper found it slow)
 finetune_epochs: 0
 finetune_lr: 1e-4
-device: cpu
-# Not part of the config hash (they do not change the result):
-n_jobs: 1            # preprocessing workers per job (the launcher runs 2 jobs at once)
-torch_threads: 1     # torch threads per job; null leaves torch's default
-progress: false

@@ -3,15 +3,18 @@
     gwcnn-run cell=split10_distorted profile=smoke                    # one configuration
     gwcnn-run -m experiment=paper profile=smoke hydra.sweep.dir=DIR   # every table
 
-:func:`main` is the thin Hydra shell: it fills in the sweep group and the job's command from
-Hydra's runtime and calls :func:`run`, a plain function of the composed config.
+:func:`main` is the thin Hydra shell; :func:`run` a plain function of the composed config, as
+lightning-hydra-template's ``train(cfg)``: build the typed config, ask the store whether the
+hash is done, open the child run, run the cell (or the figure), log it. A bad setting exits
+with one line naming the key, the value and what is allowed (no traceback).
 """
 
 from __future__ import annotations
 
 import logging
 import os
-import time
+import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import hydra
@@ -22,6 +25,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 
 CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+REPO_DIR = CONF_DIR.parent
 
 log = logging.getLogger(__name__)
 
@@ -33,134 +37,167 @@ def resolved(cfg: DictConfig) -> dict:
     return conf
 
 
+@dataclass(frozen=True)
+class Job:
+    """What a job is, besides the cell's settings: its names, tables, sweep and tracking."""
+
+    cell: str
+    seed: int
+    fold: int | None
+    tables: tuple[int, ...]
+    figure: str | None
+    profile: str
+    sweep: str
+    sweep_tables: tuple[int, ...]
+
+    @classmethod
+    def from_conf(cls, conf: dict) -> Job:
+        figure = (conf.get("figure") or {}).get("name")
+        return cls(cell=str(conf["cell"]["name"]), seed=int(conf["seed"]),
+                   fold=conf["data"].get("fold"),
+                   tables=() if figure else tuple(int(t) for t in conf["cell"]["tables"]),
+                   figure=figure, profile=str(conf["profile"]["name"]),
+                   sweep=str(conf["sweep"]["name"]),
+                   sweep_tables=tuple(int(t) for t in conf["sweep"]["tables"]))
+
+    @property
+    def what(self) -> str:
+        return self.cell if self.fold is None else f"{self.cell} fold {self.fold}"
+
+    @property
+    def run_name(self) -> str:
+        fold = "" if self.fold is None else f"fold{self.fold}/"
+        return f"{self.figure or self.cell}/{fold}seed{self.seed}"
+
+
 def run(cfg: DictConfig) -> dict:
     """Run one cell x seed unless the store already has it FINISHED.
-
-    Steps: resolve the config, build the :class:`CellConfig`, hash the result settings; create
-    the store/experiment if missing (under a lock); skip a FINISHED hash; mark a dead RUNNING run
-    of the hash KILLED; find (or create) the parent run; open the child run, log the config,
-    run the cell, log metrics and artifacts, end the run FINISHED (FAILED on an error, KILLED
-    on Ctrl-C). It exports ``paths.data_dir`` / ``paths.cache_dir`` as ``GWCNN_DATA`` /
-    ``GWCNN_CACHE`` for this process, which is where run_cell reads them.
 
     Returns:
         ``{"status": "finished" | "skipped" | "running", "run_id", "config_hash", "cell",
         "seed", "metrics"}`` (metrics only when it ran).
     """
     from mlflow import MlflowClient
-    from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
 
-    from gwcnn_repro.cli.cell_config import build_cell_config
-    from gwcnn_repro.provenance import command_line, git_commit
-    from gwcnn_repro.tracking import config_hash, ensure_store, settings_hash
-    from gwcnn_repro.tracking.callback import sweep_group
-    from gwcnn_repro.tracking.record import log_cell_result, log_config
-    from gwcnn_repro.tracking.runs import (
-        KIND_CELL,
-        KIND_FIGURE,
-        ensure_parents,
-        parent_key,
-        process_tag,
-        resume_state,
-    )
-    from gwcnn_repro.tracking.store import file_lock
+    from gwcnn_repro.tracking import ensure_store, job_hash
+    from gwcnn_repro.tracking.runs import child_run, resume_state
+    from gwcnn_repro.train.config import CellConfig
 
     conf = resolved(cfg)
-    # run_cell reads the data and cache roots from the environment (gwcnn_repro.settings).
-    os.environ["GWCNN_DATA"] = str(conf["paths"]["data_dir"])
-    os.environ["GWCNN_CACHE"] = str(conf["paths"]["cache_dir"])
-    cell_cfg = build_cell_config(conf)
-    h = config_hash(conf)
-    cell, seed = conf["cell"]["name"], int(conf["seed"])
-    fold = conf["data"].get("fold")  # ModelNet's cross-validation fold, or None
-    what = cell if fold is None else f"{cell} fold {fold}"
-    # A figure cell (conf/figure/, experiment=figures) draws from the cell's data; it belongs to
-    # no table, and its run is a kind=figure child that the table reports skip.
-    figure = (conf.get("figure") or {}).get("name")
-    tables = [] if figure else [int(t) for t in conf["cell"]["tables"]]
-    summary = {"cell": cell, "seed": seed, "config_hash": h, **({"figure": figure} if figure
-                                                                 else {})}
-
+    cell_cfg = CellConfig.from_dict(conf)  # every field checked before any work
+    job = Job.from_conf(conf)
+    h = job_hash(cell_cfg, conf.get("figure"))
+    summary = {"cell": job.cell, "seed": job.seed, "config_hash": h,
+               **({"figure": job.figure} if job.figure else {})}
     tr = conf["tracking"]
     uri = str(tr["uri"])
     exp_id = ensure_store(uri, str(tr["experiment"]))
     client = MlflowClient(tracking_uri=uri)
     state, run_id = resume_state(client, exp_id, h)
     if state != "run":
-        log.info("%s seed %d (%s): %s as run %s", what, seed, h, state, run_id)
+        log.info("%s seed %d (%s): %s as run %s", job.what, job.seed, h, state, run_id)
         return {**summary, "status": "skipped" if state == "done" else "running",
                 "run_id": run_id}
+    tags, parent_id, created = _run_tags(conf, cell_cfg, job, h, uri, exp_id)
+    with child_run(client, exp_id, tags, close_parent=parent_id if created else None) as rid:
+        metrics = _execute(client, rid, conf, cell_cfg, job, tags)
+    return {**summary, "status": "finished", "run_id": rid, "metrics": metrics}
 
+
+def _run_tags(conf: dict, cell_cfg, job: Job, h: str, uri: str, exp_id: str):
+    """The child's tags and its parent run (created if missing): (tags, parent id, created)."""
+    from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
+
+    from gwcnn_repro.provenance import command_line, git_commit
+    from gwcnn_repro.tracking import settings_hash
+    from gwcnn_repro.tracking.callback import sweep_group
+    from gwcnn_repro.tracking.runs import KIND_CELL, KIND_FIGURE, ensure_parents, parent_key
+
+    tr = conf["tracking"]
     group = sweep_group(tr["group"], conf["paths"]["output_dir"])
-    sweep = conf["sweep"]
-    key = parent_key(tables, [int(t) for t in sweep["tables"]], str(sweep["name"]))
+    key = parent_key(job.tables, job.sweep_tables, job.sweep)
     command = tr["command"] or command_line()
-    commit = git_commit(cwd=CONF_DIR.parent)
-    common = {"git_commit": commit, "profile": str(conf["profile"]["name"]),
-              "experiment": str(sweep["name"])}
+    common = {"git_commit": git_commit(cwd=REPO_DIR), "profile": job.profile,
+              "experiment": job.sweep}
     parents = ensure_parents(uri, exp_id, group, [key], {**common, "command": command})
-    parent_id, parent_created = parents[key]
-    run = client.create_run(exp_id, tags={
-        **common, "kind": KIND_FIGURE if figure else KIND_CELL, "cell": cell,
-        "tables": ",".join(map(str, tables)), "seed": str(seed), "config_hash": h,
-        "settings_hash": settings_hash(conf), "command": command, "sweep_group": group,
-        "process": process_tag(), MLFLOW_PARENT_RUN_ID: parent_id,
-        MLFLOW_RUN_NAME: f"{figure or cell}/{'' if fold is None else f'fold{fold}/'}seed{seed}",
-        **({"figure": figure} if figure else {}), **({"fold": str(fold)} if fold is not None
-                                                      else {}),
-    })
-    run_id = run.info.run_id
-    status = "FAILED"
-    try:
-        log_config(client, run_id, conf, OmegaConf.to_yaml(conf))
-        threads = conf["trainer"]["torch_threads"]
-        if threads:
-            import torch
+    parent_id, created = parents[key]
+    tags = {
+        **common, "kind": KIND_FIGURE if job.figure else KIND_CELL, "cell": job.cell,
+        "tables": ",".join(map(str, job.tables)), "seed": str(job.seed), "config_hash": h,
+        "settings_hash": settings_hash(cell_cfg), "command": command, "sweep_group": group,
+        MLFLOW_PARENT_RUN_ID: parent_id, MLFLOW_RUN_NAME: job.run_name,
+        **({"figure": job.figure} if job.figure else {}),
+        **({"fold": str(job.fold)} if job.fold is not None else {}),
+    }
+    return tags, parent_id, created
 
-            torch.set_num_threads(int(threads))
-        if cell_cfg.dataset == "synthetic":
-            # One job writes the synthetic set; the others wait and reuse it.
-            from gwcnn_repro.settings import cache_root
-            from gwcnn_repro.train.experiment import index_records
 
-            with file_lock(cache_root() / "synthetic.lock"):
-                index_records(cell_cfg)
-        if figure:
-            from gwcnn_repro.cli.figure_job import run_figure_job
-            from gwcnn_repro.provenance import machine_summary
+def _execute(client, run_id: str, conf: dict, cell_cfg, job: Job, tags: dict) -> dict:
+    """Log the config, run the cell (or draw the figure), log the result; the headline
+    metrics."""
+    import time
 
-            data_env = f"GWCNN_DATA={conf['paths']['data_dir']} "
-            metrics = run_figure_job(client, run_id, conf, cell_cfg, {
-                "command": command if "GWCNN_DATA=" in command else data_env + command,
-                "git_commit": commit, "profile": common["profile"],
-                "machine": machine_summary(cell_cfg.device)})
-            status = "FINISHED"
-            return {**summary, "status": "finished", "run_id": run_id, "metrics": metrics}
-        from gwcnn_repro.train.experiment import run_cell
+    from gwcnn_repro.tracking.record import log_cell_result, log_config
 
-        t0 = time.perf_counter()
-        res = run_cell(cell_cfg)
-        log_cell_result(client, run_id, res, cell_cfg.out_dir)
-        log.info("%s seed %d: accuracy %.3f, mAP %.3f in %.1f s (run %s)", what, seed,
-                 res.metrics["test_accuracy"], res.metrics["test_map"],
-                 time.perf_counter() - t0, run_id)
-        status = "FINISHED"
-        return {**summary, "status": "finished", "run_id": run_id,
-                "metrics": {k: res.metrics[k] for k in ("test_accuracy", "test_map")}}
-    except KeyboardInterrupt:
-        status = "KILLED"
-        raise
-    finally:
-        client.set_terminated(run_id, status=status)
-        if parent_created:
-            # Nobody else opened this parent (a single run, or run() called directly).
-            client.set_terminated(parent_id, status=status)
+    log_config(client, run_id, conf, OmegaConf.to_yaml(conf))
+    if cell_cfg.resources.torch_threads:
+        import torch
+
+        torch.set_num_threads(int(cell_cfg.resources.torch_threads))
+    _ensure_synthetic(cell_cfg)
+    if job.figure:
+        from gwcnn_repro.cli.figure_job import run_figure_job
+        from gwcnn_repro.provenance import machine_summary
+
+        data_env = f"GWCNN_DATA={cell_cfg.paths.data_dir} "
+        command = tags["command"]
+        return run_figure_job(client, run_id, conf, cell_cfg, {
+            "command": command if "GWCNN_DATA=" in command else data_env + command,
+            "git_commit": tags["git_commit"], "profile": job.profile,
+            "machine": machine_summary(cell_cfg.resources.device)})
+    from gwcnn_repro.train.experiment import run_cell
+
+    t0 = time.perf_counter()
+    res = run_cell(cell_cfg)
+    log_cell_result(client, run_id, res, cell_cfg.paths.output_dir)
+    log.info("%s seed %d: accuracy %.3f, mAP %.3f in %.1f s (run %s)", job.what, job.seed,
+             res.metrics["test_accuracy"], res.metrics["test_map"], time.perf_counter() - t0,
+             run_id)
+    return {k: res.metrics[k] for k in ("test_accuracy", "test_map")}
+
+
+def _ensure_synthetic(cell_cfg) -> None:
+    """One job writes a synthetic set; the others wait for it and reuse it."""
+    if cell_cfg.data.dataset != "synthetic":
+        return
+    from gwcnn_repro.tracking.store import file_lock
+    from gwcnn_repro.train.experiment import index_records
+
+    with file_lock(Path(cell_cfg.paths.cache_dir) / "synthetic.lock"):
+        index_records(cell_cfg)
+
+
+def setting_error_line(err: Exception, cfg: DictConfig | None = None) -> str:
+    """The one line a bad setting exits with; names the profile knob a key interpolates."""
+    msg = str(err).splitlines()[0]
+    key = msg.split("=", 1)[0].split(":", 1)[0].strip()
+    if cfg is not None and key:
+        try:
+            node = cfg._get_node(key)  # the unresolved value: "${profile.grid_size}"?
+            raw = node._value() if node is not None else None
+        except Exception:  # noqa: BLE001 - a key that is not in the config has no source
+            raw = None
+        if isinstance(raw, str) and raw.startswith("${") and raw.endswith("}"):
+            msg += f" (set by {raw[2:-1]})"
+    return f"gwcnn-run: error: {msg}"
 
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
 def main(cfg: DictConfig) -> dict:
     from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode
+
+    from gwcnn_repro.errors import SettingError
 
     hc = HydraConfig.get()
     multirun = hc.mode == RunMode.MULTIRUN
@@ -169,7 +206,12 @@ def main(cfg: DictConfig) -> dict:
             cfg.tracking.group = str(Path(hc.sweep.dir if multirun else hc.run.dir).absolute())
         if not cfg.tracking.command:
             cfg.tracking.command = " ".join(["gwcnn-run", *hc.overrides.task])
-    return run(cfg)
+    try:
+        return run(cfg)
+    except SettingError as e:
+        # SystemExit passes through Hydra's error report: one line, no traceback.
+        print(setting_error_line(e, cfg), file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 if __name__ == "__main__":

@@ -12,11 +12,12 @@ mlflow is imported inside the functions, so importing this package stays cheap (
 instantiates the callback before any work).
 """
 
-from gwcnn_repro.tracking.hashing import config_hash, result_settings, settings_hash
+from gwcnn_repro.tracking.hashing import config_hash, job_hash, result_settings, settings_hash
 from gwcnn_repro.tracking.store import ensure_store, sqlite_path, store_lock
 
 __all__ = [
     "config_hash",
+    "job_hash",
     "ensure_store",
     "result_settings",
     "settings_hash",

@@ -1,39 +1,22 @@
-"""The config hash: which settings make two runs the same result.
+"""The run hash: which settings make two runs the same result.
 
-The hash covers the resolved config minus what cannot change a result: where files live
-(``paths``, ``data.root``), tracking, the launcher, the sweep and cell bookkeeping, the profile
-namespace (its knobs are already in the groups they feed), and per-job resources (preprocessing
-workers, torch threads, progress bars). The Siamese settings count only when D0 is learned.
-``data.name`` names the data, so a different data folder needs a different name.
+The hash is taken from the typed config (:meth:`CellConfig.result_dict`: every field of every
+group, defaults included, minus the resources and the paths, which cannot change a result, and
+the settings a cell does not use), so a dataclass default can never change a result without
+changing the hash. ``data.name`` names the data, so a different data folder needs a different
+name.
 """
 
 from __future__ import annotations
 
-import copy
 import hashlib
 import json
 
-#: Bump when the meaning of a hashed setting changes (every result is then redone).
-HASH_VERSION = 1
+from gwcnn_repro.train.config import CellConfig
 
-#: Top-level sections that never change a result.
-EXCLUDED_SECTIONS = ("paths", "tracking", "hydra", "profile", "cell", "sweep")
-#: Keys inside sections that never change a result.
-EXCLUDED_KEYS = {
-    "data": ("root",),
-    "trainer": ("n_jobs", "torch_threads", "progress"),
-}
-
-
-def result_settings(conf: dict) -> dict:
-    """The part of a resolved config (plain dict) that determines the result."""
-    out = {k: copy.deepcopy(v) for k, v in conf.items() if k not in EXCLUDED_SECTIONS}
-    for section, keys in EXCLUDED_KEYS.items():
-        for key in keys:
-            out.get(section, {}).pop(key, None)
-    if out.get("grid", {}).get("kind") != "learned":
-        out.pop("metric_learning", None)
-    return out
+#: Bump when the meaning of a hashed setting changes (every result is then redone). 2: the hash
+#: is taken from the typed config (runs made before it are not skipped).
+HASH_VERSION = 2
 
 
 def _digest(payload: dict) -> str:
@@ -41,17 +24,28 @@ def _digest(payload: dict) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def config_hash(conf: dict) -> str:
+def result_settings(cfg: CellConfig) -> dict:
+    """The settings that determine the result of one cell x seed, as plain data."""
+    return cfg.result_dict()
+
+
+def config_hash(cfg: CellConfig) -> str:
     """16 hex digits of the result settings (seed included): one cell x seed."""
-    return _digest(result_settings(conf))
+    return _digest(result_settings(cfg))
 
 
-def settings_hash(conf: dict) -> str:
-    """The same without the seed, and without a cross-validation fold (``data.fold`` when set:
-    ModelNet's 5 folds are replicates like seeds): the runs of one cell that a report averages.
-    ``data.fold: null`` stays in, so the hashes of the cells without folds are unchanged."""
-    s = result_settings(conf)
+def settings_hash(cfg: CellConfig) -> str:
+    """The same without the seed and the cross-validation fold (ModelNet's 5 folds are
+    replicates like seeds): the runs of one cell that a report averages."""
+    s = result_settings(cfg)
     s.pop("seed", None)
-    if s.get("data", {}).get("fold") is not None:
-        s["data"].pop("fold")
+    s["data"].pop("fold", None)
     return _digest(s)
+
+
+def job_hash(cfg: CellConfig, figure: dict | None = None) -> str:
+    """The hash a job's run is resumed by: :func:`config_hash` for a table cell; for a figure
+    cell, the cell's settings and the figure's (so it never collides with its table cell)."""
+    if not figure:
+        return config_hash(cfg)
+    return _digest({**result_settings(cfg), "figure": figure})

@@ -18,9 +18,10 @@ and KILLED runs are redone. So a rerun after a crash redoes exactly the unfinish
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 
 KIND_PARENT = "parent"
 KIND_CELL = "cell"
@@ -177,3 +178,36 @@ def resume_state(client, experiment_id: str, config_hash: str) -> tuple[str, str
         client.set_tag(run.info.run_id, "killed_by", process_tag())
         client.set_terminated(run.info.run_id, status="KILLED")
     return "run", None
+
+
+# --- a child run as a context ----------------------------------------------------------------
+
+#: The tag a FAILED run carries: the error's one-line message.
+ERROR_TAG = "error"
+
+
+@contextlib.contextmanager
+def child_run(client, experiment_id: str, tags: dict[str, str],
+              close_parent: str | None = None) -> Iterator[str]:
+    """Open a child run with ``tags``; yield its id; end it FINISHED when the block returns,
+    KILLED on Ctrl-C or SIGTERM (``KeyboardInterrupt``/``SystemExit``), FAILED on any other
+    error, whose one-line message is then tagged ``error``. ``close_parent``: a parent run id to
+    end with the same status (a single run that created its own parent).
+    """
+    run = client.create_run(experiment_id, tags={**tags, "process": process_tag()})
+    run_id = run.info.run_id
+    status = "FAILED"
+    try:
+        yield run_id
+        status = "FINISHED"
+    except (KeyboardInterrupt, SystemExit):
+        status = "KILLED"
+        raise
+    except BaseException as e:
+        first = (str(e).strip().splitlines() or [""])[0]
+        client.set_tag(run_id, ERROR_TAG, f"{type(e).__name__}: {first}"[:5000])
+        raise
+    finally:
+        client.set_terminated(run_id, status=status)
+        if close_parent:
+            client.set_terminated(close_parent, status=status)

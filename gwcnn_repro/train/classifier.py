@@ -21,53 +21,8 @@ from tqdm.auto import tqdm
 
 from gwcnn_repro.gw.grid import d4_orbit
 from gwcnn_repro.nets.classifier import GWCNNClassifier, weight_penalty
-from gwcnn_repro.train.metric_learning import ConfigError
-
-
-@dataclass
-class ClassifierConfig:
-    """Settings of the classifier stage (defaults: §5 on SHREC'11).
-
-    Attributes:
-        epochs: passes over the training images (paper: 200).
-        batch_size: images per step.
-        lr: Adam step size; cosine-annealed to 0 over the epochs.
-        l1, l2: penalties on the conv/linear weights (paper: 1e-4, 1e-5; ModelNet l2 1e-3).
-        weight_decay: Adam weight decay (paper: 1e-5; ModelNet 1e-4).
-        channels, hidden, dropout: the network (see :class:`GWCNNClassifier`).
-        augment_d4: feed all 8 D4 copies of every training image (Table 2).
-        seed: seeds the initialisation, dropout and the batch order.
-        device: "cpu" or "cuda".
-        progress: show a tqdm bar.
-    """
-
-    epochs: int = 200
-    batch_size: int = 32
-    lr: float = 1e-3
-    l1: float = 1e-4
-    l2: float = 1e-5
-    weight_decay: float = 1e-5
-    channels: tuple[int, ...] = (16, 32, 64)
-    hidden: int = 128
-    dropout: float = 0.5
-    augment_d4: bool = False
-    seed: int = 0
-    device: str = "cpu"
-    progress: bool = True
-
-    def validate(self) -> None:
-        for name in ("epochs", "batch_size", "hidden"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ConfigError(f"classifier.{name} must be a positive integer, got {v!r}")
-        for name in ("lr",):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"classifier.{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("l1", "l2", "weight_decay"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"classifier.{name} must be >= 0, got {getattr(self, name)!r}")
-        if not 0 <= self.dropout < 1:
-            raise ConfigError(f"classifier.dropout must be in [0, 1), got {self.dropout!r}")
+from gwcnn_repro.errors import SettingError
+from gwcnn_repro.train.config import ModelConfig, TrainerConfig
 
 
 @dataclass
@@ -99,12 +54,22 @@ def train_classifier(
     images: Tensor,
     labels: np.ndarray | Tensor,
     n_classes: int,
-    cfg: ClassifierConfig,
+    cfg: TrainerConfig,
+    model_cfg: ModelConfig | None = None,
+    *,
+    seed: int = 0,
+    device: str = "cpu",
+    progress: bool = False,
     val: tuple[Tensor, np.ndarray | Tensor] | None = None,
 ) -> ClassifierResult:
     """Train :class:`GWCNNClassifier` on fixed images (S,K,k,k) with labels (S,).
 
     Args:
+        cfg: the training settings (``trainer``).
+        model_cfg: the network (``model``; default :class:`ModelConfig`).
+        seed: seeds the initialisation, dropout and the batch order.
+        device: "cpu" or "cuda".
+        progress: show a tqdm bar.
         val: optional validation images (V,K,k,k) and labels (V,), e.g. the held-out fold of
             ModelNet's 5-fold cross-validation (§5): after each epoch they are classified, and
             the model returned is the one of the first epoch with the best validation accuracy
@@ -112,24 +77,27 @@ def train_classifier(
             on SHREC'11 ("no validation set", §5).
 
     Raises:
-        ConfigError: a bad setting, or images and labels that do not match.
+        SettingError: a bad setting, or images and labels that do not match.
     """
+    model_cfg = model_cfg or ModelConfig()
     cfg.validate()
+    model_cfg.validate()
     if images.ndim != 4 or images.shape[-1] != images.shape[-2]:
-        raise ConfigError(f"classifier images must be (S,K,k,k), got {tuple(images.shape)}")
+        raise SettingError(f"classifier images must be (S,K,k,k), got {tuple(images.shape)}")
     y = torch.as_tensor(np.asarray(labels), dtype=torch.long)
     if y.shape != (images.shape[0],):
-        raise ConfigError(f"{images.shape[0]} images but labels of shape {tuple(y.shape)}")
-    device = torch.device(cfg.device)
-    torch.manual_seed(cfg.seed)
-    gen = torch.Generator().manual_seed(cfg.seed)
+        raise SettingError(f"{images.shape[0]} images but labels of shape {tuple(y.shape)}")
+    device = torch.device(device)
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
     x = images.float()
     if cfg.augment_d4:
         x = d4_orbit(x).reshape(-1, *x.shape[1:])  # (8S,K,k,k): element-major
         y = y.repeat(8)
     x, y = x.to(device), y.to(device)
     model = GWCNNClassifier(
-        x.shape[1], n_classes, x.shape[-1], cfg.channels, cfg.hidden, cfg.dropout
+        x.shape[1], n_classes, x.shape[-1], model_cfg.channels, model_cfg.hidden,
+        model_cfg.dropout,
     ).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs)
@@ -140,10 +108,10 @@ def train_classifier(
         xv = val[0].float().to(device)
         yv = torch.as_tensor(np.asarray(val[1]), dtype=torch.long).to(device)
         if xv.ndim != 4 or xv.shape[1:] != x.shape[1:] or yv.shape != (xv.shape[0],):
-            raise ConfigError(f"validation images {tuple(xv.shape)} / labels {tuple(yv.shape)} "
+            raise SettingError(f"validation images {tuple(xv.shape)} / labels {tuple(yv.shape)} "
                               f"do not match the training images {tuple(x.shape[1:])}")
     best_state, best_acc = None, -1.0
-    bar = tqdm(range(cfg.epochs), desc="classifier", unit="epoch", disable=not cfg.progress)
+    bar = tqdm(range(cfg.epochs), desc="classifier", unit="epoch", disable=not progress)
     for epoch in bar:
         t0 = time.perf_counter()
         model.train()
@@ -214,6 +182,7 @@ def finetune_end_to_end(
     model: GWCNNClassifier,
     layer,
     train,
+    cfg: TrainerConfig | None = None,
     epochs: int = 1,
     lr: float = 1e-4,
     batch_size: int = 8,
@@ -229,11 +198,12 @@ def finetune_end_to_end(
         model: a trained classifier (its channels match ``train``'s features).
         layer: a :class:`~gwcnn_repro.gw.MetricAlignment` whose metric is learnable.
         train: a dataset of :class:`~gwcnn_repro.data.dataset.ShapeItem` (training split).
+        cfg: the trainer settings whose l1 / l2 penalties the loss keeps (default: §5's).
         epochs, lr, batch_size, seed, progress: the loop.
     """
     from gwcnn_repro.data.dataset import collate_shapes
 
-    cfg = ClassifierConfig()
+    cfg = cfg or TrainerConfig()
     device = next(model.parameters()).device
     opt = torch.optim.Adam([*model.parameters(), *layer.metric.parameters()], lr=lr)
     loss_fn = torch.nn.CrossEntropyLoss()

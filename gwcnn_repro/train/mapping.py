@@ -20,7 +20,6 @@ import logging
 import os
 import tempfile
 import time
-from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -30,47 +29,23 @@ from tqdm.auto import tqdm
 
 from gwcnn_repro.data.dataset import ShapeDataset, collate_shapes
 from gwcnn_repro.gw import MetricAlignment
+from gwcnn_repro.gw.settings import GWSettings
 from gwcnn_repro.gw.grid import LearnableMetric, images_from_cells
 from gwcnn_repro.gw.warm_store import tensor_fingerprint
 from gwcnn_repro.memory import release_memory
-from gwcnn_repro.settings import cache_root
 
 log = logging.getLogger(__name__)
 
 #: Bump when the stored layout or the meaning of a key changes.
-MAP_FORMAT = 1
+MAP_FORMAT = 2
 
 
-@dataclass(frozen=True)
-class MapSettings:
-    """Solver settings of the fixed-D0 maps (part of every cache key).
-
-    Attributes:
-        alpha, n_iter_cold, sinkhorn_tol, sinkhorn_max_iter: as in :class:`MetricAlignment`.
-        store_dtype: on-disk dtype of Γ; float16 (2 MB per 1000-point shape on a 32×32 grid)
-            changes images by < 1e-3 relative.
-        batch_size: shapes per solve.
-        device: where the solves run.
-    """
-
-    alpha: float = 0.005
-    n_iter_cold: int = 50
-    sinkhorn_tol: float = 1e-6
-    sinkhorn_max_iter: int = 2000
-    store_dtype: str = "float16"
-    batch_size: int = 8
-    device: str = "cpu"
-
-    def key_fields(self) -> dict:
-        d = asdict(self)
-        for k in ("batch_size", "device"):
-            d.pop(k)
-        return d
-
-
-def map_key(shape_key: str, D0_hash: str, settings: MapSettings) -> str:
-    payload = {"format": MAP_FORMAT, "shape": shape_key, "D0": D0_hash, **settings.key_fields()}
-    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+def map_key(shape_key: str, D0_hash: str, settings: GWSettings) -> str:
+    """The Γ cache key of one shape's cold map at one D0: the shape's cache key, D0's bytes and
+    the solver settings that define Γ (:meth:`GWSettings.key_fields`) with the stored dtype."""
+    payload = {"format": MAP_FORMAT, "shape": shape_key, "D0": D0_hash,
+               "store_dtype": settings.store_dtype, **settings.key_fields()}
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
 
 
 class GammaCache:
@@ -80,8 +55,8 @@ class GammaCache:
     and treated as a miss.
     """
 
-    def __init__(self, root: str | Path | None = None):
-        self.root = Path(root) if root is not None else cache_root() / "gamma"
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
 
     def path(self, key: str) -> Path:
         return self.root / key[:2] / f"{key}.npy"
@@ -119,8 +94,11 @@ class GammaCache:
 def map_images(
     ds: ShapeDataset,
     D0: Tensor,
-    settings: MapSettings = MapSettings(),
-    cache_dir: str | Path | None = None,
+    settings: GWSettings,
+    *,
+    cache_dir: str | Path,
+    device: str = "cpu",
+    batch_size: int = 8,
     progress: bool = True,
 ) -> tuple[Tensor, dict]:
     """Cold images of every shape of ``ds`` at the fixed metric D0, through the Γ cache.
@@ -128,8 +106,10 @@ def map_images(
     Args:
         ds: shapes (features normalised as the classifier wants them).
         D0: (M,M) the fixed grid metric.
-        settings: solver settings (in the key).
-        cache_dir: Γ cache folder; default ``settings.cache_root()/"gamma"``.
+        settings: solver settings (those that define Γ are in the key).
+        cache_dir: the Γ cache folder (``paths.gamma``).
+        device: where the solves run.
+        batch_size: shapes per solve.
         progress: show a tqdm bar.
 
     Returns:
@@ -139,16 +119,13 @@ def map_images(
     M = D0.shape[0]
     k = int(round(M**0.5))
     cache = GammaCache(cache_dir)
-    dtype = getattr(np, settings.store_dtype)
+    # numpy has no bfloat16: such a Γ is stored as float32
+    dtype = np.float32 if settings.store_dtype == "bfloat16" else getattr(np, settings.store_dtype)
     D0_hash = tensor_fingerprint(D0.detach().float().cpu())
     layer = MetricAlignment(
-        alpha=settings.alpha,
-        n_iter_cold=settings.n_iter_cold,
-        sinkhorn_tol=settings.sinkhorn_tol,
-        sinkhorn_max_iter=settings.sinkhorn_max_iter,
-        warm_start=False,
+        settings, warm_start=False,
         metric=LearnableMetric(D0.detach().float().cpu(), learnable=False),
-    ).to(settings.device)
+    ).to(device)
     images: list[Tensor | None] = [None] * len(ds)
     todo: list[int] = []
     hits = 0
@@ -165,10 +142,10 @@ def map_images(
         bar.update()
     t_solve = 0.0
     with torch.no_grad():
-        for s in range(0, len(todo), settings.batch_size):
-            idx = todo[s : s + settings.batch_size]
+        for s in range(0, len(todo), batch_size):
+            idx = todo[s : s + batch_size]
             items = [ds[i] for i in idx]
-            b = collate_shapes(items).to(settings.device)
+            b = collate_shapes(items).to(device)
             t0 = time.perf_counter()
             groups = layer.solve_plans(b.D, b.mu, mask=b.mask)
             t_solve += time.perf_counter() - t0

@@ -35,103 +35,13 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from gwcnn_repro.data.dataset import ShapeBatch, ShapeDataset, collate_shapes
-from gwcnn_repro.errors import GWCNNError
-from gwcnn_repro.gw import MetricAlignment, make_grid_metric
-from gwcnn_repro.gw.warm_store import STORE_BACKINGS
+from gwcnn_repro.errors import SettingError
+from gwcnn_repro.gw import LearnableMetric, MetricAlignment
+from gwcnn_repro.gw.settings import GWSettings
 from gwcnn_repro.memory import release_memory
+from gwcnn_repro.train.config import MetricLearningConfig
 
 log = logging.getLogger(__name__)
-
-#: How each epoch pairs the training shapes (MetricLearningConfig.pairs).
-PAIRINGS = ("permutation", "balanced")
-
-
-class ConfigError(GWCNNError):
-    """A training setting is invalid; the message names the setting."""
-
-
-@dataclass
-class MetricLearningConfig:
-    """Settings of the Siamese stage (defaults: the paper's SHREC'11 run, §5).
-
-    Attributes:
-        epochs: passes over the training pairs (paper: 100 on SHREC'11, 10 on ModelNet).
-        margin: m of Eq. (3), a positive number, or "auto": the mean distance between images
-            of different classes at the initial D0, on ``margin_shapes`` training shapes (the
-            paper sets m to "approximately the average distance between pairs from different
-            classes": 50 on SHREC'11, 120 on ModelNet).
-        margin_shapes: training shapes whose cold images estimate the auto margin.
-        lr: Adam step size on the metric's parameters.
-        pairs_per_step: pairs per optimisation step.
-        val_pairs: size of the fixed subset of training pairs scored on cold maps each epoch
-            (half same-class, half different-class, drawn once from ``seed``).
-        cold_refresh_every: drop the warm store every k epochs (0: never).
-        pairs: "permutation" (§4: consecutive shapes of a random permutation; with C classes
-            about 1/C of the pairs are same-class, so the loss is dominated by the hinge of
-            different-class pairs) or "balanced" (every second pair's partner is replaced by a
-            random shape of the first one's class: half the pairs same-class, as in the cold
-            validation pairs that select D0).
-        grid_size, grid, alpha, n_iter, n_iter_cold: the layer's (paper: 32, distorted, 0.005,
-            5, 50).
-        store_dtype: dtype of the warm-start store.
-        store_backing: "disk" (default) or "memory": where the warm-start store keeps Γ. On
-            disk the process holds none of the maps (2 MB a shape at n = 1000): measured on
-            SHREC'11 split 16 at n = 1000 (``reports/train_benchmark.md``). Never changes a result.
-        store_dir: parent folder of the disk store's temporary files (default ``$TMPDIR``).
-        seed: seeds the pairings, the validation subset and the initialisation.
-        device: "cpu" or "cuda".
-        progress: show tqdm bars.
-    """
-
-    epochs: int = 100
-    margin: float | str = "auto"
-    margin_shapes: int = 64
-    lr: float = 0.01
-    pairs_per_step: int = 8
-    val_pairs: int = 32
-    cold_refresh_every: int = 0
-    pairs: str = "permutation"
-    grid_size: int = 32
-    grid: str = "distorted"
-    alpha: float = 0.005
-    n_iter: int = 5
-    n_iter_cold: int = 50
-    store_dtype: str = "float16"
-    store_backing: str = "disk"
-    store_dir: str | None = None
-    seed: int = 0
-    device: str = "cpu"
-    progress: bool = True
-
-    def validate(self) -> None:
-        """Raise :class:`ConfigError` naming the first bad setting."""
-        positive_ints = ("epochs", "margin_shapes", "pairs_per_step", "val_pairs", "grid_size",
-                         "n_iter", "n_iter_cold")
-        for name in positive_ints:
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ConfigError(f"metric_learning.{name} must be a positive integer, got {v!r}")
-        if isinstance(self.margin, str):
-            if self.margin != "auto":
-                raise ConfigError(f"metric_learning.margin must be > 0 or 'auto', got "
-                                  f"{self.margin!r}")
-        elif not (isinstance(self.margin, int | float) and self.margin > 0):
-            raise ConfigError(f"metric_learning.margin must be > 0 or 'auto', got {self.margin!r}")
-        if not self.lr > 0:
-            raise ConfigError(f"metric_learning.lr must be > 0, got {self.lr!r}")
-        if self.cold_refresh_every < 0:
-            raise ConfigError(
-                f"metric_learning.cold_refresh_every must be >= 0, got {self.cold_refresh_every}"
-            )
-        if not self.alpha > 0:
-            raise ConfigError(f"metric_learning.alpha must be > 0, got {self.alpha!r}")
-        if self.store_backing not in STORE_BACKINGS:
-            raise ConfigError(f"metric_learning.store_backing must be one of {STORE_BACKINGS}, "
-                              f"got {self.store_backing!r}")
-        if self.pairs not in PAIRINGS:
-            raise ConfigError(f"metric_learning.pairs must be one of {PAIRINGS}, got "
-                              f"{self.pairs!r}")
-
 
 @dataclass
 class EpochRecord:
@@ -249,17 +159,11 @@ def _batch(ds: ShapeDataset, idx: Sequence[int], device: torch.device) -> ShapeB
     return collate_shapes([ds[int(i)] for i in idx]).to(device)
 
 
-def _layer(cfg: MetricLearningConfig, device: torch.device) -> MetricAlignment:
-    return MetricAlignment(
-        grid_size=cfg.grid_size,
-        grid=cfg.grid,
-        alpha=cfg.alpha,
-        n_iter=cfg.n_iter,
-        n_iter_cold=cfg.n_iter_cold,
-        store_dtype=cfg.store_dtype,
-        store_backing=cfg.store_backing,
-        store_dir=cfg.store_dir,
-    ).to(device)
+def _layer(cfg: MetricLearningConfig, settings: GWSettings, D0_init: Tensor,
+           device: torch.device, store_dir: str | None) -> MetricAlignment:
+    metric = LearnableMetric(D0_init.detach().clone().float(), learnable=True)
+    return MetricAlignment(settings, metric=metric, store_backing=cfg.store_backing,
+                           store_dir=store_dir).to(device)
 
 
 @torch.no_grad()
@@ -308,28 +212,44 @@ def auto_margin(images: Tensor, labels: np.ndarray) -> float:
     lab = torch.as_tensor(labels)
     diff = lab[:, None] != lab[None, :]
     if not bool(diff.any()):
-        raise ConfigError("metric_learning.margin='auto' needs training shapes of two classes")
+        raise SettingError("metric_learning.margin='auto' needs training shapes of two classes")
     return float(d[diff].mean())
 
 
-def learn_metric(train: ShapeDataset, cfg: MetricLearningConfig) -> MetricLearningResult:
+def learn_metric(
+    train: ShapeDataset,
+    cfg: MetricLearningConfig,
+    settings: GWSettings,
+    D0_init: Tensor,
+    *,
+    seed: int = 0,
+    device: str = "cpu",
+    progress: bool = False,
+    store_dir: str | None = None,
+) -> MetricLearningResult:
     """Learn D0 on the training split with the Siamese loss; return the cold-selected D0.
 
     Args:
         train: the training shapes (normalised features), e.g. ``ds.split("train")``.
-        cfg: the settings.
+        cfg: the Siamese stage's settings.
+        settings: the GW solver's (cold and warm iterations, alpha, store dtype).
+        D0_init: (M,M) the grid D0 starts from (epoch 0 returns it exactly).
+        seed: seeds the pairings, the validation subset and the initialisation.
+        device: "cpu" or "cuda".
+        progress: show tqdm bars.
+        store_dir: parent folder of the disk warm-start store (default ``$TMPDIR``).
 
     Raises:
-        ConfigError: a bad setting, or fewer than two training shapes.
+        SettingError: a bad setting, or fewer than two training shapes.
     """
     cfg.validate()
     if len(train) < 2:
-        raise ConfigError(f"metric learning needs >= 2 training shapes, got {len(train)}")
-    device = torch.device(cfg.device)
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
+        raise SettingError(f"metric learning needs >= 2 training shapes, got {len(train)}")
+    dev = torch.device(device)
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
     labels = train.labels
-    layer = _layer(cfg, device)
+    layer = _layer(cfg, settings, D0_init, dev, store_dir)
     branch_b = layer.twin()  # second Siamese copy: same D0, same warm store
     opt = torch.optim.Adam(layer.metric.parameters(), lr=cfg.lr)
 
@@ -341,14 +261,14 @@ def learn_metric(train: ShapeDataset, cfg: MetricLearningConfig) -> MetricLearni
 
     if cfg.margin == "auto":
         pick = rng.choice(len(train), size=min(cfg.margin_shapes, len(train)), replace=False)
-        margin = auto_margin(cold_images(layer, train, pick, device), labels[pick])
+        margin = auto_margin(cold_images(layer, train, pick, dev), labels[pick])
     else:
         margin = float(cfg.margin)
 
     def evaluate(epoch: int, train_loss: float, t0: float, gw_s: float) -> EpochRecord:
         counts = dict(layer.stats)  # the epoch's training solves, before the evaluation's
-        cold = cold_images(layer, train, val_idx, device)
-        warm = _warm_images(layer, train, val_idx, device) if epoch > 0 else cold
+        cold = cold_images(layer, train, val_idx, dev)
+        warm = _warm_images(layer, train, val_idx, dev) if epoch > 0 else cold
         return EpochRecord(
             epoch=epoch,
             train_loss_warm=train_loss,
@@ -370,9 +290,9 @@ def learn_metric(train: ShapeDataset, cfg: MetricLearningConfig) -> MetricLearni
     # back only to rounding): a run that keeps it maps its shapes at the same D0 as the fixed-
     # grid cells, so they share the Γ cache (measured before: every ModelNet fold that kept
     # the grid re-solved its 450 cold maps, 8 min, instead of reading them).
-    best = (history[0].val_loss_cold, 0, make_grid_metric(cfg.grid_size, cfg.grid).to(device))
+    best = (history[0].val_loss_cold, 0, D0_init.detach().clone().float().to(dev))
     bar = tqdm(range(1, cfg.epochs + 1), desc="metric learning", unit="epoch",
-               disable=not cfg.progress)
+               disable=not progress)
     for epoch in bar:
         t0 = time.perf_counter()
         if cfg.cold_refresh_every and epoch > 1 and (epoch - 1) % cfg.cold_refresh_every == 0:
@@ -383,7 +303,7 @@ def learn_metric(train: ShapeDataset, cfg: MetricLearningConfig) -> MetricLearni
         losses, gw_s = [], 0.0
         for s in range(0, len(pairs), cfg.pairs_per_step):
             step = pairs[s : s + cfg.pairs_per_step]
-            ba, bb = _batch(train, step[:, 0], device), _batch(train, step[:, 1], device)
+            ba, bb = _batch(train, step[:, 0], dev), _batch(train, step[:, 1], dev)
             tg = time.perf_counter()
             f0 = layer(ba.D, ba.mu, ba.features, shape_ids=ba.shape_ids, mask=ba.mask,
                        fingerprints=ba.keys)
@@ -413,6 +333,6 @@ def learn_metric(train: ShapeDataset, cfg: MetricLearningConfig) -> MetricLearni
         best_epoch=best[1],
         margin=margin,
         history=history,
-        config=asdict(cfg),
+        config={**asdict(cfg), "solver": asdict(settings), "seed": seed},
         val_pairs=val_idx[val_local] if len(val) else val,
     )

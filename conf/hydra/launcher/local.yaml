@@ -1,6 +1,6 @@
 # The default launcher: joblib (hydra-joblib-launcher) on this machine, two jobs at a time on
 # the 2-core machines this project runs on (each job's preprocessing and torch use
-# trainer.n_jobs / trainer.torch_threads). More cores: hydra.launcher.n_jobs=N.
+# resources.n_jobs / resources.torch_threads). More cores: hydra.launcher.n_jobs=N.
 defaults:
   - joblib
 
