@@ -10,12 +10,12 @@ from hydra import compose, initialize_config_dir
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import OmegaConf
 
-from gwcnn_repro.cli.cell_config import build_cell_config
 from gwcnn_repro.cli.run import CONF_DIR, resolved
+from gwcnn_repro.errors import SettingError
 from gwcnn_repro.report.paper import ROWS, tables_of_cell
 from gwcnn_repro.tracking import config_hash, settings_hash
 from gwcnn_repro.tracking.runs import parent_key, process_alive, process_tag, sweep_parent_keys
-from gwcnn_repro.train.metric_learning import ConfigError
+from gwcnn_repro.train.config import CellConfig
 
 CELLS = sorted(p.stem for p in (CONF_DIR / "cell").glob("*.yaml"))
 EXPERIMENTS = sorted(p.stem for p in (CONF_DIR / "experiment").glob("*.yaml"))
@@ -32,6 +32,14 @@ def _conf(overrides: list[str], tmp_path: Path) -> dict:
     return resolved(_compose([*overrides, f"paths.output_dir={tmp_path}"]))
 
 
+def build_cell_config(conf: dict) -> CellConfig:
+    return CellConfig.from_dict(conf)
+
+
+def _hash(overrides: list[str], tmp_path: Path) -> str:
+    return config_hash(build_cell_config(_conf(overrides, tmp_path)))
+
+
 def _sweep(experiment: str, profile: str = "smoke") -> tuple[list[str], list[str]]:
     cfg = _compose([f"experiment={experiment}", f"profile={profile}"], hydra=True)
     params = OmegaConf.to_container(cfg.hydra.sweeper.params, resolve=True)
@@ -46,7 +54,7 @@ def _sweep(experiment: str, profile: str = "smoke") -> tuple[list[str], list[str
 
 def test_the_layout_has_one_group_per_concern():
     groups = {"data", "features", "distance", "grid", "solver", "metric_learning", "model",
-              "trainer", "tracking", "paths", "profile", "cell", "experiment"}
+              "trainer", "resources", "tracking", "paths", "profile", "cell", "experiment"}
     assert groups <= {p.name for p in CONF_DIR.iterdir() if p.is_dir()}
     assert (CONF_DIR / "hydra" / "launcher").is_dir()
     assert set(EXPERIMENTS) == {*TABLES, "figures", "paper", "shrec"}  # shrec: Tables 1-3
@@ -78,19 +86,19 @@ def test_paper_runs_every_table_cell_once():
 def test_every_cell_builds_a_valid_cell_config(cell, profile, tmp_path):
     conf = _conf([f"cell={cell}", f"profile={profile}"], tmp_path)
     cc = build_cell_config(conf)  # validates
-    assert cc.out_dir == str(tmp_path) and conf["cell"]["name"] == cell
+    assert cc.paths.output_dir == str(tmp_path) and conf["cell"]["name"] == cell
     assert conf["cell"]["tables"] == tables_of_cell(cell)
     if profile == "smoke":
-        assert cc.dataset == "synthetic" and cc.n_points <= 64 and cc.grid_size == 8
+        assert cc.data.dataset == "synthetic" and cc.data.n_points <= 64 and cc.grid.size == 8
         # the stand-in of the cell's real data: ModelNet's layout for the ModelNet cells, as
         # point clouds for ModelNet40
         want = {"modelnet10": "modelnet", "modelnet40": "modelnet_points"}.get(cell, "shrec")
-        assert cc.synthetic_layout == want
+        assert cc.data.synthetic.layout == want
     else:
-        assert cc.dataset == ("modelnet" if cell.startswith("modelnet") else "shrec")
+        assert cc.data.dataset == ("modelnet" if cell.startswith("modelnet") else "shrec")
     if cell.startswith("modelnet"):  # §5's ModelNet settings, the rigid features
-        assert cc.features == ("dhist", "pca", "height") and cc.metric_learning.margin == "auto"
-        assert (cc.classifier.l2, cc.classifier.weight_decay) == (1e-3, 1e-4)
+        assert cc.features.use == ("dhist", "pca", "height") and cc.metric_learning.margin == "auto"
+        assert (cc.trainer.l2, cc.trainer.weight_decay) == (1e-3, 1e-4)
     text = (CONF_DIR / "cell" / f"{cell}.yaml").read_text()
     assert text.startswith("# @package _global_") and "gwcnn-run" in text
     for r in ROWS:  # the header quotes the paper's value of every row the cell reproduces
@@ -103,28 +111,28 @@ def test_cells_set_what_their_tables_compare(tmp_path):
         return build_cell_config(_conf([f"cell={cell}", f"profile={profile}"], tmp_path))
 
     shared = cc("split10_learned")
-    assert (shared.split, shared.grid, shared.distance, shared.features) == (
+    assert (shared.data.split, shared.grid.kind, shared.distance.kind, shared.features.use) == (
         "10", "learned", "geodesic", ("gc", "cf", "wks"))
-    assert cc("split16_learned").split == "16"
+    assert cc("split16_learned").data.split == "16"
     base = cc("split10_baseline")  # the no-map row: the shared cell's data, no map
-    assert (base.method, base.split, base.distance, base.features) == (
+    assert (base.model.kind, base.data.split, base.distance.kind, base.features.use) == (
         "histogram", "10", "geodesic", ("gc", "cf", "wks"))
-    assert shared.method == "gwcnn" and cc("split16_baseline").split == "16"
-    assert cc("split10_distorted").grid == "distorted"
+    assert shared.model.kind == "gwcnn" and cc("split16_baseline").data.split == "16"
+    assert cc("split10_distorted").grid.kind == "distorted"
     aug = cc("split10_augmented")
-    assert aug.grid == "regular" and aug.classifier.augment_d4
-    assert cc("split10_euclidean").distance == "euclidean"
-    assert cc("split10_gc_cf").features == ("gc", "cf")
-    assert cc("split10_gc").features == ("gc",)
+    assert aug.grid.kind == "regular" and aug.trainer.augment_d4
+    assert cc("split10_euclidean").distance.kind == "euclidean"
+    assert cc("split10_gc_cf").features.use == ("gc", "cf")
+    assert cc("split10_gc").features.use == ("gc",)
     # Table 3's ablations share one preprocessing: every cell prepares all three features.
     # The SHREC ones all three intrinsic features; Table 4's two cells the rigid set of §5.
-    prepared = {c: cc(c).prepare_features for c in CELLS}
+    prepared = {c: cc(c).features.prepare for c in CELLS}
     assert {p for c, p in prepared.items() if not c.startswith("modelnet")} == {
         ("gc", "cf", "wks")}
     assert prepared["modelnet10"] == prepared["modelnet40"] == ("dhist", "pca", "height")
     mn = cc("modelnet10")
-    assert mn.metric_learning.epochs == 10 and mn.classifier.l2 == 1e-3
-    assert mn.classifier.weight_decay == 1e-4
+    assert mn.metric_learning.epochs == 10 and mn.trainer.l2 == 1e-3
+    assert mn.trainer.weight_decay == 1e-4
 
 
 def test_folder_data_reads_root_and_train_fraction(tmp_path):
@@ -134,25 +142,23 @@ def test_folder_data_reads_root_and_train_fraction(tmp_path):
     for cell in ("split10_learned", "split10_distorted"):  # data=folder beats the cell's data
         cc = build_cell_config(_conf(["data=folder", f"data.root={root}", f"cell={cell}",
                                       "profile=fast"], tmp_path))
-        assert (cc.dataset, cc.root, cc.train_fraction) == ("folder", root, 0.5)
+        assert (cc.data.dataset, cc.data.root, cc.data.train_fraction) == ("folder", root, 0.5)
     conf = _conf(["data=folder", f"data.root={root}", "data.train_fraction=0.7"], tmp_path)
-    assert build_cell_config(conf).train_fraction == 0.7
+    assert build_cell_config(conf).data.train_fraction == 0.7
     # smoke swaps in the synthetic shapes unless data.dataset=folder comes after it
     smoke = ["data=folder", f"data.root={root}", "profile=smoke"]
-    assert build_cell_config(_conf(smoke, tmp_path)).dataset == "synthetic"
+    assert build_cell_config(_conf(smoke, tmp_path)).data.dataset == "synthetic"
     cc = build_cell_config(_conf([*smoke, "data.dataset=folder"], tmp_path))
-    assert (cc.dataset, cc.root, cc.n_points) == ("folder", root, 50)
+    assert (cc.data.dataset, cc.data.root, cc.data.n_points) == ("folder", root, 50)
     # two folders are two runs (data.name holds the root); a fixed data.name survives a move
-    h = config_hash(conf)
-    assert config_hash(_conf(["data=folder", f"data.root={root}2", "data.train_fraction=0.7"],
-                             tmp_path)) != h
+    h = config_hash(build_cell_config(conf))
+    assert _hash(["data=folder", f"data.root={root}2", "data.train_fraction=0.7"], tmp_path) != h
     named = ["data=folder", "data.name=mine"]
-    assert config_hash(_conf([*named, "data.root=/a"], tmp_path)) == config_hash(
-        _conf([*named, "data.root=/b"], tmp_path))
-    assert config_hash(_conf(["data=folder", f"data.root={root}"], tmp_path)) != h
+    assert _hash([*named, "data.root=/a"], tmp_path) == _hash([*named, "data.root=/b"], tmp_path)
+    assert _hash(["data=folder", f"data.root={root}"], tmp_path) != h
     with pytest.raises(OmegaConfBaseException, match="Missing mandatory value: data.root"):
         _conf(["data=folder"], tmp_path)
-    with pytest.raises(ConfigError, match="train_fraction"):
+    with pytest.raises(SettingError, match="train_fraction"):
         build_cell_config(_conf(["data=folder", f"data.root={root}", "data.train_fraction=1"],
                                 tmp_path))
     text = (CONF_DIR / "data" / "folder.yaml").read_text()
@@ -161,12 +167,13 @@ def test_folder_data_reads_root_and_train_fraction(tmp_path):
 
 def test_profiles_hold_the_papers_settings(tmp_path):
     p = build_cell_config(_conf(["profile=paper"], tmp_path))
-    assert (p.n_points, p.grid_size, p.alpha, p.n_iter_cold) == (1000, 32, 0.005, 50)
-    assert (p.metric_learning.epochs, p.metric_learning.n_iter, p.classifier.epochs) == (
+    assert (p.data.n_points, p.grid.size, p.solver.alpha, p.solver.n_iter_cold) == (
+        1000, 32, 0.005, 50)
+    assert (p.metric_learning.epochs, p.solver.n_iter_warm, p.trainer.epochs) == (
         100, 5, 200)
     f = build_cell_config(_conf(["profile=fast"], tmp_path))
     # fast (895269d): 4 cold-refreshed Siamese epochs, 1 seed
-    assert f.n_points == 500 and f.metric_learning.epochs == 4 and f.classifier.epochs == 100
+    assert f.data.n_points == 500 and f.metric_learning.epochs == 4 and f.trainer.epochs == 100
     assert f.metric_learning.cold_refresh_every == 1
     assert _sweep("table1", "fast")[1] == ["0"]
     assert _sweep("table1", "smoke")[1] == ["0", "1"]
@@ -190,27 +197,27 @@ def test_default_launcher_is_joblib_and_the_callback_is_installed():
 
 
 def test_config_hash_covers_results_not_paths_or_resources(tmp_path):
-    base = _conf(["profile=smoke"], tmp_path)
+    base = build_cell_config(_conf(["profile=smoke"], tmp_path))
     h = config_hash(base)
     same = _conf(["profile=smoke", "paths.cache_dir=/elsewhere", "resources.n_jobs=2",
                   "resources.torch_threads=2", "tracking.uri=sqlite:////tmp/other.db",
                   "data.root=/moved", "profile.n_seeds=4"], tmp_path / "other")
-    assert config_hash(same) == h
-    assert config_hash(_conf(["profile=smoke", "seed=1"], tmp_path)) != h
-    assert settings_hash(_conf(["profile=smoke", "seed=1"], tmp_path)) == settings_hash(base)
-    assert config_hash(_conf(["profile=smoke", "trainer.lr=1e-2"], tmp_path)) != h
-    assert config_hash(_conf(["profile=fast"], tmp_path)) != h
+    assert config_hash(build_cell_config(same)) == h
+    assert _hash(["profile=smoke", "seed=1"], tmp_path) != h
+    seed1 = build_cell_config(_conf(["profile=smoke", "seed=1"], tmp_path))
+    assert settings_hash(seed1) == settings_hash(base)
+    assert _hash(["profile=smoke", "trainer.lr=1e-2"], tmp_path) != h
+    assert _hash(["profile=fast"], tmp_path) != h
     # Siamese settings count only when D0 is learned.
     fixed = ["profile=smoke", "cell=split10_distorted"]
-    assert config_hash(_conf([*fixed, "metric_learning.lr=0.5"], tmp_path)) == config_hash(
-        _conf(fixed, tmp_path))
-    assert config_hash(_conf(["profile=smoke", "metric_learning.lr=0.5"], tmp_path)) != h
+    assert _hash([*fixed, "metric_learning.lr=0.5"], tmp_path) == _hash(fixed, tmp_path)
+    assert _hash(["profile=smoke", "metric_learning.lr=0.5"], tmp_path) != h
 
 
 @pytest.mark.parametrize("profile", PROFILES)
 def test_every_cell_x_seed_of_a_profile_has_its_own_hash(profile, tmp_path):
     cells, seeds = _sweep("paper", profile)
-    hashes = {config_hash(_conf([f"cell={c}", f"seed={s}", f"profile={profile}"], tmp_path))
+    hashes = {_hash([f"cell={c}", f"seed={s}", f"profile={profile}"], tmp_path)
               for c in cells for s in seeds}
     assert len(hashes) == len(cells) * len(seeds)
 

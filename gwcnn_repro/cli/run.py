@@ -182,11 +182,12 @@ def setting_error_line(err: Exception, cfg: DictConfig | None = None) -> str:
     msg = str(err).splitlines()[0]
     key = msg.split("=", 1)[0].split(":", 1)[0].strip()
     if cfg is not None and key:
-        try:
-            node = cfg._get_node(key)  # the unresolved value: "${profile.grid_size}"?
-            raw = node._value() if node is not None else None
-        except Exception:  # noqa: BLE001 - a key that is not in the config has no source
-            raw = None
+        node = cfg
+        for part in key.split("."):  # the unresolved value: "${profile.grid_size}"?
+            node = node._get_node(part) if hasattr(node, "_get_node") else None
+            if node is None:
+                break
+        raw = node._value() if node is not None else None
         if isinstance(raw, str) and raw.startswith("${") and raw.endswith("}"):
             msg += f" (set by {raw[2:-1]})"
     return f"gwcnn-run: error: {msg}"
