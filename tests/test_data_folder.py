@@ -137,10 +137,10 @@ def test_a_folder_cell_skips_and_records_a_corrupt_mesh(tmp_path, monkeypatch):
     import trimesh
 
     from gwcnn_repro.data.synthetic import make_synthetic_shape, write_obj, write_off
-    from gwcnn_repro.train.classifier import ClassifierConfig
-    from gwcnn_repro.train.experiment import CellConfig, run_cell
+    from gwcnn_repro.gw import GWSettings
+    from gwcnn_repro.train import config as tc
+    from gwcnn_repro.train.experiment import run_cell
 
-    monkeypatch.setenv("GWCNN_CACHE", str(tmp_path / "cache"))
     root = tmp_path / "mine"
     for c, name in enumerate(("biped", "snake", "star")):
         for j in range(5):
@@ -155,11 +155,14 @@ def test_a_folder_cell_skips_and_records_a_corrupt_mesh(tmp_path, monkeypatch):
                 trimesh.Trimesh(m.vertices, m.faces, process=False).export(p.with_suffix(".ply"))
     bad = root / "snake" / "train" / "s1.off"
     bad.write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n")  # truncated: the face line is missing
-    cfg = CellConfig(
-        dataset="folder", root=str(root), train_fraction=0.6, n_points=50, grid="distorted",
-        grid_size=8, alpha=0.01, n_iter_cold=20, progress=False,
-        classifier=ClassifierConfig(epochs=10, batch_size=8, lr=3e-3, channels=(8, 16),
-                                    hidden=32),
+    cfg = tc.CellConfig(
+        data=tc.DataConfig(name="mine", dataset="folder", root=str(root), train_fraction=0.6,
+                           n_points=50),
+        grid=tc.GridConfig(kind="distorted", size=8),
+        solver=GWSettings(alpha=0.01, n_iter_cold=20),
+        model=tc.ModelConfig(channels=(8, 16), hidden=32),
+        trainer=tc.TrainerConfig(epochs=10, batch_size=8, lr=3e-3),
+        paths=tc.PathsConfig(cache_dir=str(tmp_path / "cache")),
     )
     recs = index_folder(root, train_fraction=0.6, seed=0)
     bad_split = next(r.split for r in recs if r.path == str(bad))
@@ -173,4 +176,4 @@ def test_a_folder_cell_skips_and_records_a_corrupt_mesh(tmp_path, monkeypatch):
     assert 0 <= res.metrics["test_accuracy"] <= 1
     # the same cell without a root names the setting
     with pytest.raises(GWCNNError, match="data.root"):
-        run_cell(dataclasses.replace(cfg, root=None))
+        run_cell(dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=None)))

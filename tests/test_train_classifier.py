@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from gwcnn_repro.errors import GWCNNError
+from gwcnn_repro.errors import GWCNNError, SettingError
 from gwcnn_repro.gw import d4_orbit
 from gwcnn_repro.nets import GWCNNClassifier
 from gwcnn_repro.nets.classifier import weight_penalty
-from gwcnn_repro.train import ConfigError
-from gwcnn_repro.train.classifier import ClassifierConfig, predict, train_classifier
+from gwcnn_repro.train.classifier import predict, train_classifier
+from gwcnn_repro.train.config import ModelConfig, TrainerConfig
 
-FAST = ClassifierConfig(epochs=25, batch_size=16, lr=3e-3, progress=False)
+FAST = TrainerConfig(epochs=25, batch_size=16, lr=3e-3)
 
 
 def blob_images(n_per_class: int, n_classes: int, seed: int, k: int = 16):
@@ -52,9 +52,8 @@ def test_d4_augmentation_feeds_all_eight_images_of_each_shape(monkeypatch):
         return real_forward(self, batch)
 
     monkeypatch.setattr(GWCNNClassifier, "forward", spy)
-    cfg = ClassifierConfig(epochs=1, batch_size=4, augment_d4=True, dropout=0.0,
-                           progress=False)
-    res = train_classifier(x, y, 2, cfg)
+    cfg = TrainerConfig(epochs=1, batch_size=4, augment_d4=True)
+    res = train_classifier(x, y, 2, cfg, ModelConfig(dropout=0.0))
     assert res.n_train_images == 8 * len(x)
     fed = torch.cat(seen)
     assert fed.shape[0] == 8 * len(x)
@@ -67,8 +66,8 @@ def test_d4_augmentation_feeds_all_eight_images_of_each_shape(monkeypatch):
 
 def test_same_seed_same_training():
     x, y = blob_images(6, 3, seed=3)
-    cfg = ClassifierConfig(epochs=3, batch_size=8, progress=False, seed=7)
-    a, b = train_classifier(x, y, 3, cfg), train_classifier(x, y, 3, cfg)
+    cfg = TrainerConfig(epochs=3, batch_size=8)
+    a, b = train_classifier(x, y, 3, cfg, seed=7), train_classifier(x, y, 3, cfg, seed=7)
     assert a.losses == b.losses
     for pa, pb in zip(a.model.parameters(), b.model.parameters(), strict=True):
         assert torch.equal(pa, pb)
@@ -88,9 +87,9 @@ def test_bad_inputs_and_settings():
     with pytest.raises(GWCNNError, match="divisible"):
         GWCNNClassifier(3, 4, grid_size=30)
     x, y = blob_images(2, 2, seed=4)
-    with pytest.raises(ConfigError, match="classifier.epochs"):
-        train_classifier(x, y, 2, ClassifierConfig(epochs=0))
-    with pytest.raises(ConfigError, match="labels"):
+    with pytest.raises(SettingError, match="trainer.epochs"):
+        train_classifier(x, y, 2, TrainerConfig(epochs=0))
+    with pytest.raises(SettingError, match="labels"):
         train_classifier(x, y[:-1], 2, FAST)
     with pytest.raises(GWCNNError, match="expects images"):
         GWCNNClassifier(3, 4, grid_size=16)(torch.zeros(1, 2, 16, 16))
@@ -101,7 +100,7 @@ def test_validation_selects_the_best_epoch_and_returns_its_weights():
     epoch with the best validation accuracy; its predictions on the fold reproduce that score."""
     x, y = blob_images(8, 4, seed=3)
     xv, yv = blob_images(5, 4, seed=4)
-    cfg = ClassifierConfig(epochs=12, batch_size=16, lr=3e-3, progress=False)
+    cfg = TrainerConfig(epochs=12, batch_size=16, lr=3e-3)
     res = train_classifier(x, y, 4, cfg, val=(xv, yv))
     assert len(res.val_accuracy) == 12
     best = max(res.val_accuracy)
@@ -113,5 +112,5 @@ def test_validation_selects_the_best_epoch_and_returns_its_weights():
     # The same seed gives the same training curve with or without validation (eval-mode
     # scoring draws no random numbers).
     assert plain.losses == res.losses
-    with pytest.raises(ConfigError, match="validation"):
+    with pytest.raises(SettingError, match="validation"):
         train_classifier(x, y, 4, cfg, val=(xv[:, :1], yv))

@@ -7,29 +7,59 @@ from pathlib import Path
 
 import pytest
 
-from gwcnn_repro.train import ConfigError, MetricLearningConfig
-from gwcnn_repro.train.classifier import ClassifierConfig
-from gwcnn_repro.train.experiment import CellConfig, run_cell
+from gwcnn_repro.errors import SettingError
+from gwcnn_repro.gw.settings import GWSettings
+from gwcnn_repro.train.config import (
+    CellConfig,
+    DataConfig,
+    GridConfig,
+    MetricLearningConfig,
+    ModelConfig,
+    PathsConfig,
+    SyntheticConfig,
+    TrainerConfig,
+)
+from gwcnn_repro.train.experiment import run_cell
 
 SMOKE = CellConfig(
-    dataset="synthetic", synthetic_classes=3, synthetic_per_class=6, synthetic_train=4,
-    n_points=60, grid="learned", grid_size=8, alpha=0.01, n_iter_cold=20,
-    metric_learning=MetricLearningConfig(epochs=2, n_iter=3, pairs_per_step=3, val_pairs=6,
+    data=DataConfig(dataset="synthetic", n_points=60, synthetic=SyntheticConfig(3, 6, 4)),
+    grid=GridConfig(kind="learned", size=8),
+    solver=GWSettings(alpha=0.01, n_iter_cold=20, n_iter_warm=3),
+    metric_learning=MetricLearningConfig(epochs=2, pairs_per_step=3, val_pairs=6,
                                          margin_shapes=6, lr=0.05),
-    classifier=ClassifierConfig(epochs=40, batch_size=8, lr=3e-3, channels=(8, 16),
-                                hidden=32),
-    progress=False,
+    model=ModelConfig(channels=(8, 16), hidden=32),
+    trainer=TrainerConfig(epochs=40, batch_size=8, lr=3e-3),
 )
 
 
+def tweak(cfg: CellConfig, **changes) -> CellConfig:
+    """``tweak(cfg, grid__kind="distorted", seed=1)``: a copy with fields of groups replaced."""
+    for key, value in changes.items():
+        section, _, name = key.partition("__")
+        if not name:
+            cfg = dataclasses.replace(cfg, **{section: value})
+            continue
+        group = getattr(cfg, section)
+        if "__" in name:
+            outer, inner = name.split("__")
+            value = dataclasses.replace(getattr(group, outer), **{inner: value})
+            name = outer
+        cfg = dataclasses.replace(cfg, **{section: dataclasses.replace(group, **{name: value})})
+    return cfg
+
+
 @pytest.fixture()
-def cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("GWCNN_CACHE", str(tmp_path / "cache"))
+def cache(tmp_path):
     return tmp_path
 
 
+def smoke(tmp_path: Path, **changes) -> CellConfig:
+    paths = PathsConfig(data_dir=str(tmp_path / "data"), cache_dir=str(tmp_path / "cache"))
+    return tweak(SMOKE, paths=paths, **changes)
+
+
 def test_learned_cell_runs_and_beats_chance(cache):
-    res = run_cell(dataclasses.replace(SMOKE, out_dir=str(cache / "out")))
+    res = run_cell(smoke(cache, paths__output_dir=str(cache / "out")))
     m = res.metrics
     assert m["n_train"] == 12 and m["n_test"] == 6 and m["n_skipped"] == 0
     assert m["test_accuracy"] > 1 / 3 + 0.2  # chance is 1/3
@@ -45,18 +75,17 @@ def test_learned_cell_runs_and_beats_chance(cache):
 
 
 def test_fixed_grid_cells_share_the_gamma_cache(cache):
-    a = run_cell(dataclasses.replace(SMOKE, grid="distorted"))
+    a = run_cell(smoke(cache, grid__kind="distorted"))
     assert a.metrics["maps_cached"] == 0
     # The D4 row and the GC-only row use the same distorted grid: every map is a cache hit.
-    b = run_cell(dataclasses.replace(
-        SMOKE, grid="distorted", features=("gc",),
-        classifier=dataclasses.replace(SMOKE.classifier, augment_d4=True, epochs=5)))
+    b = run_cell(smoke(cache, grid__kind="distorted", features__use=("gc",),
+                       trainer__augment_d4=True, trainer__epochs=5))
     assert b.metrics["maps_cached"] == 18
     assert b.metrics["test_accuracy"] >= 0
 
 
 def test_the_no_map_baseline_cell_classifies_without_any_gw_solve(cache):
-    res = run_cell(dataclasses.replace(SMOKE, method="histogram", out_dir=str(cache / "out")))
+    res = run_cell(smoke(cache, model__kind="histogram", paths__output_dir=str(cache / "out")))
     m = res.metrics
     assert m["n_train"] == 12 and m["n_test"] == 6
     assert m["test_accuracy"] > 1 / 3 + 0.2 and 0 < m["test_map"] <= 1  # chance is 1/3
@@ -65,22 +94,23 @@ def test_the_no_map_baseline_cell_classifies_without_any_gw_solve(cache):
     assert not (Path(cache) / "cache" / "gamma").exists()
     assert res.confusion.sum() == 6
     assert Path(res.artifacts["confusion"]).stat().st_size > 100
-    with pytest.raises(ConfigError, match="model.kind"):
-        run_cell(dataclasses.replace(SMOKE, method="svm"))
+    with pytest.raises(SettingError, match="model.kind"):
+        run_cell(smoke(cache, model__kind="svm"))
 
 
 def test_bad_cell_settings_name_the_setting(cache):
-    with pytest.raises(ConfigError, match="features"):
-        run_cell(dataclasses.replace(SMOKE, features=("gc", "sdf")))
-    with pytest.raises(ConfigError, match="grid"):
-        run_cell(dataclasses.replace(SMOKE, grid="hexagonal"))
-    with pytest.raises(ConfigError, match="margin"):
-        run_cell(dataclasses.replace(
-            SMOKE, metric_learning=dataclasses.replace(SMOKE.metric_learning, margin=-1.0)))
+    with pytest.raises(SettingError, match="features"):
+        run_cell(smoke(cache, features__use=("gc", "sdf")))
+    with pytest.raises(SettingError, match="grid"):
+        run_cell(smoke(cache, grid__kind="hexagonal"))
+    with pytest.raises(SettingError, match="margin"):
+        run_cell(smoke(cache, metric_learning__margin=-1.0))
+    with pytest.raises(SettingError, match="solver.alpha"):
+        smoke(cache, solver=GWSettings(alpha=0.0))
 
 
 def test_same_seed_same_metrics(cache):
-    cfg = dataclasses.replace(SMOKE, grid="distorted")
+    cfg = smoke(cache, grid__kind="distorted")
     a, b = run_cell(cfg), run_cell(cfg)
     keys = ("test_accuracy", "test_map", "train_accuracy")
     assert {k: a.metrics[k] for k in keys} == {k: b.metrics[k] for k in keys}
@@ -90,10 +120,10 @@ def test_same_seed_same_metrics(cache):
 def test_a_bad_mesh_is_skipped_and_recorded(cache):
     from gwcnn_repro.train.experiment import index_records
 
-    recs = index_records(SMOKE)  # writes the synthetic set under the cache
+    recs = index_records(smoke(cache))  # writes the synthetic set under the cache
     victim = next(r for r in recs if r.split == "train")
     Path(victim.path).write_text("v 0 0 0\nf 1 2 3\n")  # face indices out of range
-    res = run_cell(dataclasses.replace(SMOKE, grid="distorted"))
+    res = run_cell(smoke(cache, grid__kind="distorted"))
     assert res.metrics["n_skipped"] == 1 and res.metrics["n_train"] == 11
     assert res.skipped[0][0] == victim.path and "out of range" in res.skipped[0][1]
 
@@ -104,41 +134,40 @@ def test_an_empty_class_stops_before_any_work(cache, tmp_path):
     from gwcnn_repro.errors import DatasetError
     from gwcnn_repro.train.experiment import index_records
 
-    recs = index_records(SMOKE)
+    recs = index_records(smoke(cache))
     root = tmp_path / "copy"
     shutil.copytree(Path(recs[0].path).parents[2], root)
     cls = sorted(p for p in root.iterdir() if p.is_dir())[0]
     for f in (cls / "test").iterdir():
         f.unlink()
     with pytest.raises(DatasetError, match=r"data.split: split 'test'.*no shapes of classes"):
-        run_cell(dataclasses.replace(SMOKE, root=str(root)))
+        run_cell(smoke(cache, data__root=str(root)))
 
 
 def test_modelnet_folds_hold_out_a_validation_split(modelnet10_dir):
     from gwcnn_repro.train.experiment import _check_splits, index_records
 
-    recs = index_records(dataclasses.replace(SMOKE, dataset="modelnet", root=str(modelnet10_dir),
-                                             fold=2))
+    recs = index_records(tweak(SMOKE, data__dataset="modelnet", data__root=str(modelnet10_dir),
+                               data__fold=2))
     splits = {r.split for r in recs}
     assert splits == {"train", "val", "test"}
     _check_splits(recs, ("train", "val"), "ModelNet10")  # every class in both
 
 
 def test_synthetic_modelnet_layout_goes_through_index_modelnet_and_its_folds(cache):
-    from gwcnn_repro.settings import cache_root
     from gwcnn_repro.train.experiment import index_records
 
-    cfg = dataclasses.replace(SMOKE, grid="distorted", synthetic_layout="modelnet",
-                              classifier=dataclasses.replace(SMOKE.classifier, epochs=5))
+    cfg = smoke(cache, grid__kind="distorted", data__synthetic__layout="modelnet",
+                trainer__epochs=5)
     recs = index_records(cfg)
-    root = cache_root() / "synthetic" / "modelnet_c3_n6_t4"  # the layout names the folder
+    root = cache / "cache" / "synthetic" / "modelnet_c3_n6_t4"  # the layout names the folder
     assert all(Path(r.path).parents[2] == root and r.path.endswith(".off") for r in recs)
     official = run_cell(cfg)
     assert (official.metrics["n_train"], official.metrics["n_test"]) == (12, 6)
     assert "val_accuracy" not in official.metrics
     # fold 0 of 2 holds out 2 of each class's 4 train shapes: they select the classifier's
     # epoch, and the cell still reports on the official test split
-    fold = run_cell(dataclasses.replace(cfg, fold=0, n_folds=2))
+    fold = run_cell(tweak(cfg, data__fold=0, data__n_folds=2))
     m = fold.metrics
     assert (m["n_train"], m["n_val"], m["n_test"]) == (6, 6, 6)
     assert 1 <= m["classifier_best_epoch"] <= 5
@@ -154,9 +183,9 @@ def test_per_class_subsets_are_fixed_across_folds_and_seeds(modelnet10_dir):
 
     from gwcnn_repro.train.experiment import index_records
 
-    base = dataclasses.replace(SMOKE, dataset="modelnet", root=str(modelnet10_dir),
-                               train_per_class=3, test_per_class=2, n_folds=3)
-    full = index_records(dataclasses.replace(base, train_per_class=0, test_per_class=0))
+    base = tweak(SMOKE, data__dataset="modelnet", data__root=str(modelnet10_dir),
+                 data__train_per_class=3, data__test_per_class=2, data__n_folds=3)
+    full = index_records(tweak(base, data__train_per_class=0, data__test_per_class=0))
     recs = index_records(base)
     for split, k in (("train", 3), ("test", 2)):
         per = Counter(r.class_name for r in recs if r.split == split)
@@ -166,11 +195,11 @@ def test_per_class_subsets_are_fixed_across_folds_and_seeds(modelnet10_dir):
     held = Counter()
     for fold in range(3):
         for seed in (0, 1):
-            rf = index_records(dataclasses.replace(base, fold=fold, seed=seed))
+            rf = index_records(tweak(base, data__fold=fold, seed=seed))
             assert {r.shape_id for r in rf} == kept
-        rf = index_records(dataclasses.replace(base, fold=fold))
+        rf = index_records(tweak(base, data__fold=fold))
         held.update(r.shape_id for r in rf if r.split == "val")
     assert set(held) == {r.shape_id for r in recs if r.split == "train"}
     assert set(held.values()) == {1}
-    with pytest.raises(ConfigError, match="train_per_class"):
-        run_cell(dataclasses.replace(base, train_per_class=-1))
+    with pytest.raises(SettingError, match="train_per_class"):
+        run_cell(tweak(base, data__train_per_class=-1))

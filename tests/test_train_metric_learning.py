@@ -10,16 +10,15 @@ import pytest
 import torch
 
 from gwcnn_repro.data import make_synthetic_dataset, prepare_lazy_dataset
-from gwcnn_repro.gw import MetricAlignment
+from gwcnn_repro.errors import SettingError
+from gwcnn_repro.gw import GWSettings, MetricAlignment, make_grid_metric
 from gwcnn_repro.gw.grid import LearnableMetric
 from gwcnn_repro.train import (
-    ConfigError,
-    MapSettings,
     MetricLearningConfig,
     MetricLearningResult,
-    learn_metric,
     map_images,
 )
+from gwcnn_repro.train import learn_metric as _learn_metric
 from gwcnn_repro.train.metric_learning import (
     _pair_loss,
     balanced_epoch_pairs,
@@ -32,10 +31,13 @@ from gwcnn_repro.train.metric_learning import (
 # relative per entry), averaged over the cells' ~60 points.
 F16_IMAGE_RTOL = 2e-3
 
-CFG = MetricLearningConfig(
-    epochs=3, grid_size=6, alpha=0.01, n_iter=3, n_iter_cold=20, pairs_per_step=3,
-    val_pairs=8, lr=0.05, progress=False, margin_shapes=8,
-)
+CFG = MetricLearningConfig(epochs=3, pairs_per_step=3, val_pairs=8, lr=0.05, margin_shapes=8)
+SOLVER = GWSettings(alpha=0.01, n_iter_warm=3, n_iter_cold=20)
+GRID = 6  # a 6x6 distorted grid
+
+
+def learn_metric(train, cfg: MetricLearningConfig):
+    return _learn_metric(train, cfg, SOLVER, make_grid_metric(GRID, "distorted"))
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +65,7 @@ def test_d0_is_selected_on_the_cold_validation_loss(data, learned):
     assert all(np.isfinite(r.val_loss_cold) for r in h)
     assert learned.best_epoch == int(np.argmin([r.val_loss_cold for r in h]))
     # Re-scoring the returned D0 on fresh cold maps gives the recorded best loss.
-    layer = MetricAlignment(grid_size=6, alpha=0.01, n_iter_cold=20,
+    layer = MetricAlignment(GWSettings(alpha=0.01, n_iter_cold=20), grid_size=6,
                             metric=LearnableMetric(learned.D0, learnable=False))
     rng = np.random.default_rng(CFG.seed)
     pairs = validation_pairs(train.labels, CFG.val_pairs, rng)
@@ -98,7 +100,7 @@ def test_save_and_load_the_selected_metric(learned, tmp_path):
     p = learned.save(tmp_path / "d0.pt")
     back = MetricLearningResult.load(p)
     assert torch.equal(back.D0, learned.D0) and back.best_epoch == learned.best_epoch
-    assert back.config["alpha"] == CFG.alpha
+    assert back.config["solver"]["alpha"] == SOLVER.alpha
     assert [r.val_loss_cold for r in back.history] == [r.val_loss_cold for r in learned.history]
 
 
@@ -110,19 +112,19 @@ def test_save_and_load_the_selected_metric(learned, tmp_path):
 )
 def test_bad_settings_name_the_setting(data, change, name):
     ds, _ = data
-    with pytest.raises(ConfigError, match=f"metric_learning.{name}"):
+    with pytest.raises(SettingError, match=f"metric_learning.{name}"):
         learn_metric(ds.split("train"), dataclasses.replace(CFG, **change))
 
 
 def test_fixed_d0_maps_are_cached_and_equal_a_fresh_cold_solve(data, learned):
     ds, root = data
-    settings = MapSettings(alpha=0.01, n_iter_cold=20)
+    settings = SOLVER
     gdir = root / "gamma"
     imgs, info = map_images(ds, learned.D0, settings, cache_dir=gdir, progress=False)
     assert info["solved"] == len(ds) and info["hits"] == 0
     again, info2 = map_images(ds, learned.D0, settings, cache_dir=gdir, progress=False)
     assert info2["hits"] == len(ds) and torch.equal(again, imgs)
-    layer = MetricAlignment(grid_size=6, alpha=0.01, n_iter_cold=20,
+    layer = MetricAlignment(GWSettings(alpha=0.01, n_iter_cold=20), grid_size=6,
                             metric=LearnableMetric(learned.D0, learnable=False))
     fresh = cold_images(layer, ds, list(range(len(ds))), torch.device("cpu"))
     scale = fresh.abs().max()
@@ -138,8 +140,6 @@ def test_siamese_learning_lowers_the_cold_loss_and_pulls_classes_together(data):
     the initial grid's (measured 1.27 -> 1.09), and on fresh cold maps of every training shape
     same-class images are closer, relative to different-class ones, than on the grid (measured
     on a fresh clone: same 2.01 -> 1.78, different 3.60 -> 3.30, ratio 0.559 -> 0.540)."""
-    from gwcnn_repro.gw import make_grid_metric
-
     ds, _ = data
     train = ds.split("train")
     res = learn_metric(train, dataclasses.replace(CFG, epochs=8))
@@ -147,7 +147,7 @@ def test_siamese_learning_lowers_the_cold_loss_and_pulls_classes_together(data):
     assert res.history[res.best_epoch].val_loss_cold < 0.95 * res.history[0].val_loss_cold
 
     def class_distances(D0):
-        layer = MetricAlignment(grid_size=6, alpha=0.01, n_iter_cold=20,
+        layer = MetricAlignment(GWSettings(alpha=0.01, n_iter_cold=20), grid_size=6,
                                 metric=LearnableMetric(D0, learnable=False))
         im = cold_images(layer, train, list(range(len(train))), torch.device("cpu")).flatten(1)
         d = torch.cdist(im, im)
@@ -183,11 +183,9 @@ def test_keeping_epoch_0_returns_the_initial_grid_exactly(data):
     """A run whose learning never beats the initial grid returns that grid bit for bit (not the
     softplus parametrisation's rounded copy), so it maps at the same D0, and reads the same Γ
     cache entries, as the fixed-grid cells. A huge step wrecks D0 in epoch 1 to force it."""
-    from gwcnn_repro.gw import make_grid_metric
-
     ds, _ = data
     res = learn_metric(ds.split("train"), dataclasses.replace(CFG, epochs=1, lr=50.0))
     assert res.best_epoch == 0, [r.val_loss_cold for r in res.history]
-    assert torch.equal(res.D0, make_grid_metric(CFG.grid_size, CFG.grid))
-    rounded = LearnableMetric(make_grid_metric(CFG.grid_size, CFG.grid))().detach()
+    assert torch.equal(res.D0, make_grid_metric(GRID, "distorted"))
+    rounded = LearnableMetric(make_grid_metric(GRID, "distorted"))().detach()
     assert not torch.equal(rounded, res.D0)  # the copy it used to return

@@ -26,6 +26,8 @@ def write_artifacts(out: Path, cfg: CellConfig, res) -> dict[str, str]:
                            title=f"no-map baseline, split {split}: accuracy {100 * acc:.1f} %")
         return {"confusion": str(p)}
     arts = {}
+    if res.d0 is not None and res.d0.learned is not None:
+        arts["d0"] = str(res.d0.learned.save(out / "learned_D0.pt"))
     p = out / "confusion.png"
     plot_confusion(res.confusion, names, str(p), title=f"test confusion, accuracy {acc:.3f}")
     arts["confusion"] = str(p)
