@@ -27,6 +27,8 @@ defaults:
   - profile: paper
   - experiment: null
   - override hydra/launcher: local
+  # Hydra's basic sweeper minus the jobs FINISHED in the store (a rerun launches only what is left)
+  - override hydra/sweeper: resume
 
 seed: 0
 
