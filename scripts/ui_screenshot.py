@@ -30,7 +30,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-# The flags checked in NOTES.md ("The MLflow UI in a browser"): no sandbox (root), no network
+# The flags checked in docs/facts.md#chromium: no sandbox (root), no network
 # besides the page, no first-run dialogs, 20 s of virtual time for the page's scripts.
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                   "--disable-component-update", "--disable-sync", "--no-first-run",

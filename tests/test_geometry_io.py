@@ -337,7 +337,7 @@ def test_all_shrec_meshes_load(shrec_dir, caplog):
     assert len(paths) == 600
     with caplog.at_level(logging.WARNING, logger="gwcnn_repro.geometry"):
         sizes = [load_mesh(p).faces.shape[0] for p in paths]
-    assert set(sizes) == {500}  # NOTES.md: 500 triangles each, watertight, nothing to repair
+    assert set(sizes) == {500}  # docs/facts.md#data: 500 triangles, watertight, nothing to repair
     assert caplog.records == []
 
 

@@ -23,7 +23,7 @@ def _no_telemetry(monkeypatch):
 
 
 def test_parallel_processes_create_one_fresh_store(tmp_path):
-    # NOTES.md: 8 processes creating one fresh SQLite store at once all crashed. Under
+    # docs/facts.md#mlflow: 8 processes creating one fresh SQLite store at once all crashed. Under
     # ensure_store's lock, 4 that start the same instant all get the same experiment.
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     start = time.time() + 8  # after every process has imported mlflow

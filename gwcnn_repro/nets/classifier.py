@@ -21,7 +21,8 @@ class GWCNNClassifier(nn.Module):
     3 × 32 × 32. Three blocks of 16/32/64 channels take 32×32 to 4×4 (receptive field 22 cells,
     two thirds of the grid) with 23k conv weights; the FC head 1024 → 128 → C adds 130k. A
     probe with 8/16/32 channels and a 512 → 128 head reached 97.5 % (split 16) / 88.8 %
-    (split 10) on a fixed grid (NOTES.md); wider nets only overfit 480 images faster. Dropout
+    (split 10) on a fixed grid (docs/facts.md#classifier-probe); wider nets only overfit 480
+    images faster. Dropout
     0.5 sits before each FC layer, as in the classic conv-net recipe. The 128-d activation
     after the first FC layer (post-ReLU) is the descriptor used for retrieval (§5 mAP).
 

@@ -1,6 +1,6 @@
 """The paper's numbers (accuracy %, retrieval mAP) and which of our cells each row compares.
 
-Source: /work/shared/NOTES.md "The paper's numbers". Table 1's split-10 row is lost from the
+Source: docs/facts.md#paper-numbers. Table 1's split-10 row is lost from the
 seed text: its SG/SN/GI accuracies come from MeshCNN's comparison table (Hanocka et al. 2019),
 GWCNN's 0.87 from the paper's Table 2; the baselines' split-10 mAP is unknown ("–").
 """

@@ -1,7 +1,8 @@
 """MLflow tracking of the sweep harness: the store, the config hash, resume, what a run logs.
 
 - :mod:`~gwcnn_repro.tracking.store`: one SQLite (or server) store and experiment, created once
-  under a file lock (8 processes creating a fresh SQLite store at once all crash: NOTES.md).
+  under a file lock (8 processes creating a fresh SQLite store at once all crash:
+  docs/facts.md#mlflow).
 - :mod:`~gwcnn_repro.tracking.hashing`: the hash of the settings that change a result.
 - :mod:`~gwcnn_repro.tracking.runs`: parent runs per table, child runs per cell x seed, and
   resume (skip a FINISHED hash, mark a dead RUNNING one KILLED and redo it).

@@ -1,7 +1,8 @@
 """The MLflow store and experiment, created once, before parallel jobs touch them.
 
 A fresh SQLite store is created by the first client that opens it (alembic migrations). Eight
-processes doing that at once all crashed here (NOTES.md, MLflow 3.18), so creation, and every
+processes doing that at once all crashed here (MLflow 3.18, docs/facts.md#mlflow), so
+creation, and every
 other search-then-create (the experiment, the parent runs), runs under an exclusive ``fcntl``
 lock on ``<db>.lock`` beside the database. Server stores (``http://``, ``postgresql://``)
 serialise creation themselves; their lock is a no-op.

@@ -7,7 +7,7 @@ Shape legend: S shapes, K channels, k grid side, M = k·k cells, H descriptor wi
     fit_d0(data, cfg)                 -> D0Fit         the fixed grid, or the Siamese stage (§4)
     map_shapes(data, D0, cfg)         -> MappedShapes  cold maps of every shape (Γ cache)
     classify(data, maps, cfg)         -> Classification  the CNN on the training images (§5)
-    evaluate(data, maps, clf, cfg)    -> Evaluation    accuracy, confusion, retrieval mAP
+    evaluate(data, clf, cfg)          -> Evaluation    accuracy, confusion, retrieval mAP
 
 :func:`run_cell` only chains them (the no-map baseline replaces the last four by
 :func:`classify_histogram`). Figures, ``scripts/prepare_cells.py`` and the benchmarks call the
@@ -420,17 +420,23 @@ def gw_timings(ds, D0: Tensor, cfg: CellConfig, n_shapes: int = 4) -> dict:
     from gwcnn_repro.data.dataset import collate_shapes
     from gwcnn_repro.gw import LearnableMetric, MetricAlignment
 
-    layer = MetricAlignment(cfg.solver, metric=LearnableMetric(D0.clone()))
-    layer = layer.to(cfg.resources.device)
-    b = collate_shapes([ds[i] for i in range(min(n_shapes, len(ds)))]).to(cfg.resources.device)
-    tc = time.perf_counter()
+    device = cfg.resources.device
+    layer = MetricAlignment(cfg.solver, metric=LearnableMetric(D0.clone())).to(device)
+    b = collate_shapes([ds[i] for i in range(min(n_shapes, len(ds)))]).to(device)
+
+    def now() -> float:  # CUDA runs asynchronously: wait for the work before reading the clock
+        if str(device).startswith("cuda"):
+            torch.cuda.synchronize()
+        return time.perf_counter()
+
+    tc = now()
     with torch.no_grad():
         layer(b.D, b.mu, b.features, shape_ids=b.shape_ids, mask=b.mask, fingerprints=b.keys)
-    t0 = time.perf_counter()
+    t0 = now()
     img = layer(b.D, b.mu, b.features, shape_ids=b.shape_ids, mask=b.mask, fingerprints=b.keys)
-    t1 = time.perf_counter()
+    t1 = now()
     (img**2).sum().backward()
-    t2 = time.perf_counter()
+    t2 = now()
     n = len(b)
     return {"gw_initial_s": (t0 - tc) / n, "gw_step_s": (t1 - t0) / n, "gw_grad_s": (t2 - t1) / n}
 
