@@ -65,12 +65,54 @@ def machine_summary(device: str = "cpu") -> str:
     return ", ".join(parts)
 
 
+#: The repository root (paths in reports and run tags are written relative to it).
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def portable_path(path: str | os.PathLike) -> str:
+    """A path as another machine can read it: ``$GWCNN_DATA/...`` under the data root, relative
+    to the repository under it (``reports/x.md``, ``../shared/data``), else unchanged."""
+    p = Path(os.path.abspath(os.fspath(path)))
+    data = os.environ.get("GWCNN_DATA")
+    if data:
+        d = Path(os.path.abspath(data))
+        if p == d or d in p.parents:
+            rel = p.relative_to(d).as_posix()
+            return "$GWCNN_DATA" + ("" if rel == "." else f"/{rel}")
+    return _repo_relative(p) or os.fspath(path)
+
+
+def _repo_relative(p: Path) -> str | None:
+    """``p`` relative to the repository, if it lies in it or in a sibling of it."""
+    if p == REPO_ROOT or REPO_ROOT in p.parents:
+        return p.relative_to(REPO_ROOT).as_posix() or "."
+    if REPO_ROOT.parent in p.parents:  # ../shared/data beside the checkout
+        return os.path.relpath(p, REPO_ROOT)
+    return None
+
+
+def portable_arg(arg: str) -> str:
+    """A command-line argument with its absolute path (``key=/abs/path`` or ``/abs/path``)
+    made portable."""
+    key, eq, value = arg.partition("=")
+    if eq and value.startswith("/"):
+        return f"{key}={portable_path(value)}"
+    if arg.startswith("/"):
+        return portable_path(arg)
+    return arg
+
+
 def command_line() -> str:
-    """The command that is running, as it could be retyped (with the data root it read)."""
+    """The command that is running, as it could be retyped from the repository root (with the
+    data root it read, relative to the repository)."""
     prog = sys.argv[0]
-    prog = f"python {prog}" if prog.endswith(".py") else Path(prog).name
-    env = f"GWCNN_DATA={os.environ['GWCNN_DATA']} " if "GWCNN_DATA" in os.environ else ""
-    return env + " ".join([prog, *map(shlex.quote, sys.argv[1:])])
+    prog = f"python {_repo_relative(Path(prog).resolve()) or prog}" if prog.endswith(".py") \
+        else Path(prog).name
+    data = os.environ.get("GWCNN_DATA")
+    env = ""
+    if data:
+        env = f"GWCNN_DATA={_repo_relative(Path(os.path.abspath(data))) or data} "
+    return env + " ".join([prog, *(shlex.quote(portable_arg(a)) for a in sys.argv[1:])])
 
 
 def provenance_block(device: str = "cpu") -> str:

@@ -23,8 +23,13 @@ log = logging.getLogger(__name__)
 
 def sweep_group(group: str | None, directory: str) -> str:
     """The key shared by the parents and children of one sweep: ``tracking.group`` if set,
-    else the sweep (or run) directory, absolute."""
-    return str(group) if group else str(Path(str(directory)).absolute())
+    else the sweep (or run) directory, relative to the repository when it is inside it (so the
+    tag reads the same on every machine), else absolute."""
+    from gwcnn_repro.provenance import portable_path
+
+    if group:
+        return portable_path(group) if Path(str(group)).is_absolute() else str(group)
+    return portable_path(Path(str(directory)).absolute())
 
 
 class TrackingCallback(Callback):

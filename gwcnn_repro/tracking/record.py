@@ -36,7 +36,10 @@ def log_config(client, run_id: str, conf: dict, yaml_text: str) -> None:
     """The flattened config as params, the resolved config as ``config.yaml``."""
     from mlflow.entities import Param
 
-    params = [Param(k, v[:6000]) for k, v in sorted(flatten(conf).items())]
+    from gwcnn_repro.provenance import portable_arg
+
+    # Paths as $GWCNN_DATA/... or repository-relative: a run reads the same on any machine.
+    params = [Param(k, portable_arg(v)[:6000]) for k, v in sorted(flatten(conf).items())]
     for chunk in _chunks(params, 100):
         client.log_batch(run_id, params=chunk)
     client.log_text(run_id, yaml_text, "config.yaml")
