@@ -58,7 +58,7 @@ def test_match_points_recovers_a_permutation_and_breaks_mirror_ties_by_handednes
 
 
 def test_back_map_is_the_adjoint_and_keeps_constants():
-    from gwcnn_repro.gw import gw_solve, make_grid_metric
+    from gwcnn_repro.gw import GWSettings, gw_solve, make_grid_metric
 
     rng = np.random.default_rng(1)
     pts = rng.normal(size=(40, 3))
@@ -67,7 +67,7 @@ def test_back_map_is_the_adjoint_and_keeps_constants():
     mu = np.full(40, 1 / 40)
     D0 = make_grid_metric(4, "distorted").double()
     g = gw_solve(D0, torch.tensor(D), torch.full((16,), 1 / 16, dtype=torch.float64),
-                 torch.tensor(mu), alpha=0.01, n_iter=30).gamma.numpy()  # (16,40)
+                 torch.tensor(mu), GWSettings(alpha=0.01), n_iter=30).gamma.numpy()  # (16,40)
     # Constants survive both ways (Γμ = 1, Γᵀμ0 = 1), to the Sinkhorn tolerance.
     assert np.allclose(to_grid(g, mu, np.ones(40)), 1.0, atol=1e-4)
     assert np.allclose(to_points(g, np.ones(16)), 1.0, atol=1e-4)
@@ -150,15 +150,18 @@ def test_experiment_figures_sweeps_every_figure_over_the_split10_cell():
 
 
 def test_a_figure_changes_no_table_cell_hash(tmp_path):
-    from gwcnn_repro.tracking import config_hash
+    from gwcnn_repro.tracking import config_hash, job_hash
+    from gwcnn_repro.train.config import CellConfig
 
     base = _compose(["profile=fast", f"paths.output_dir={tmp_path}"])
     assert "figure" not in base
     conf = OmegaConf.to_container(_compose(["profile=fast", "figure=fig8",
                                             f"paths.output_dir={tmp_path}"]), resolve=True)
     table = OmegaConf.to_container(base, resolve=True)
-    assert config_hash(conf) != config_hash(table)
-    assert config_hash({k: v for k, v in conf.items() if k != "figure"}) == config_hash(table)
+    fig_cfg, table_cfg = CellConfig.from_dict(conf), CellConfig.from_dict(table)
+    assert fig_cfg == table_cfg  # the figure's cell is the table's cell
+    assert job_hash(fig_cfg, conf["figure"]) != job_hash(table_cfg)
+    assert config_hash(fig_cfg) == config_hash(table_cfg) == job_hash(table_cfg)
 
 
 @pytest.fixture(scope="module")
@@ -259,26 +262,27 @@ def test_figures_readme_lists_all_figures_with_their_commands(smoke):
 def test_auto_d0_is_the_table_runs_learned_d0(smoke, tmp_path, monkeypatch):
     from mlflow import MlflowClient
 
-    from gwcnn_repro.cli.cell_config import build_cell_config
     from gwcnn_repro.cli.figure_job import D0_ARTIFACT, _from_store, resolve_d0
     from gwcnn_repro.cli.run import resolved
     from gwcnn_repro.figures import load_cell_data
     from gwcnn_repro.tracking import config_hash
+    from gwcnn_repro.train.config import CellConfig
     from gwcnn_repro.train.metric_learning import EpochRecord, MetricLearningResult
 
     monkeypatch.setenv("GWCNN_CACHE", str(smoke["root"] / "cache"))
     uri = f"sqlite:///{tmp_path / 'tables.db'}"
     conf = resolved(_compose(["figure=fig7", "profile=smoke", f"tracking.uri={uri}",
                               f"paths.output_dir={tmp_path}"]))
+    cfg = CellConfig.from_dict(conf)
     client = MlflowClient(uri)
     exp = client.create_experiment("gwcnn")
-    assert _from_store(uri, conf) is None
+    assert _from_store(uri, conf, cfg) is None
     # A FINISHED table cell run of the same settings, with its learned D0 as run_cell logs it.
-    h = config_hash({k: v for k, v in conf.items() if k != "figure"})
+    h = config_hash(cfg)
     run = client.create_run(exp, tags={"kind": "cell", "cell": "split10_learned",
                                        "profile": "smoke", "seed": "0", "config_hash": h})
-    data = load_cell_data(build_cell_config(conf, out_dir=str(tmp_path)))
-    D0 = data.D0_grid * 0.9 + 0.05
+    data = load_cell_data(cfg)
+    D0 = data.D0_init * 0.9 + 0.05
     rec = EpochRecord(0, 1.0, 1.0, 1.0, 0.1, 0.1, 1, 0, 0)
     path = MetricLearningResult(D0, 1, 1.0, [rec, dataclasses.replace(rec, epoch=1)]).save(
         tmp_path / "learned_D0.pt")
@@ -289,4 +293,4 @@ def test_auto_d0_is_the_table_runs_learned_d0(smoke, tmp_path, monkeypatch):
     assert torch.equal(got, D0) and label == "learned D0 (Siamese epoch 1 of 1)"
     assert run.info.run_id in source and h in source
     grid, label, _ = resolve_d0("grid", conf, data, tmp_path)
-    assert torch.equal(grid, data.D0_grid) and label == "distorted grid"
+    assert torch.equal(grid, data.D0_init) and label == "distorted grid"

@@ -67,7 +67,7 @@ def test_d0_is_selected_on_the_cold_validation_loss(data, learned):
     # Re-scoring the returned D0 on fresh cold maps gives the recorded best loss.
     layer = MetricAlignment(GWSettings(alpha=0.01, n_iter_cold=20), grid_size=6,
                             metric=LearnableMetric(learned.D0, learnable=False))
-    rng = np.random.default_rng(CFG.seed)
+    rng = np.random.default_rng(0)  # the seed learn_metric ran with
     pairs = validation_pairs(train.labels, CFG.val_pairs, rng)
     idx = np.unique(pairs)
     pos = {int(s): p for p, s in enumerate(idx)}

@@ -5,65 +5,103 @@ The Siamese epoch is the paper's (§3.2): every training shape of SHREC'11 split
 pairs. Epoch 1 is the cold start (50 iterations, the last 5 differentiated); the figure is
 epoch 2. The classifier epoch runs on images of the same shape as the real ones (its cost does
 not depend on their values).
+
+Everything runs through a cell's own stages (:mod:`gwcnn_repro.train.experiment`), on a
+:class:`~gwcnn_repro.train.config.CellConfig` built from the options: ``prepare_cell_data``,
+``fit_d0`` (the Siamese stage), ``classify`` (and, with ``--finetune``, its end-to-end
+fine-tuning and the cold maps after it) and ``gw_timings`` for the paper's per-shape figures.
+``--shapes k`` keeps k training shapes spread over the classes and one test shape of each of
+their classes (the stage checks every class has both), linked into a SHREC folder of their own.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import resource
-import time
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from gwcnn_repro.provenance import provenance_block
+from gwcnn_repro.train import experiment
+from gwcnn_repro.train.config import CellConfig
+
+
+def bench_config(args, root: Path, split: str) -> CellConfig:
+    """The cell the benchmark runs: the defaults (paper settings) with the options replaced."""
+    from gwcnn_repro.settings import cache_root, data_root
+
+    d = CellConfig()
+    rep = dataclasses.replace
+    return rep(
+        d,
+        data=rep(d.data, name="shrec", dataset="shrec", root=str(root), split=split,
+                 n_points=args.n),
+        grid=rep(d.grid, kind="learned", size=args.grid),
+        metric_learning=rep(d.metric_learning, epochs=args.epochs, margin=50.0,
+                            pairs_per_step=args.pairs, val_pairs=args.val_pairs,
+                            store_backing=args.store),
+        trainer=rep(d.trainer, epochs=3, finetune_epochs=2 if args.finetune else 0),
+        resources=rep(d.resources, n_jobs=args.jobs, device=args.device, torch_threads=None),
+        paths=rep(d.paths, data_dir=str(data_root()), cache_dir=str(cache_root())),
+    )
+
+
+def subset_root(records, n_train: int, out: Path) -> Path:
+    """A SHREC folder (``<class>/{train,test}/``, symlinks) of ``n_train`` training records spread
+    over the classes, plus the first test record of each of their classes. Files keep their
+    bytes, so the shape cache (keyed by content) is shared with the full set."""
+    train = [r for r in records if r.split == "train"]
+    keep = train[:: max(1, len(train) // n_train)][:n_train]
+    classes = {r.class_name for r in keep}
+    for c in sorted(classes):
+        keep += [r for r in records if r.split == "test" and r.class_name == c][:1]
+    for r in keep:
+        dst = out / r.class_name / r.split / Path(r.path).name
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        dst.symlink_to(Path(r.path).resolve())
+    return out
 
 
 def bench_train(args) -> str:
-    from gwcnn_repro.data import index_shrec, prepare_lazy_dataset
-    from gwcnn_repro.geometry import FeatureNormalizer
     from gwcnn_repro.settings import data_root
-    from gwcnn_repro.train import MetricLearningConfig, learn_metric
-    from gwcnn_repro.train.classifier import ClassifierConfig, train_classifier
 
-    root = data_root() / "shrec_16"
-    records = index_shrec(root, split=args.split, seed=0)
-    if args.shapes:  # a subset spread over the classes (training shapes only)
-        train_recs = [r for r in records if r.split == "train"]
-        records = train_recs[:: max(1, len(train_recs) // args.shapes)][: args.shapes]
-    t0 = time.perf_counter()
-    ds, skipped = prepare_lazy_dataset(records, n_points=args.n, n_jobs=args.jobs)
-    t_prep = time.perf_counter() - t0
-    ds = ds.with_normalizer(ds.fit_normalizer("train", FeatureNormalizer()))
-    train = ds.split("train")
-    cfg = MetricLearningConfig(
-        epochs=args.epochs, margin=50.0, grid_size=args.grid, pairs_per_step=args.pairs,
-        val_pairs=args.val_pairs, device=args.device, store_backing=args.store,
-    )
-    res = learn_metric(train, cfg)
-    rss_siamese = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    h = res.history
-    C = int(ds.labels.max()) + 1
-    imgs = torch.randn(len(train), 3, args.grid, args.grid)
-    clf = train_classifier(imgs, train.labels, C, ClassifierConfig(epochs=3, device=args.device))
-    ft_row = None
-    if args.finetune:
-        from gwcnn_repro.gw import MetricAlignment
-        from gwcnn_repro.gw.grid import LearnableMetric
-        from gwcnn_repro.train.classifier import finetune_end_to_end
-
-        layer = MetricAlignment(grid_size=args.grid, metric=LearnableMetric(res.D0.clone()))
-        layer = layer.to(args.device)
-        ft = finetune_end_to_end(clf.model, layer, train, epochs=2, progress=False)
-        ft_row = ("end-to-end fine-tuning epoch (CNN + D0 through the layer, warm, epoch 2)",
-                  f"{ft.epoch_seconds[-1]:.1f} s",
-                  f"GW layer forward+backward {ft.gw_seconds[-1]:.1f} s; epoch 1 (cold) "
-                  f"{ft.epoch_seconds[0]:.1f} s; vs a fixed-image classifier epoch "
-                  f"{np.median(clf.epoch_seconds):.2f} s")
-    timing = _paper_timings(train, res.D0, args, h, float(np.median(clf.epoch_seconds)))
+    root = Path(args.root) if args.root else data_root() / "shrec_16"
+    with tempfile.TemporaryDirectory(prefix="gwcnn-bench-train-") as tmp:
+        cfg = bench_config(args, root, args.split)
+        if args.shapes:  # the split is drawn on the whole set, then kept in the folders
+            records = experiment.index_records(cfg)
+            cfg = bench_config(args, subset_root(records, args.shapes, Path(tmp)), "16")
+        data = experiment.prepare_cell_data(cfg)
+        d0 = experiment.fit_d0(data, cfg)
+        rss_siamese = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        clf = experiment.classify(data, _stand_in_maps(data, d0.D0, cfg), cfg)
+        timing = _paper_timings(data.train, d0.D0, cfg, d0.learned.history,
+                                float(np.median(clf.result.epoch_seconds)))
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return _report(args, data, d0.learned.history, clf, timing, rss_siamese, rss)
+
+
+def _stand_in_maps(data, D0: torch.Tensor, cfg: CellConfig) -> experiment.MappedShapes:
+    """Random images of the real ones' shape (S,K,k,k): a classifier epoch costs the same."""
+    k = cfg.grid.size
+    images = torch.randn(len(data.data), len(cfg.features.use), k, k,
+                         generator=torch.Generator().manual_seed(cfg.seed))
+    return experiment.MappedShapes(images=images, D0=D0, hits=0, solved=0, seconds=0.0,
+                                   seconds_per_solve=0.0)
+
+
+def _report(args, data, h, clf, timing, rss_siamese: float, rss: float) -> str:
+    """The report's table, the paper's figures and the timing section."""
+    train = data.train
+    n_test = int(data.mask("test").sum())
+    clf_epoch = float(np.median(clf.result.epoch_seconds))
     rows = [
-        ("preprocessing (cache hits or misses), all shapes", f"{t_prep:.1f} s",
-         f"{len(ds)} shapes, {len(skipped)} skipped"),
+        ("preprocessing (cache hits or misses), all shapes", f"{data.preprocess_s:.1f} s",
+         f"{len(data.data)} shapes ({len(train)} train, {n_test} test), "
+         f"{len(data.skipped)} skipped"),
         ("Siamese epoch 1 (cold: 50 it, last 5 differentiated)", f"{h[1].seconds:.1f} s",
          f"GW part {h[1].gw_seconds:.1f} s; {h[1].n_cold} cold / {h[1].n_warm} warm solves"),
     ]
@@ -74,10 +112,17 @@ def bench_train(args) -> str:
                      f"GW part {r.gw_seconds:.1f} s ({per_shape:.3f} s/shape); {r.n_cold} cold /"
                      f" {r.n_warm} warm; cold validation of <= {2 * args.val_pairs} shapes in "
                      "the rest"))
-    rows.append(("classifier epoch (median of 3)", f"{np.median(clf.epoch_seconds):.2f} s",
-                 f"{len(train)} images of 3x{args.grid}x{args.grid}"))
-    if ft_row:
-        rows.append(ft_row)
+    rows.append(("classifier epoch (median of 3)", f"{clf_epoch:.2f} s",
+                 f"{len(train)} images of {len(data.data.channels)}x{args.grid}x{args.grid}"))
+    ft = clf.finetune
+    if ft is not None:
+        rows.append(("end-to-end fine-tuning epoch (CNN + D0 through the layer, warm, epoch 2)",
+                     f"{ft.epoch_seconds[-1]:.1f} s",
+                     f"GW layer forward+backward {ft.gw_seconds[-1]:.1f} s; epoch 1 (cold) "
+                     f"{ft.epoch_seconds[0]:.1f} s; vs a fixed-image classifier epoch "
+                     f"{clf_epoch:.2f} s"))
+        rows.append(("cold maps of every shape at the fine-tuned D0", f"{clf.maps.seconds:.1f} s",
+                     f"{clf.maps.solved} solved, {clf.maps.hits} from the Γ cache"))
     store_mb = len(train) * args.grid**2 * args.n * 2 / 2**20  # float16 Γ, (M,n) each
     rows.append(("peak RSS after the Siamese stage", f"{rss_siamese:.0f} MiB",
                  f"warm-start store on {args.store}: {len(train)} float16 maps of "
@@ -103,40 +148,21 @@ def bench_train(args) -> str:
     return "\n".join(lines)
 
 
-def _paper_timings(train, D0, args, history, clf_epoch_s: float) -> list[tuple]:
-    """The five figures of the paper's timing paragraph, measured here."""
-    from gwcnn_repro.data import collate_shapes
-    from gwcnn_repro.gw import MetricAlignment
-    from gwcnn_repro.gw.grid import LearnableMetric
+def _paper_timings(train, D0, cfg: CellConfig, history, clf_epoch_s: float) -> list[tuple]:
+    """The five figures of the paper's timing paragraph, measured here: the cell's
+    ``gw_timings`` on three batches of 8 training shapes (medians)."""
+    from torch.utils.data import Subset
 
-    cold, warm, grad = [], [], []
-    for rep in range(3):
-        idx = [(rep * 8 + i) % len(train) for i in range(8)]
-        layer = MetricAlignment(grid_size=args.grid, metric=LearnableMetric(D0.clone()))
-        layer = layer.to(args.device)
-        b = collate_shapes([train[i] for i in idx]).to(args.device)
-        kw = dict(shape_ids=b.shape_ids, mask=b.mask, fingerprints=b.keys)
-        t0 = time.perf_counter()
-        with torch.no_grad():
-            layer(b.D, b.mu, b.features, **kw)
-        _sync(args.device)
-        t1 = time.perf_counter()
-        img = layer(b.D, b.mu, b.features, **kw)
-        _sync(args.device)
-        t2 = time.perf_counter()
-        (img**2).sum().backward()
-        _sync(args.device)
-        t3 = time.perf_counter()
-        cold.append((t1 - t0) / 8)
-        warm.append((t2 - t1) / 8)
-        grad.append((t3 - t2) / 8)
+    runs = [experiment.gw_timings(Subset(train, [(rep * 8 + i) % len(train) for i in range(8)]),
+                                  D0, cfg, n_shapes=8) for rep in range(3)]
+    cold, warm, grad = ([r[k] for r in runs] for k in ("gw_initial_s", "gw_step_s", "gw_grad_s"))
     cold_epoch = history[1].seconds
     warm_epoch = float(np.median([r.seconds for r in history[2:]]))
     siamese_100 = cold_epoch + 99 * warm_epoch
-    n = len(train)
+    n, n_pts, k = len(train), cfg.data.n_points, cfg.grid.size
     return [
         ("Γ, 50 iterations from a cold start, per shape", "1 s", f"{np.median(cold):.2f} s",
-         f"n = {args.n}, {args.grid}x{args.grid} grid, no gradient"),
+         f"n = {n_pts}, {k}x{k} grid, no gradient"),
         ("Γ, 5 iterations warm-started, per shape", "0.2 s", f"{np.median(warm):.2f} s",
          "from the cold Γ, with the graph for the backward"),
         ("gradient of Γ with respect to D0, per shape", "1 s", f"{np.median(grad):.2f} s",
@@ -149,14 +175,10 @@ def _paper_timings(train, D0, args, history, clf_epoch_s: float) -> list[tuple]:
     ]
 
 
-def _sync(device: str) -> None:
-    if str(device).startswith("cuda"):
-        torch.cuda.synchronize()
-
-
 def add_parser(sub) -> None:
     p = sub.add_parser("train", help="Siamese and classifier epochs on SHREC'11, peak RSS")
     p.add_argument("--split", default="16")
+    p.add_argument("--root", default=None, help="default: $GWCNN_DATA/shrec_16")
     p.add_argument("--n", type=int, default=1000)
     p.add_argument("--grid", type=int, default=32)
     p.add_argument("--epochs", type=int, default=2, help="Siamese epochs (>= 2: one warm)")
@@ -174,8 +196,6 @@ def add_parser(sub) -> None:
 
 
 def write_report(args, table: str) -> None:
-    from pathlib import Path
-
     out = Path(args.report)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("# Training benchmark\n\nGenerated by `gwcnn-bench train`; do not edit by hand."

@@ -2,8 +2,10 @@
 
 Public API:
 
-- :func:`load_cell_data`: a cell's dataset (as :func:`~gwcnn_repro.train.experiment.run_cell`
-  prepares it), its shapes with their meshes, Γ at any D0 through the shared Γ cache.
+- :func:`load_cell_data`: stage 1 of a cell
+  (:func:`~gwcnn_repro.train.experiment.prepare_cell_data`) as a :class:`FigureData` (the stage's
+  ``CellData`` with the config): its shapes with their meshes, images and Γ at any D0 through
+  stage 3 (``map_shapes``) and the shared Γ cache.
 - One function per figure, each taking the data, a config dataclass and an output folder, and
   returning a :class:`FigureResult` (the PNGs, the caption, the measured numbers):
   :func:`fig2_fuzzy_map`, :func:`fig3_4_toy`, :func:`fig7_images`, :func:`fig8_tsne`,
@@ -29,7 +31,7 @@ from gwcnn_repro.figures.fig8 import Fig8Config, fig8_tsne
 from gwcnn_repro.figures.fig9 import Fig9Config, fig9_features
 from gwcnn_repro.figures.readme import write_readme, write_sidecar
 from gwcnn_repro.figures.result import FigureResult
-from gwcnn_repro.figures.shapes import CellData, load_cell_data
+from gwcnn_repro.figures.shapes import FigureData, load_cell_data
 
 
 @dataclass(frozen=True)
@@ -64,7 +66,7 @@ def figure_config(name: str, settings: Mapping[str, object]):
     return cls(**kw)
 
 
-def make_figure(name: str, data: CellData, settings: Mapping[str, object], out_dir: str | Path,
+def make_figure(name: str, data: FigureData, settings: Mapping[str, object], out_dir: str | Path,
                 D0: Tensor | None = None, d0_label: str = "learned D0") -> FigureResult:
     """Draw figure ``name`` into ``out_dir`` (Figs. 7-9 need ``D0``)."""
     cfg = figure_config(name, settings)
@@ -78,12 +80,12 @@ def make_figure(name: str, data: CellData, settings: Mapping[str, object], out_d
 
 __all__ = [
     "FIGURES",
-    "CellData",
     "Fig2Config",
     "Fig34Config",
     "Fig7Config",
     "Fig8Config",
     "Fig9Config",
+    "FigureData",
     "FigureResult",
     "FigureSpec",
     "fig2_fuzzy_map",

@@ -23,7 +23,7 @@ from matplotlib.colors import Normalize, to_rgb
 
 from gwcnn_repro.figures import render
 from gwcnn_repro.figures.result import FigureResult
-from gwcnn_repro.figures.shapes import CellData, farthest_points, match_points
+from gwcnn_repro.figures.shapes import FigureData, farthest_points, match_points
 from gwcnn_repro.gw.grid import apply_d4
 
 PAPER = ("Paper's Fig. 2: the GW fuzzy map of two nearly isometric FAUST humans to a slightly "
@@ -70,8 +70,8 @@ def _expected_position(col: np.ndarray, k: int) -> np.ndarray:
     return np.array([w @ cols, w @ rows])
 
 
-def fig2_fuzzy_map(data: CellData, cfg: Fig2Config, out_dir: str | Path) -> FigureResult:
-    """Draw Fig. 2 to ``out_dir/fig2.png`` at the cell's fixed (distorted) grid."""
+def fig2_fuzzy_map(data: FigureData, cfg: Fig2Config, out_dir: str | Path) -> FigureResult:
+    """Draw Fig. 2 to ``out_dir/fig2.png`` at the cell's initial grid (``data.D0_init``)."""
     cfg.validate()
     cls = data.pick_classes(cfg.classes, 1)[0]
     p, k = cfg.n_marked, data.grid_size
@@ -84,7 +84,7 @@ def fig2_fuzzy_map(data: CellData, cfg: Fig2Config, out_dir: str | Path) -> Figu
     pa, pb = farthest_points(A.D, p), farthest_points(B.D, p)
     pb = pb[match_points(A.D[np.ix_(pa, pa)], B.D[np.ix_(pb, pb)], A.points[pa],
                          B.points[pb])]
-    gA, gB = data.gammas([A.index, B.index], data.D0_grid)
+    gA, gB = data.gammas([A.index, B.index], data.D0_init)
     hA, hB = gA[:, pa].T, gB[:, pb].T  # (p,M) each point's density on the grid
 
     M = k * k
@@ -107,38 +107,7 @@ def fig2_fuzzy_map(data: CellData, cfg: Fig2Config, out_dir: str | Path) -> Figu
         "grid_size": float(k),
     }
 
-    colours = render.POINT_COLOURS[:p]
-    vmax = float(max(hA.max(), hB.max()))
-    norm = Normalize(0.0, vmax)
-    fig = render.new_figure(4.6 + 1.9 * (p + 1), 7.4)
-    gs = fig.add_gridspec(2, p + 3, width_ratios=[2.6] + [1.0] * (p + 1) + [0.08],
-                          wspace=0.3, hspace=0.35)
-    heat_axes = []
-    for row, (S, pts, h) in enumerate(((A, pa, hA), (B, pb, hB))):
-        ax = render.mesh_axes(fig, gs[row, 0])
-        view = render.View(S.vertices, cfg.up)
-        render.draw_mesh(ax, S.vertices, S.faces, view=view, title=S.label)
-        render.mark_points(ax, S.points[pts], colours, view,
-                           labels=[str(j + 1) for j in range(p)])
-        for j in range(p):
-            hx = fig.add_subplot(gs[row, j + 1])
-            render.grid_heatmap(hx, h[j].reshape(k, k), cmap="magma", norm=norm,
-                                title=f"point {j + 1}" + (f"\nshift {shift[j]:.1f} cells"
-                                                           if row == 1 else ""),
-                                axis_labels=(j == 0 and row == 1))
-            for s in hx.spines.values():
-                s.set_edgecolor(colours[j])
-                s.set_linewidth(2.5)
-            heat_axes.append(hx)
-        cx = fig.add_subplot(gs[row, p + 1])
-        cx.imshow(_composite(h, colours, k), origin="lower", interpolation="nearest")
-        cx.set_xticks([])
-        cx.set_yticks([])
-        cx.set_title("all points", fontsize=9)
-    render.colorbar(fig, None, norm, "magma", "Γ density on the grid (1 = uniform)",
-                    cax=fig.add_subplot(gs[:, p + 2]))
-    fig.suptitle(f"GW fuzzy map to the distorted {k}×{k} grid: two {cls} shapes "
-                 f"(n = {len(A.mu)} points, α = {data.settings.alpha:g})", fontsize=12)
+    fig = _draw(data, cfg, cls, (A, B), (pa, pb), (hA, hB), shift)
     caption = (
         f"Fig. 2 (ours): two shapes of the {data.dataset_name} class '{cls}' ({A.shape_id}, "
         f"{B.shape_id}) with "
@@ -156,6 +125,44 @@ def fig2_fuzzy_map(data: CellData, cfg: Fig2Config, out_dir: str | Path) -> Figu
     notes = {"class": cls, "shapes": f"{A.shape_id},{B.shape_id}",
              "points_a": ",".join(map(str, pa)), "points_b": ",".join(map(str, pb))}
     return FigureResult("fig2", {"fig2": png}, caption, metrics, notes)
+
+
+def _draw(data: FigureData, cfg: Fig2Config, cls: str, shapes, marked, heats, shift):
+    """The figure: each shape with its marked points, each point's density on the grid, and
+    the densities mixed."""
+    (A, B), (pa, pb), (hA, hB) = shapes, marked, heats
+    p, k = cfg.n_marked, data.grid_size
+    colours = render.POINT_COLOURS[:p]
+    vmax = float(max(hA.max(), hB.max()))
+    norm = Normalize(0.0, vmax)
+    fig = render.new_figure(4.6 + 1.9 * (p + 1), 7.4)
+    gs = fig.add_gridspec(2, p + 3, width_ratios=[2.6] + [1.0] * (p + 1) + [0.08],
+                          wspace=0.3, hspace=0.35)
+    for row, (S, pts, h) in enumerate(((A, pa, hA), (B, pb, hB))):
+        ax = render.mesh_axes(fig, gs[row, 0])
+        view = render.View(S.vertices, cfg.up)
+        render.draw_mesh(ax, S.vertices, S.faces, view=view, title=S.label)
+        render.mark_points(ax, S.points[pts], colours, view,
+                           labels=[str(j + 1) for j in range(p)])
+        for j in range(p):
+            hx = fig.add_subplot(gs[row, j + 1])
+            render.grid_heatmap(hx, h[j].reshape(k, k), cmap="magma", norm=norm,
+                                title=f"point {j + 1}" + (f"\nshift {shift[j]:.1f} cells"
+                                                           if row == 1 else ""),
+                                axis_labels=(j == 0 and row == 1))
+            for s in hx.spines.values():
+                s.set_edgecolor(colours[j])
+                s.set_linewidth(2.5)
+        cx = fig.add_subplot(gs[row, p + 1])
+        cx.imshow(_composite(h, colours, k), origin="lower", interpolation="nearest")
+        cx.set_xticks([])
+        cx.set_yticks([])
+        cx.set_title("all points", fontsize=9)
+    render.colorbar(fig, None, norm, "magma", "Γ density on the grid (1 = uniform)",
+                    cax=fig.add_subplot(gs[:, p + 2]))
+    fig.suptitle(f"GW fuzzy map to the {k}×{k} {data.D0_label}: two {cls} shapes "
+                 f"(n = {len(A.mu)} points, α = {data.cfg.solver.alpha:g})", fontsize=12)
+    return fig
 
 
 def _shifts(hA: np.ndarray, hB: np.ndarray, k: int) -> list[float]:

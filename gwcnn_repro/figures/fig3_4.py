@@ -22,7 +22,7 @@ from matplotlib.colors import Normalize
 from gwcnn_repro.figures import render
 from gwcnn_repro.figures.result import FigureResult
 from gwcnn_repro.figures.shapes import (
-    CellData,
+    FigureData,
     FigureShape,
     farthest_points,
     match_points,
@@ -83,7 +83,7 @@ def _prepared(S: FigureShape, channel: int, name: str) -> PreparedShape:
                          feature_names=(name,), meta={"source": S.label})
 
 
-def fig3_4_toy(data: CellData, cfg: Fig34Config, out_dir: str | Path,
+def fig3_4_toy(data: FigureData, cfg: Fig34Config, out_dir: str | Path,
                progress: bool = False) -> FigureResult:
     """Run the toy experiment on two of the cell's shapes; draw ``fig3.png`` and ``fig4.png``."""
     from gwcnn_repro.toy import run_toy_experiment
@@ -97,12 +97,10 @@ def fig3_4_toy(data: CellData, cfg: Fig34Config, out_dir: str | Path,
     cb = next(c for c in data.pick_classes(cfg.classes_b, len(data.class_names)) if c != ca)
     A = data.shape(data.pick_shapes(ca, 1)[0])
     B = data.shape(data.pick_shapes(cb, 1)[0])
-    ml = data.cell.metric_learning
     r = run_toy_experiment(
         _prepared(A, ch, cfg.feature), _prepared(B, ch, cfg.feature), grid_size=data.grid_size,
-        alpha=data.cell.alpha, steps=cfg.steps, lr=cfg.lr, n_iter=ml.n_iter,
-        n_iter_cold=data.cell.n_iter_cold, cold_every=cfg.cold_every, seed=data.cell.seed,
-        progress=progress,
+        settings=data.cfg.solver, steps=cfg.steps, lr=cfg.lr, cold_every=cfg.cold_every,
+        seed=data.cfg.seed, progress=progress,
     )
     metrics = {
         "loss_before": r.loss_before, "loss_after": r.loss_after,

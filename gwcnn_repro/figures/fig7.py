@@ -2,7 +2,8 @@
 
 Shape legend: S shapes, K channels, k grid side.
 
-The same shapes mapped at the fixed distorted grid (the initial D0 of metric learning) and at a
+The same shapes mapped at the cell's initial grid (``cfg.grid.initial``, the distorted grid of the
+paper: the initial D0 of metric learning) and at a
 learned D0. Measured on every shape of the two classes in the figure's split (not only the six
 drawn): the mean distance between images of different classes over the mean distance between
 images of one class, for both D0s (larger: better separated), on the drawn channel.
@@ -20,7 +21,7 @@ from torch import Tensor
 
 from gwcnn_repro.figures import render
 from gwcnn_repro.figures.result import FigureResult
-from gwcnn_repro.figures.shapes import CellData
+from gwcnn_repro.figures.shapes import FigureData
 
 PAPER = ("Paper's Fig. 7: a single descriptor embedded before (top) and after (bottom) metric "
          "learning, for two categories of SHREC'11, 3 meshes each: after learning the images of "
@@ -55,9 +56,10 @@ def separation(images: Tensor, labels: np.ndarray) -> float:
     return float(d[~same].mean() / d[same & off].mean())
 
 
-def fig7_images(data: CellData, D0: Tensor, cfg: Fig7Config, out_dir: str | Path,
+def fig7_images(data: FigureData, D0: Tensor, cfg: Fig7Config, out_dir: str | Path,
                 d0_label: str = "learned D0") -> FigureResult:
-    """Draw ``fig7.png``: the channel's images at the grid (top) and at ``D0`` (bottom)."""
+    """Draw ``fig7.png``: the channel's images at the initial grid ``data.D0_init`` (top) and at
+    ``D0`` (bottom)."""
     if cfg.channel not in data.feature_names:
         raise ValueError(f"figure.channel {cfg.channel!r} is not among the cell's features "
                          f"{list(data.feature_names)}")
@@ -66,7 +68,7 @@ def fig7_images(data: CellData, D0: Tensor, cfg: Fig7Config, out_dir: str | Path
     pools = [data.indices(c, cfg.split) or data.indices(c, None) for c in classes]
     idx = [i for pool in pools for i in pool]
     labels = np.array([j for j, pool in enumerate(pools) for _ in pool])
-    before = data.images(idx, data.D0_grid)[:, ch : ch + 1]
+    before = data.images(idx, data.D0_init)[:, ch : ch + 1]
     after = data.images(idx, D0)[:, ch : ch + 1]
     metrics = {"separation_grid": separation(before, labels),
                "separation_learned": separation(after, labels),
@@ -88,7 +90,7 @@ def fig7_images(data: CellData, D0: Tensor, cfg: Fig7Config, out_dir: str | Path
         ax = render.mesh_axes(fig, gs[0, col])
         render.draw_mesh(ax, S.vertices, S.faces, S.points, S.features[:, ch], cmap="coolwarm",
                          norm=fnorm, view=render.View(S.vertices, cfg.up), title=S.label)
-        for row, (what, im) in enumerate((("distorted grid", before), (d0_label, after))):
+        for row, (what, im) in enumerate(((data.D0_label, before), (d0_label, after))):
             hx = fig.add_subplot(gs[1 + row, col])
             render.grid_heatmap(hx, im[pos, 0].numpy(), cmap="viridis", norm=norm,
                                 axis_labels=(col == 0 and row == 1))
@@ -102,7 +104,7 @@ def fig7_images(data: CellData, D0: Tensor, cfg: Fig7Config, out_dir: str | Path
     caption = (
         f"Fig. 7 (ours): the {cfg.channel.upper()} descriptor of {per_class} {cfg.split} "
         f"meshes each of '{classes[0]}' and '{classes[1]}' (top, on the mesh), mapped at the "
-        f"fixed distorted grid (middle) and at the {d0_label} (bottom), one colour scale. "
+        f"fixed {data.D0_label} (middle) and at the {d0_label} (bottom), one colour scale. "
         f"Between-class / within-class mean image distance over all "
         f"{len(idx)} {cfg.split} shapes of the two classes: {metrics['separation_grid']:.2f} "
         f"at the grid, {metrics['separation_learned']:.2f} at the learned D0. " + PAPER

@@ -21,7 +21,7 @@ from torch import Tensor
 from gwcnn_repro.evaluation import tsne_embedding
 from gwcnn_repro.figures import render
 from gwcnn_repro.figures.result import FigureResult
-from gwcnn_repro.figures.shapes import CellData
+from gwcnn_repro.figures.shapes import FigureData
 
 PAPER = ("Paper's Fig. 8: tSNE of mapped descriptors of the first 10 SHREC'11 classes (one dot "
          "per shape, colour = class) for geometry images [SBR16] (left), GW mapping to a fixed "
@@ -59,16 +59,16 @@ def knn1_accuracy(x: np.ndarray, labels: np.ndarray) -> float:
     return float((labels[np.argmin(d, 1)] == labels).mean())
 
 
-def fig8_tsne(data: CellData, D0: Tensor, cfg: Fig8Config, out_dir: str | Path,
+def fig8_tsne(data: FigureData, D0: Tensor, cfg: Fig8Config, out_dir: str | Path,
               d0_label: str = "learned D0") -> FigureResult:
-    """Draw ``fig8.png``: two tSNE panels, the distorted grid and ``D0``."""
+    """Draw ``fig8.png``: two tSNE panels, the initial grid ``data.D0_init`` and ``D0``."""
     from sklearn.metrics import silhouette_score
 
     classes = data.pick_classes(cfg.classes, min(cfg.n_classes, len(data.class_names)))
     pools = [data.indices(c, None) for c in classes]
     idx = [i for pool in pools for i in pool]
     labels = np.array([j for j, pool in enumerate(pools) for _ in pool])
-    panels = (("fixed distorted grid", "grid", data.D0_grid), (d0_label, "learned", D0))
+    panels = ((f"fixed {data.D0_label}", "grid", data.D0_init), (d0_label, "learned", D0))
     fig = render.new_figure(15.0, 6.6)
     axes = fig.subplots(1, 2)
     metrics = {"n_shapes": float(len(idx)), "n_classes": float(len(classes))}
@@ -99,7 +99,7 @@ def fig8_tsne(data: CellData, D0: Tensor, cfg: Fig8Config, out_dir: str | Path,
     caption = (
         f"Fig. 8 (ours): tSNE (seed {cfg.seed}) of the {len(data.feature_names)}-channel images "
         f"of all {len(idx)} shapes (train and test) of the classes {', '.join(classes)}, "
-        f"mapped at the fixed distorted grid (left) and at the {d0_label} (right). In the "
+        f"mapped at the fixed {data.D0_label} (left) and at the {d0_label} (right). In the "
         f"image space itself, 1-NN accuracy {metrics['knn1_grid']:.2f} → "
         f"{metrics['knn1_learned']:.2f}, silhouette {metrics['silhouette_grid']:.2f} → "
         f"{metrics['silhouette_learned']:.2f}. " + PAPER

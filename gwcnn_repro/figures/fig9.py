@@ -2,8 +2,9 @@
 
 Shape legend: n points, k grid side, M = k·k cells, c a layer's channels, h its side.
 
-A classifier (:func:`gwcnn_repro.train.classifier.train_classifier`, the cell's settings) is
-trained on the training split's images at D0. For a shape, each conv block's activations
+A classifier is trained on the training split's images at D0 by the cell's own stages (the
+cold maps of :func:`~gwcnn_repro.train.experiment.map_shapes`, then ``classify`` and ``evaluate``,
+with the cell's settings; no fine-tuning). For a shape, each conv block's activations
 (after ReLU, (c,h,h)) are brought to the k×k grid (each activation covers the (k/h)² cells under
 it) and mapped back onto the shape's points through Γᵀ·diag(μ0), the adjoint of the layer's map
 Γ·diag(μ) (paper §5: "we map the output of each convolution layer back to the shape using the
@@ -27,7 +28,7 @@ from torch import Tensor
 
 from gwcnn_repro.figures import render
 from gwcnn_repro.figures.result import FigureResult
-from gwcnn_repro.figures.shapes import CellData, farthest_points, to_points
+from gwcnn_repro.figures.shapes import FigureData, farthest_points, to_points
 
 PAPER = ("Paper's Fig. 9: features of the first (top) and the last (bottom) convolution layer of "
          "the SHREC'11 classifier, as the distance from a selected point (tip of the nose or of "
@@ -70,24 +71,21 @@ def point_features(model, image: Tensor, gamma: np.ndarray) -> list[np.ndarray]:
     return out
 
 
-def fig9_features(data: CellData, D0: Tensor, cfg: Fig9Config, out_dir: str | Path,
+def fig9_features(data: FigureData, D0: Tensor, cfg: Fig9Config, out_dir: str | Path,
                   d0_label: str = "learned D0") -> FigureResult:
-    """Train the classifier at ``D0``; draw ``fig9.png``."""
-    from gwcnn_repro.train.classifier import predict, train_classifier
+    """Train the classifier at ``D0`` (stages 3-5 of the cell); draw ``fig9.png``."""
+    from gwcnn_repro.train import experiment
 
-    split = np.array([r.split for r in data.records])
-    labels = data.data.labels
-    held_out = "test" if (split == "test").any() else "val"  # a ModelNet fold holds out "val"
-    tr, te = np.flatnonzero(split == "train"), np.flatnonzero(split == held_out)
-    images = data.images(list(range(len(data.records))), D0)
-    ccfg = dataclasses.replace(data.cell.classifier, seed=data.cell.seed,
-                               device=data.cell.device, progress=False)
+    maps = data.maps(D0)  # every shape, as the cell's classifier sees them
+    trainer = dataclasses.replace(data.cfg.trainer, finetune_epochs=0)
     if cfg.epochs is not None:
-        ccfg = dataclasses.replace(ccfg, epochs=int(cfg.epochs))
-    clf = train_classifier(images[tr], labels[tr], len(data.class_names), ccfg)
-    model = clf.model.cpu().eval()
-    pred, _ = predict(model, images[te])
-    acc = float((pred.numpy() == labels[te]).mean())
+        trainer = dataclasses.replace(trainer, epochs=int(cfg.epochs))
+    ccfg = dataclasses.replace(data.cfg, trainer=trainer,
+                               resources=dataclasses.replace(data.cfg.resources, progress=False))
+    clf = experiment.classify(data, maps, ccfg)
+    acc = experiment.evaluate(data, clf, ccfg).test_accuracy
+    model = clf.result.model.cpu().eval()
+    images = maps.images
 
     ca, cc = data.pick_classes(cfg.classes, 2)
     ia, ib = data.pick_shapes(ca, 2, split=None)
@@ -101,7 +99,7 @@ def fig9_features(data: CellData, D0: Tensor, cfg: Fig9Config, out_dir: str | Pa
     layers = {"first": 0, "last": len(feats[0]) - 1}
     dist = {name: [np.linalg.norm(f[li] - feats[0][li][p], axis=1) for f in feats]
             for name, li in layers.items()}
-    metrics = {"test_accuracy": acc, "classifier_epochs": float(ccfg.epochs)}
+    metrics = {"test_accuracy": acc, "classifier_epochs": float(trainer.epochs)}
     for name, ds in dist.items():
         base = float(ds[0].mean())
         metrics[f"{name}_same_class_ratio"] = float(ds[1].mean()) / base
@@ -133,7 +131,7 @@ def fig9_features(data: CellData, D0: Tensor, cfg: Fig9Config, out_dir: str | Pa
     fig.suptitle(f"Conv features mapped back to the shapes through Γᵀ ({d0_label}; classifier "
                  f"test accuracy {acc:.2f}): distance to point p", fontsize=12)
     caption = (
-        f"Fig. 9 (ours): a classifier trained ({ccfg.epochs} epochs) on the images at the "
+        f"Fig. 9 (ours): a classifier trained ({trainer.epochs} epochs) on the images at the "
         f"{d0_label}; the activations of its first ({metrics['first_channels']:.0f} channels) "
         f"and last ({metrics['last_channels']:.0f}) conv layers mapped back to the points "
         f"through Γᵀ·diag(μ0). Left: the layer's first principal component on {A.label}; then "

@@ -1,25 +1,34 @@
-"""What the figures read: a cell's dataset, one shape with its mesh, Γ at a D0, and the rules
-that pick classes and feature points deterministically.
+"""What the figures read: a cell's prepared data, one shape with its mesh, Γ at a D0, and the
+rules that pick classes and feature points deterministically.
 
 Shape legend: S shapes, n one shape's points, K channels, k grid side, M = k·k cells, p marked
 points, V / F mesh vertices / faces.
 
-:func:`load_cell_data` runs the first two stages of :func:`~gwcnn_repro.train.experiment.run_cell`
-(index, preprocess through the shared shape cache, normalise on the training split, take the
-cell's channels), so a figure sees exactly the descriptors a table cell of the same settings
-sees. Γ comes from :func:`~gwcnn_repro.train.mapping.map_images`'s cache: a figure drawn after
-a table cell at the same D0 solves nothing. ``gamma_readonly`` lists further Γ folders that are
-only read (entries found there are copied into ``gamma_dir`` before mapping), so a figure can
-reuse another run's maps without writing into its cache.
+:func:`load_cell_data` is stage 1 of a cell, :func:`~gwcnn_repro.train.experiment.prepare_cell_data`
+(index, preprocess through the shared shape cache, normalise on the training split, the cell's
+channels, the initial D0 ``cfg.grid.initial``), and :class:`FigureData` *is* that stage's
+:class:`~gwcnn_repro.train.experiment.CellData` with the config beside it, so a figure sees
+exactly the descriptors a table cell of the same settings sees and can be handed to the other
+stages as it is. Images come from stage 3,
+:func:`~gwcnn_repro.train.experiment.map_shapes` (restricted to the figure's shapes), and Γ from
+the same Γ cache (``cfg.paths.gamma``, keyed by :func:`~gwcnn_repro.train.mapping.map_key` with
+``cfg.solver``): a figure drawn after a table cell at the same D0 solves nothing.
+``cfg.paths.gamma_readonly`` lists further Γ folders that are only read (entries found there are
+copied into ``cfg.paths.gamma`` before mapping), so a figure can reuse another run's maps
+without writing into its cache.
+
+The stages are looked up on :mod:`gwcnn_repro.train.experiment` when called (not imported by
+name), so there is one wiring, and tests can count that the figures go through it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import shutil
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,11 +37,11 @@ from torch import Tensor
 
 from gwcnn_repro.data.dataset import ShapeDataset, read_members
 from gwcnn_repro.errors import DatasetError
-from gwcnn_repro.gw import make_grid_metric
 from gwcnn_repro.gw.warm_store import tensor_fingerprint
-from gwcnn_repro.settings import cache_root
-from gwcnn_repro.train.experiment import CellConfig, ChannelSubset, index_records
-from gwcnn_repro.train.mapping import GammaCache, MapSettings, map_images, map_key
+from gwcnn_repro.train import experiment
+from gwcnn_repro.train.config import CellConfig
+from gwcnn_repro.train.experiment import CellData, ChannelSubset, MappedShapes
+from gwcnn_repro.train.mapping import GammaCache, map_key
 
 DATASET_NAMES = {"shrec": "SHREC'11", "modelnet": "ModelNet", "synthetic": "synthetic",
                  "folder": "folder"}
@@ -74,26 +83,21 @@ class FigureShape:
 
 
 @dataclass
-class CellData:
-    """A cell's shapes, normalised, with the fixed grid and the map settings.
+class FigureData(CellData):
+    """Stage 1's :class:`~gwcnn_repro.train.experiment.CellData` of a cell, with its config.
 
-    Attributes:
-        cell: the cell's settings.
-        data: the dataset (normalised on the training split, the cell's channels).
-        class_names: by label.
-        settings: the solver settings of the cold maps (part of the Γ cache key).
-        D0_grid: (M,M) the distorted grid (paper §4; the initial D0 of metric learning).
-        gamma_dir: where Γ is read and written.
-        gamma_readonly: further Γ folders, only read.
+    Attributes (besides the stage's ``data``, ``class_names``, ``skipped``, ``D0_init``,
+    ``preprocess_s``):
+        cfg: the cell's settings: the solver and Γ cache of every map, the classifier of Fig. 9.
     """
 
-    cell: CellConfig
-    data: ChannelSubset
-    class_names: list[str]
-    settings: MapSettings
-    D0_grid: Tensor
-    gamma_dir: Path
-    gamma_readonly: tuple[Path, ...] = field(default_factory=tuple)
+    cfg: CellConfig
+
+    @classmethod
+    def of(cls, data: CellData, cfg: CellConfig) -> FigureData:
+        """The stage's result ``data`` of ``cfg``, as a figure reads it."""
+        return cls(**{f.name: getattr(data, f.name) for f in dataclasses.fields(CellData)},
+                   cfg=cfg)
 
     @property
     def records(self):
@@ -101,16 +105,25 @@ class CellData:
 
     @property
     def grid_size(self) -> int:
-        return self.cell.grid_size
+        return self.cfg.grid.size
 
     @property
     def feature_names(self) -> tuple[str, ...]:
-        return tuple(self.cell.features)
+        return tuple(self.cfg.features.use)
 
     @property
     def dataset_name(self) -> str:
         """The dataset as captions name it."""
-        return DATASET_NAMES.get(self.cell.dataset, self.cell.dataset)
+        return DATASET_NAMES.get(self.cfg.data.dataset, self.cfg.data.dataset)
+
+    @property
+    def D0_label(self) -> str:
+        """``D0_init`` as captions name it: "distorted grid" or "regular grid"."""
+        return f"{self.cfg.grid.initial} grid"
+
+    @property
+    def gamma_readonly(self) -> tuple[Path, ...]:
+        return tuple(Path(p) for p in self.cfg.paths.gamma_readonly)
 
     def indices(self, class_name: str, split: str | None = "train") -> list[int]:
         """Dataset positions of a class's shapes (of one split, or all when None), in order."""
@@ -155,40 +168,43 @@ class CellData:
             faces=np.asarray(mesh.faces),
         )
 
-    def subset(self, idx: Sequence[int]) -> ChannelSubset:
+    def restrict(self, idx: Sequence[int]) -> FigureData:
+        """The same cell data with only shapes ``idx`` (same normaliser, channels, D0_init)."""
         ds = self.data.ds
         sub = ShapeDataset([ds.records[i] for i in idx], [ds.keys[i] for i in idx],
                            cache_dir=ds.cache.root, normalizer=ds.normalizer, dtype=ds.dtype)
-        return ChannelSubset(sub, self.data.channels)
+        return dataclasses.replace(self, data=ChannelSubset(sub, self.data.channels))
 
-    def images(self, idx: Sequence[int], D0: Tensor, progress: bool = False) -> Tensor:
+    def maps(self, D0: Tensor, idx: Sequence[int] | None = None) -> MappedShapes:
+        """Stage 3 (cold maps through the Γ cache) at D0, of every shape or of shapes ``idx``."""
+        data = self if idx is None else self.restrict(idx)
+        self._copy_readonly(data.data.ds.keys, D0)
+        return experiment.map_shapes(data, D0, self.cfg, timings=False)
+
+    def images(self, idx: Sequence[int], D0: Tensor) -> Tensor:
         """(S,K,k,k) cold images of shapes ``idx`` at D0 (through the Γ cache)."""
-        sub = self.subset(idx)
-        self._copy_readonly(sub, D0)
-        images, _ = map_images(sub, D0, self.settings, cache_dir=self.gamma_dir,
-                               progress=progress)
-        return images
+        return self.maps(D0, idx).images
 
     def gammas(self, idx: Sequence[int], D0: Tensor) -> list[np.ndarray]:
         """Γ (M,n) float64 of shapes ``idx`` at D0 (a density: Γᵀμ0 = 1, Γμ = 1)."""
-        self.images(idx, D0)
-        cache, h, M = GammaCache(self.gamma_dir), _d0_hash(D0), D0.shape[0]
+        self.maps(D0, idx)
+        cache, h, M = GammaCache(self.cfg.paths.gamma), _d0_hash(D0), D0.shape[0]
         out = []
         for i in idx:
             n = len(self.data.ds[i].mu)
-            g = cache.get(map_key(self.data.ds.keys[i], h, self.settings), (M, n))
+            g = cache.get(map_key(self.data.ds.keys[i], h, self.cfg.solver), (M, n))
             if g is None:
                 raise DatasetError(f"Γ of {self.records[i].shape_id} missing right after mapping")
             out.append(g.astype(np.float64))
         return out
 
-    def _copy_readonly(self, sub: ChannelSubset, D0: Tensor) -> None:
+    def _copy_readonly(self, keys: Sequence[str], D0: Tensor) -> None:
         if not self.gamma_readonly:
             return
         h = _d0_hash(D0)
-        dst = GammaCache(self.gamma_dir)
-        for key in sub.ds.keys:
-            mk = map_key(key, h, self.settings)
+        dst = GammaCache(self.cfg.paths.gamma)
+        for key in keys:
+            mk = map_key(key, h, self.cfg.solver)
             if dst.path(mk).exists():
                 continue
             for root in self.gamma_readonly:
@@ -203,36 +219,14 @@ def _d0_hash(D0: Tensor) -> str:
     return tensor_fingerprint(D0.detach().float().cpu())  # as map_images keys it
 
 
-def load_cell_data(
-    cell: CellConfig,
-    gamma_dir: str | Path | None = None,
-    gamma_readonly: Sequence[str | Path] = (),
-) -> CellData:
-    """Index, preprocess (through the shape cache) and normalise a cell's dataset.
+def load_cell_data(cfg: CellConfig) -> FigureData:
+    """Stage 1 of the cell ``cfg`` (:func:`~gwcnn_repro.train.experiment.prepare_cell_data`),
+    as the figures read it; the Γ folders are ``cfg.paths.gamma`` and ``.gamma_readonly``.
 
-    Args:
-        cell: the cell's settings (dataset, points, features, grid, solver).
-        gamma_dir: the Γ cache folder; default ``cache_root()/"gamma"`` (the tables' cache).
-        gamma_readonly: Γ folders only read from.
+    Raises:
+        SettingError: a bad setting; DatasetError: the dataset is missing or a split is empty.
     """
-    from gwcnn_repro.data import prepare_lazy_dataset
-    from gwcnn_repro.data.records import class_names_of
-    from gwcnn_repro.geometry import FeatureNormalizer
-
-    cell.validate()
-    records = index_records(cell)
-    ds, _ = prepare_lazy_dataset(records, n_points=cell.n_points, distance=cell.distance,
-                                 features=cell.prepare_features, n_jobs=cell.n_jobs,
-                                 progress=cell.progress)
-    ds = ds.with_normalizer(ds.fit_normalizer("train", FeatureNormalizer(clip=cell.normalize)))
-    channels = [cell.prepare_features.index(f) for f in cell.features]
-    D0 = make_grid_metric(cell.grid_size, "regular" if cell.grid == "regular" else "distorted")
-    return CellData(
-        cell=cell, data=ChannelSubset(ds, channels), class_names=class_names_of(ds.records),
-        settings=MapSettings(alpha=cell.alpha, n_iter_cold=cell.n_iter_cold, device=cell.device),
-        D0_grid=D0, gamma_dir=Path(gamma_dir) if gamma_dir else cache_root() / "gamma",
-        gamma_readonly=tuple(Path(p) for p in gamma_readonly),
-    )
+    return FigureData.of(experiment.prepare_cell_data(cfg), cfg)
 
 
 # --- deterministic point picks ------------------------------------------------------------------
@@ -281,12 +275,6 @@ def match_points(DA: np.ndarray, DB: np.ndarray, xa: np.ndarray | None = None,
         return float((sa == sb).sum())
 
     return perms[max(ties, key=lambda i: (handedness(perms[i]), -costs[i]))]
-
-
-def top_point(points: np.ndarray, candidates: np.ndarray, up: str = "y") -> int:
-    """The candidate highest along the ``up`` axis (e.g. the head of an upright shape)."""
-    ax = "xyz".index(up)
-    return int(candidates[int(np.argmax(points[candidates, ax]))])
 
 
 def region(D: np.ndarray, centre: int, radius: float) -> np.ndarray:

@@ -19,9 +19,9 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from gwcnn_repro.errors import SettingError
 from gwcnn_repro.gw.grid import d4_orbit
 from gwcnn_repro.nets.classifier import GWCNNClassifier, weight_penalty
-from gwcnn_repro.errors import SettingError
 from gwcnn_repro.train.config import ModelConfig, TrainerConfig
 
 
@@ -79,78 +79,107 @@ def train_classifier(
     Raises:
         SettingError: a bad setting, or images and labels that do not match.
     """
-    model_cfg = model_cfg or ModelConfig()
-    cfg.validate()
-    model_cfg.validate()
-    if images.ndim != 4 or images.shape[-1] != images.shape[-2]:
-        raise SettingError(f"classifier images must be (S,K,k,k), got {tuple(images.shape)}")
-    y = torch.as_tensor(np.asarray(labels), dtype=torch.long)
-    if y.shape != (images.shape[0],):
-        raise SettingError(f"{images.shape[0]} images but labels of shape {tuple(y.shape)}")
-    device = torch.device(device)
-    torch.manual_seed(seed)
-    gen = torch.Generator().manual_seed(seed)
-    x = images.float()
-    if cfg.augment_d4:
-        x = d4_orbit(x).reshape(-1, *x.shape[1:])  # (8S,K,k,k): element-major
-        y = y.repeat(8)
-    x, y = x.to(device), y.to(device)
-    model = GWCNNClassifier(
-        x.shape[1], n_classes, x.shape[-1], model_cfg.channels, model_cfg.hidden,
-        model_cfg.dropout,
-    ).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs)
-    loss_fn = torch.nn.CrossEntropyLoss()
-    result = ClassifierResult(model=model, n_train_images=int(x.shape[0]))
-    S = x.shape[0]
-    if val is not None:
-        xv = val[0].float().to(device)
-        yv = torch.as_tensor(np.asarray(val[1]), dtype=torch.long).to(device)
-        if xv.ndim != 4 or xv.shape[1:] != x.shape[1:] or yv.shape != (xv.shape[0],):
-            raise SettingError(f"validation images {tuple(xv.shape)} / labels {tuple(yv.shape)} "
-                              f"do not match the training images {tuple(x.shape[1:])}")
-    best_state, best_acc = None, -1.0
+    run = ClassifierRun(images, labels, n_classes, cfg, model_cfg, seed=seed, device=device,
+                        val=val)
     bar = tqdm(range(cfg.epochs), desc="classifier", unit="epoch", disable=not progress)
     for epoch in bar:
+        bar.set_postfix(**run.epoch(epoch))
+    return run.result()
+
+
+class ClassifierRun:
+    """The state of one classifier training: data on the device, the model, the optimiser and
+    its cosine schedule, the batch-order generator, the curves and the selection. :meth:`epoch`
+    trains one epoch; :meth:`result` restores the selected epoch's weights."""
+
+    def __init__(self, images: Tensor, labels: np.ndarray | Tensor, n_classes: int,
+                 cfg: TrainerConfig, model_cfg: ModelConfig | None = None, *, seed: int = 0,
+                 device: str = "cpu", val: tuple[Tensor, np.ndarray | Tensor] | None = None):
+        model_cfg = model_cfg or ModelConfig()
+        cfg.validate()
+        model_cfg.validate()
+        if images.ndim != 4 or images.shape[-1] != images.shape[-2]:
+            raise SettingError(f"classifier images must be (S,K,k,k), got {tuple(images.shape)}")
+        y = torch.as_tensor(np.asarray(labels), dtype=torch.long)
+        if y.shape != (images.shape[0],):
+            raise SettingError(f"{images.shape[0]} images but labels of shape {tuple(y.shape)}")
+        self.cfg, self.device = cfg, torch.device(device)
+        torch.manual_seed(seed)
+        self.gen = torch.Generator().manual_seed(seed)
+        x = images.float()
+        if cfg.augment_d4:
+            x = d4_orbit(x).reshape(-1, *x.shape[1:])  # (8S,K,k,k): element-major
+            y = y.repeat(8)
+        self.x, self.y = x.to(self.device), y.to(self.device)
+        self.model = GWCNNClassifier(
+            x.shape[1], n_classes, x.shape[-1], model_cfg.channels, model_cfg.hidden,
+            model_cfg.dropout,
+        ).to(self.device)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr,
+                                    weight_decay=cfg.weight_decay)
+        self.sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.opt, T_max=cfg.epochs)
+        self.loss_fn = torch.nn.CrossEntropyLoss()
+        self.res = ClassifierResult(model=self.model, n_train_images=int(x.shape[0]))
+        self.val = None if val is None else self._validation(val)
+        self.best_state, self.best_acc = None, -1.0
+
+    def _validation(self, val) -> tuple[Tensor, Tensor]:
+        xv = val[0].float().to(self.device)
+        yv = torch.as_tensor(np.asarray(val[1]), dtype=torch.long).to(self.device)
+        if xv.ndim != 4 or xv.shape[1:] != self.x.shape[1:] or yv.shape != (xv.shape[0],):
+            raise SettingError(f"validation images {tuple(xv.shape)} / labels {tuple(yv.shape)} "
+                               f"do not match the training images {tuple(self.x.shape[1:])}")
+        return xv, yv
+
+    def epoch(self, epoch: int) -> dict[str, str]:
+        """Train epoch ``epoch`` (0-based), then score the validation images; the bar's text."""
         t0 = time.perf_counter()
+        model, x, y, cfg = self.model, self.x, self.y, self.cfg
         model.train()
-        perm = torch.randperm(S, generator=gen).to(device)
+        S = x.shape[0]
+        perm = torch.randperm(S, generator=self.gen).to(self.device)
         total, correct = 0.0, 0
         for s in range(0, S, cfg.batch_size):
             idx = perm[s : s + cfg.batch_size]
             if idx.numel() < 2:
                 continue  # batch-norm needs two samples; the lone image waits a turn
             logits = model(x[idx])
-            loss = loss_fn(logits, y[idx]) + weight_penalty(model, cfg.l1, cfg.l2)
-            opt.zero_grad()
+            loss = self.loss_fn(logits, y[idx]) + weight_penalty(model, cfg.l1, cfg.l2)
+            self.opt.zero_grad()
             loss.backward()
-            opt.step()
+            self.opt.step()
             total += float(loss.detach()) * idx.numel()
             correct += int((logits.argmax(1) == y[idx]).sum())
-        sched.step()
-        result.losses.append(total / S)
-        result.train_accuracy.append(correct / S)
-        post = dict(loss=f"{result.losses[-1]:.3f}", acc=f"{correct / S:.3f}")
-        if val is not None:
-            model.eval()
-            with torch.no_grad():
-                pred = torch.cat([model(xv[s : s + 256]).argmax(1)
-                                  for s in range(0, xv.shape[0], 256)])
-            acc = float((pred == yv).float().mean())
-            result.val_accuracy.append(acc)
-            post["val"] = f"{acc:.3f}"
-            if acc > best_acc:
-                best_acc, result.best_epoch = acc, epoch + 1
-                best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-        result.epoch_seconds.append(time.perf_counter() - t0)
-        bar.set_postfix(**post)
-    if best_state is not None:
-        model.load_state_dict(best_state)
-    else:
-        result.best_epoch = cfg.epochs
-    model.eval()
-    return result
+        self.sched.step()
+        self.res.losses.append(total / S)
+        self.res.train_accuracy.append(correct / S)
+        post = dict(loss=f"{self.res.losses[-1]:.3f}", acc=f"{correct / S:.3f}")
+        if self.val is not None:
+            post["val"] = f"{self._select(epoch):.3f}"
+        self.res.epoch_seconds.append(time.perf_counter() - t0)
+        return post
+
+    @torch.no_grad()
+    def _select(self, epoch: int) -> float:
+        """Validation accuracy after ``epoch``; keeps the weights of the first best epoch."""
+        xv, yv = self.val
+        self.model.eval()
+        pred = torch.cat([self.model(xv[s : s + 256]).argmax(1)
+                          for s in range(0, xv.shape[0], 256)])
+        acc = float((pred == yv).float().mean())
+        self.res.val_accuracy.append(acc)
+        if acc > self.best_acc:
+            self.best_acc, self.res.best_epoch = acc, epoch + 1
+            self.best_state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+        return acc
+
+    def result(self) -> ClassifierResult:
+        if self.best_state is not None:
+            self.model.load_state_dict(self.best_state)
+        else:
+            self.res.best_epoch = self.cfg.epochs
+        self.model.eval()
+        return self.res
 
 
 @torch.no_grad()

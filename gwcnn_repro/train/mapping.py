@@ -29,8 +29,8 @@ from tqdm.auto import tqdm
 
 from gwcnn_repro.data.dataset import ShapeDataset, collate_shapes
 from gwcnn_repro.gw import MetricAlignment
-from gwcnn_repro.gw.settings import GWSettings
 from gwcnn_repro.gw.grid import LearnableMetric, images_from_cells
+from gwcnn_repro.gw.settings import GWSettings
 from gwcnn_repro.gw.warm_store import tensor_fingerprint
 from gwcnn_repro.memory import release_memory
 

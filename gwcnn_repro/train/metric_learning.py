@@ -242,38 +242,75 @@ def learn_metric(
     Raises:
         SettingError: a bad setting, or fewer than two training shapes.
     """
-    cfg.validate()
-    if len(train) < 2:
-        raise SettingError(f"metric learning needs >= 2 training shapes, got {len(train)}")
-    dev = torch.device(device)
-    torch.manual_seed(seed)
-    rng = np.random.default_rng(seed)
-    labels = train.labels
-    layer = _layer(cfg, settings, D0_init, dev, store_dir)
-    branch_b = layer.twin()  # second Siamese copy: same D0, same warm store
-    opt = torch.optim.Adam(layer.metric.parameters(), lr=cfg.lr)
+    run = SiameseRun(train, cfg, settings, D0_init, seed=seed, device=device,
+                     store_dir=store_dir)
+    bar = tqdm(range(1, cfg.epochs + 1), desc="metric learning", unit="epoch",
+               disable=not progress)
+    for epoch in bar:
+        rec = run.epoch(epoch)
+        bar.set_postfix(warm=f"{rec.train_loss_warm:.2f}", cold_val=f"{rec.val_loss_cold:.2f}",
+                        best=run.best_epoch)
+    return run.result()
 
-    val = validation_pairs(labels, cfg.val_pairs, rng)
-    val_idx = np.unique(val)
-    val_pos = {int(s): p for p, s in enumerate(val_idx)}
-    val_local = np.vectorize(val_pos.__getitem__)(val) if len(val) else val
-    val_labels = labels[val_idx]
 
-    if cfg.margin == "auto":
-        pick = rng.choice(len(train), size=min(cfg.margin_shapes, len(train)), replace=False)
-        margin = auto_margin(cold_images(layer, train, pick, dev), labels[pick])
-    else:
-        margin = float(cfg.margin)
+class SiameseRun:
+    """The state of one Siamese stage: the two branches sharing D0 and the warm store, the
+    optimiser, the pairing RNG, the fixed cold validation pairs, the history and the best D0.
+    :meth:`epoch` runs one epoch (§4) and scores it; :meth:`result` is the selection."""
 
-    def evaluate(epoch: int, train_loss: float, t0: float, gw_s: float) -> EpochRecord:
+    def __init__(self, train: ShapeDataset, cfg: MetricLearningConfig, settings: GWSettings,
+                 D0_init: Tensor, *, seed: int = 0, device: str = "cpu",
+                 store_dir: str | None = None):
+        cfg.validate()
+        if len(train) < 2:
+            raise SettingError(f"metric learning needs >= 2 training shapes, got {len(train)}")
+        self.train, self.cfg, self.settings, self.seed = train, cfg, settings, seed
+        self.dev = torch.device(device)
+        torch.manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+        self.labels = train.labels
+        self.layer = _layer(cfg, settings, D0_init, self.dev, store_dir)
+        self.branch_b = self.layer.twin()  # second Siamese copy: same D0, same warm store
+        self.opt = torch.optim.Adam(self.layer.metric.parameters(), lr=cfg.lr)
+        val = validation_pairs(self.labels, cfg.val_pairs, self.rng)
+        self.val_idx = np.unique(val)
+        val_pos = {int(s): p for p, s in enumerate(self.val_idx)}
+        self.val_local = np.vectorize(val_pos.__getitem__)(val) if len(val) else val
+        self.margin = self._margin()
+        t_start = time.perf_counter()
+        self.layer.reset_stats()
+        self.history = [self._evaluate(0, math.nan, t_start, 0.0)]
+        log.info("metric learning: %d training shapes, margin %.2f, validation cold loss %.3f "
+                 "at the initial D0", len(train), self.margin, self.history[0].val_loss_cold)
+        # Epoch 0 is the initial grid itself, exactly (the layer's softplus parametrisation
+        # gives it back only to rounding): a run that keeps it maps its shapes at the same D0
+        # as the fixed-grid cells, so they share the Γ cache (measured before: every ModelNet
+        # fold that kept the grid re-solved its 450 cold maps, 8 min, instead of reading them).
+        self.best = (self.history[0].val_loss_cold, 0,
+                     D0_init.detach().clone().float().to(self.dev))
+
+    @property
+    def best_epoch(self) -> int:
+        return self.best[1]
+
+    def _margin(self) -> float:
+        if self.cfg.margin != "auto":
+            return float(self.cfg.margin)
+        n = len(self.train)
+        pick = self.rng.choice(n, size=min(self.cfg.margin_shapes, n), replace=False)
+        return auto_margin(cold_images(self.layer, self.train, pick, self.dev), self.labels[pick])
+
+    def _evaluate(self, epoch: int, train_loss: float, t0: float, gw_s: float) -> EpochRecord:
+        layer, train, dev = self.layer, self.train, self.dev
         counts = dict(layer.stats)  # the epoch's training solves, before the evaluation's
-        cold = cold_images(layer, train, val_idx, dev)
-        warm = _warm_images(layer, train, val_idx, dev) if epoch > 0 else cold
+        cold = cold_images(layer, train, self.val_idx, dev)
+        warm = _warm_images(layer, train, self.val_idx, dev) if epoch > 0 else cold
+        val_labels = self.labels[self.val_idx]
         return EpochRecord(
             epoch=epoch,
             train_loss_warm=train_loss,
-            val_loss_cold=_pair_loss(cold, val_local, val_labels, margin),
-            val_loss_warm=_pair_loss(warm, val_local, val_labels, margin),
+            val_loss_cold=_pair_loss(cold, self.val_local, val_labels, self.margin),
+            val_loss_warm=_pair_loss(warm, self.val_local, val_labels, self.margin),
             seconds=time.perf_counter() - t0,
             gw_seconds=gw_s,
             n_cold=counts.get("cold", 0),
@@ -281,58 +318,57 @@ def learn_metric(
             n_not_converged=counts.get("not_converged", 0),
         )
 
-    t_start = time.perf_counter()
-    layer.reset_stats()
-    history = [evaluate(0, math.nan, t_start, 0.0)]
-    log.info("metric learning: %d training shapes, margin %.2f, validation cold loss %.3f at "
-             "the initial D0", len(train), margin, history[0].val_loss_cold)
-    # Epoch 0 is the initial grid itself, exactly (the layer's softplus parametrisation gives it
-    # back only to rounding): a run that keeps it maps its shapes at the same D0 as the fixed-
-    # grid cells, so they share the Γ cache (measured before: every ModelNet fold that kept
-    # the grid re-solved its 450 cold maps, 8 min, instead of reading them).
-    best = (history[0].val_loss_cold, 0, D0_init.detach().clone().float().to(dev))
-    bar = tqdm(range(1, cfg.epochs + 1), desc="metric learning", unit="epoch",
-               disable=not progress)
-    for epoch in bar:
+    def _step(self, step: np.ndarray) -> tuple[float, float]:
+        """One optimisation step on pairs (P,2): (the summed loss of its pairs, the seconds of
+        its GW forward and backward and the update, without loading the batch)."""
+        ba = _batch(self.train, step[:, 0], self.dev)
+        bb = _batch(self.train, step[:, 1], self.dev)
+        tg = time.perf_counter()
+        f0 = self.layer(ba.D, ba.mu, ba.features, shape_ids=ba.shape_ids, mask=ba.mask,
+                        fingerprints=ba.keys)
+        g0 = self.branch_b(bb.D, bb.mu, bb.features, shape_ids=bb.shape_ids, mask=bb.mask,
+                           fingerprints=bb.keys)
+        loss = contrastive_loss(f0, g0, ba.labels == bb.labels, self.margin).mean()
+        self.opt.zero_grad()
+        loss.backward()
+        self.opt.step()
+        seconds = time.perf_counter() - tg
+        total = float(loss.detach()) * len(step)
+        del f0, g0, loss, ba, bb
+        release_memory()  # the step's freed temporaries back to the OS (gwcnn_repro.memory)
+        return total, seconds
+
+    def epoch(self, epoch: int) -> EpochRecord:
+        """Epoch ``epoch`` (1-based): pairs of a fresh permutation, steps, then the scores."""
+        cfg = self.cfg
         t0 = time.perf_counter()
         if cfg.cold_refresh_every and epoch > 1 and (epoch - 1) % cfg.cold_refresh_every == 0:
-            layer.reset_warm_starts()
-        layer.reset_stats()
-        pairs = (balanced_epoch_pairs(labels, rng) if cfg.pairs == "balanced"
-                 else epoch_pairs(len(train), rng))
+            self.layer.reset_warm_starts()
+        self.layer.reset_stats()
+        pairs = (balanced_epoch_pairs(self.labels, self.rng) if cfg.pairs == "balanced"
+                 else epoch_pairs(len(self.train), self.rng))
         losses, gw_s = [], 0.0
         for s in range(0, len(pairs), cfg.pairs_per_step):
-            step = pairs[s : s + cfg.pairs_per_step]
-            ba, bb = _batch(train, step[:, 0], dev), _batch(train, step[:, 1], dev)
-            tg = time.perf_counter()
-            f0 = layer(ba.D, ba.mu, ba.features, shape_ids=ba.shape_ids, mask=ba.mask,
-                       fingerprints=ba.keys)
-            g0 = branch_b(bb.D, bb.mu, bb.features, shape_ids=bb.shape_ids, mask=bb.mask,
-                          fingerprints=bb.keys)
-            same = ba.labels == bb.labels
-            loss = contrastive_loss(f0, g0, same, margin).mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            gw_s += time.perf_counter() - tg
-            losses.append(float(loss.detach()) * len(step))
-            del f0, g0, loss, ba, bb
-            release_memory()  # the step's freed temporaries back to the OS (gwcnn_repro.memory)
-        rec = evaluate(epoch, sum(losses) / len(pairs), t0, gw_s)
-        history.append(rec)
-        if rec.val_loss_cold < best[0]:
-            best = (rec.val_loss_cold, epoch, layer.metric().detach().clone())
-        bar.set_postfix(warm=f"{rec.train_loss_warm:.2f}", cold_val=f"{rec.val_loss_cold:.2f}",
-                        best=best[1])
+            loss, seconds = self._step(pairs[s : s + cfg.pairs_per_step])
+            losses.append(loss)
+            gw_s += seconds
+        rec = self._evaluate(epoch, sum(losses) / len(pairs), t0, gw_s)
+        self.history.append(rec)
+        if rec.val_loss_cold < self.best[0]:
+            self.best = (rec.val_loss_cold, epoch, self.layer.metric().detach().clone())
         log.info("metric learning epoch %d/%d: train loss %.3f, validation cold %.3f / warm "
                  "%.3f, best epoch %d, %.0f s (%d cold / %d warm solves)", epoch, cfg.epochs,
-                 rec.train_loss_warm, rec.val_loss_cold, rec.val_loss_warm, best[1],
+                 rec.train_loss_warm, rec.val_loss_cold, rec.val_loss_warm, self.best[1],
                  rec.seconds, rec.n_cold, rec.n_warm)
-    return MetricLearningResult(
-        D0=best[2].float().cpu(),
-        best_epoch=best[1],
-        margin=margin,
-        history=history,
-        config={**asdict(cfg), "solver": asdict(settings), "seed": seed},
-        val_pairs=val_idx[val_local] if len(val) else val,
-    )
+        return rec
+
+    def result(self) -> MetricLearningResult:
+        val = self.val_local
+        return MetricLearningResult(
+            D0=self.best[2].float().cpu(),
+            best_epoch=self.best[1],
+            margin=self.margin,
+            history=self.history,
+            config={**asdict(self.cfg), "solver": asdict(self.settings), "seed": self.seed},
+            val_pairs=self.val_idx[val] if len(val) else val,
+        )
