@@ -77,15 +77,16 @@ def run(cfg: DictConfig) -> dict:
         ``{"status": "finished" | "skipped" | "running", "run_id", "config_hash", "cell",
         "seed", "metrics"}`` (metrics only when it ran).
     """
+    from gwcnn_repro.train.config import CellConfig
+
+    conf = resolved(cfg)
+    cell_cfg = CellConfig.from_dict(conf)  # every field checked before any work (no torch yet)
+    job = Job.from_conf(conf)
     from mlflow import MlflowClient
 
     from gwcnn_repro.tracking import ensure_store, job_hash
     from gwcnn_repro.tracking.runs import child_run, resume_state
-    from gwcnn_repro.train.config import CellConfig
 
-    conf = resolved(cfg)
-    cell_cfg = CellConfig.from_dict(conf)  # every field checked before any work
-    job = Job.from_conf(conf)
     h = job_hash(cell_cfg, conf.get("figure"))
     summary = {"cell": job.cell, "seed": job.seed, "config_hash": h,
                **({"figure": job.figure} if job.figure else {})}

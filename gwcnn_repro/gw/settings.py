@@ -14,10 +14,12 @@ import hashlib
 import json
 import math
 from dataclasses import asdict, dataclass, fields
-
-import torch
+from typing import TYPE_CHECKING
 
 from gwcnn_repro.errors import SettingError
+
+if TYPE_CHECKING:
+    import torch
 
 #: dtypes a stored Γ may take (the Siamese warm-start store, the fixed-D0 Γ cache).
 STORE_DTYPES = ("float16", "bfloat16", "float32", "float64")
@@ -111,6 +113,8 @@ class GWSettings:
 
     @property
     def store_torch_dtype(self) -> torch.dtype:
+        import torch  # here, so that reading and checking settings never imports torch
+
         return getattr(torch, self.store_dtype)
 
     def key_fields(self) -> dict:
