@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from gwcnn_repro.data import ShapeCache, cache_key, file_sha256
-from gwcnn_repro.data.cache import _fast_checksum, code_version
+from gwcnn_repro.data.cache import _fast_checksum, code_version, with_eigen_factors
 from gwcnn_repro.geometry.types import PreparedShape
 
 CODE = "test-code-v1"  # fixed code version: these tests do not depend on geometry's version
@@ -196,9 +196,8 @@ def test_entry_under_the_wrong_key_is_rejected(tmp_path, caplog):
     assert "invalid" in caplog.text and not wrong.exists()
 
 
-def _writer(root: str, key: str, seed: int, barrier) -> str:
+def _writer(root: str, key: str, expected: PreparedShape, barrier) -> str:
     cache = ShapeCache(root, code=CODE)
-    expected = _shape(seed=seed, n=300)
     barrier.wait()  # start all writers together to maximise the overlap
     for _ in range(5):
         cache.put(key, expected)
@@ -215,7 +214,8 @@ def test_parallel_writers_of_one_key(tmp_path):
     with ctx.Manager() as manager:
         barrier = manager.Barrier(n_proc)
         with ctx.Pool(n_proc) as pool:
-            args = (str(tmp_path), key, 7, barrier)
+            # factors computed here: the writers then need not import torch (gw.lowrank) for them
+            args = (str(tmp_path), key, with_eigen_factors(_shape(seed=7, n=300)), barrier)
             res = [pool.apply_async(_writer, args) for _ in range(n_proc)]
             assert [r.get(timeout=120) for r in res] == ["ok"] * n_proc
     got = ShapeCache(tmp_path, code=CODE).get(key)

@@ -94,9 +94,12 @@ def test_second_pass_hits_the_cache(dataset, tmp_path):
     first = _run(records, tmp_path / "cache")
     second = _run(records, tmp_path / "cache")
     assert (first.n_cache_hits, second.n_cache_hits) == (0, GOOD)
+    assert (first.n_prepared, second.n_prepared) == (GOOD + 2, 0)
     for a, b in zip(first.shapes, second.shapes, strict=True):
         assert np.array_equal(a.D, b.D) and a.meta == b.meta
-    assert len(second.skipped) == 2  # failures are not cached: retried and reported again
+        assert np.array_equal(a.eig_U, b.eig_U) and np.array_equal(a.eig_s, b.eig_s)
+    # failures are recorded in the cache: reported again, with their reason, not retried
+    assert second.skipped == first.skipped and len(second.skipped) == 2
     other = _run(records, tmp_path / "cache", n_points=6)
     assert other.n_cache_hits == 0 and other.shapes[0].D.shape == (6, 6)
 

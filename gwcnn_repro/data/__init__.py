@@ -4,9 +4,12 @@ prepared-shape cache.
 Indexers read no mesh: they return ``ShapeRecord``s (path, label, class, id, split).
 ``preprocess_dataset`` turns records into ``PreparedShape``s in parallel through ``ShapeCache``;
 ``prepare_lazy_dataset`` fills the cache and returns a ``ShapeDataset`` that loads one float32
-shape per item, and ``collate_shapes`` pads items into a masked ``ShapeBatch``. Those names
-(``gwcnn_repro.data.dataset``) import torch, so they load on first use: the preprocessing workers
-and the mesh readers do not pay for torch.
+shape per item (``ShapeDataset.with_factors``: also D ≈ U·diag(s)·Uᵀ from the eigenpairs every
+entry stores), and ``collate_shapes`` pads items into a masked ``ShapeBatch``. Parallel jobs fill
+the cache once: each entry is prepared under a per-entry file lock, failures are recorded. Those
+names (``gwcnn_repro.data.dataset``) import torch, so they load on first use: the mesh readers do
+not pay for torch (a preprocessing worker does, once, for the eigenpairs: ``gw.lowrank`` imports
+it).
 Every entry point takes plain values (paths as ``str``), so configs can build them with
 ``_target_``.
 """

@@ -15,17 +15,34 @@ the load time of a 1000 x 1000 D (8 ms vs 4 ms); the word sums run at 13 GB/s.
 Writes go to a temporary file in the entry's folder, are fsynced, then ``os.replace``d into place,
 so readers never see a partial entry and concurrent writers of one key all succeed (the last
 replace wins; every candidate is a complete, equivalent entry).
+
+Factored D (issue 16): every entry also holds ``eig_U`` (N,R) float32, the eigenvectors of D's
+R = min(``EIG_MAX_RANK``, N) largest-|λ| eigenvalues, and ``eig_s`` (N,) float64, the whole
+spectrum by decreasing |λ| (``gw.lowrank.eigen_factors``), so a dataset can serve D ≈ U·diag(s)·Uᵀ
+at any rank <= R and pick a rank from a tolerance without reading D. ``put`` computes them when
+the shape comes without them.
+
+Filling once across processes (issue 16): beside an entry, ``<key>.lock`` is the file a job
+``flock``s while it prepares that shape (:meth:`ShapeCache.lock`; the OS drops the lock of a
+crashed holder, so a stale lock file is harmless and is never deleted: deleting it would let two
+jobs lock two different files), and ``<key>.failed.json`` records a shape that failed (its
+reason), so that other jobs skip it instead of preparing it again (:meth:`ShapeCache.get_failure`).
+
+Shape legend: N points, K descriptor channels, R stored eigenpairs.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 import json
 import logging
 import os
+import socket
 import struct
 import tempfile
+import time
 import zipfile
 import zlib
 from collections.abc import Callable, Mapping
@@ -36,11 +53,21 @@ import numpy as np
 from gwcnn_repro.geometry.types import PreparedShape
 from gwcnn_repro.settings import cache_root
 
+try:
+    import fcntl
+except ImportError:  # not POSIX (Windows): entries are not locked, parallel jobs may duplicate work
+    fcntl = None  # type: ignore[assignment]
+
 log = logging.getLogger(__name__)
 
-#: Bump when the entry layout changes; it is part of every key.
-CACHE_FORMAT = 2
-_ARRAYS = ("points", "mu", "D", "features")
+#: Bump when the entry layout changes; it is part of every key (3: eig_U and eig_s added).
+CACHE_FORMAT = 3
+#: R, the most eigenvectors an entry stores (capped at N). Issue 16 measured, at N = 1000, a
+#: relative D error of 3.5e-3 to 4.1e-3 at rank 128 and then a Γ relative error of ~1e-4, below
+#: what the maps need, so ranks above 128 buy nothing; and U costs N·R·4 bytes (0.5 MB at
+#: N = 1000, 6 % of the float64 D). Part of every key, so changing it gives new entries.
+EIG_MAX_RANK = 128
+_ARRAYS = ("points", "mu", "D", "features", "eig_U", "eig_s")
 _MEMBERS = (*_ARRAYS, "feature_names", "meta", "key", "manifest")
 _LOCAL_HEADER = b"PK\x03\x04"
 
@@ -92,6 +119,7 @@ def cache_key(content_sha256: str, settings: Mapping[str, object], code: str) ->
     """Hex sha256 of the canonical json of (content hash, settings, code version, format)."""
     payload = {
         "format": CACHE_FORMAT,
+        "eig_max_rank": EIG_MAX_RANK,
         "content_sha256": content_sha256,
         "settings": _canonical(dict(settings)),
         "code": code,
@@ -176,6 +204,8 @@ class ShapeCache:
                 features=z["features"],
                 feature_names=tuple(str(s) for s in z["feature_names"]),
                 meta=json.loads(str(z["meta"])),
+                eig_U=z["eig_U"],
+                eig_s=z["eig_s"],
             )
         except (CorruptEntryError, KeyError, ValueError) as e:
             log.warning("cache entry %s is invalid (%s); deleting it and recomputing", p, e)
@@ -183,7 +213,12 @@ class ShapeCache:
             return None
 
     def put(self, key: str, shape: PreparedShape) -> Path:
-        """Store ``shape`` under ``key`` atomically; returns the entry's path."""
+        """Store ``shape`` under ``key`` atomically; returns the entry's path.
+
+        Computes D's eigenpairs first when ``shape`` has none (:func:`with_eigen_factors`), and
+        removes a failure record of ``key`` (a retry that succeeded).
+        """
+        shape = with_eigen_factors(shape)
         p = self.entry_path(key)
         p.parent.mkdir(parents=True, exist_ok=True)
         arrays = {name: np.ascontiguousarray(getattr(shape, name)) for name in _ARRAYS}
@@ -211,6 +246,7 @@ class ShapeCache:
             Path(tmp).unlink(missing_ok=True)
             raise
         _fsync_dir(p.parent)
+        self.failure_path(key).unlink(missing_ok=True)
         return p
 
     def get_or_compute(
@@ -230,13 +266,137 @@ class ShapeCache:
         shape = self.get(key)
         if shape is not None:
             return shape, True
-        shape = compute()
+        shape = with_eigen_factors(compute())
         self.put(key, shape)
         return _with_meta(shape, _meta_roundtrip(shape.meta)), False
 
+    # --- filling once across processes (see the module doc) ------------------------------------
+
+    def lock_path(self, key: str) -> Path:
+        return self.root / key[:2] / f"{key}.lock"
+
+    def failure_path(self, key: str) -> Path:
+        return self.root / key[:2] / f"{key}.failed.json"
+
+    def lock(self, key: str, wait: bool = False) -> EntryLock | None:
+        """Take the exclusive lock of ``key``'s entry, for the time it is being prepared.
+
+        Args:
+            key: the entry's key.
+            wait: block until the lock is free; False: return None at once if another holder
+                (process, or open file in this process) has it.
+
+        Returns:
+            The held :class:`EntryLock` (release it, or use it as a context manager), or None
+            when ``wait`` is False and the entry is locked. Where ``flock`` is unavailable (not
+            POSIX, or a file system that refuses it) the lock is a no-op that always succeeds:
+            parallel jobs then may prepare a shape twice, as before locking existed.
+        """
+        p = self.lock_path(key)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(p, os.O_RDWR | os.O_CREAT, 0o666)
+        if fcntl is None:
+            return EntryLock(p, fd)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+        except BlockingIOError:
+            os.close(fd)
+            return None
+        except OSError as e:  # ENOLCK / EOPNOTSUPP: no locking here; degrade, do not fail
+            log.warning("cannot flock %s (%s); parallel jobs may prepare this shape twice", p, e)
+        return EntryLock(p, fd)
+
+    def get_failure(self, key: str) -> dict | None:
+        """The failure recorded for ``key`` (``reason``, ``time``, ``host``, ``pid``), or None.
+
+        An unreadable record (torn by a crash, or not ours) counts as none: the shape is retried.
+        """
+        try:
+            rec = json.loads(self.failure_path(key).read_text())
+        except (OSError, ValueError):
+            return None
+        if not isinstance(rec, dict) or rec.get("key") != key or "reason" not in rec:
+            return None
+        return rec
+
+    def put_failure(self, key: str, reason: str) -> Path:
+        """Record that preparing ``key`` failed with ``reason`` (atomically, like ``put``)."""
+        p = self.failure_path(key)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        rec = {"key": key, "reason": str(reason), "time": time.time(),
+               "host": socket.gethostname(), "pid": os.getpid()}
+        fd, tmp = tempfile.mkstemp(prefix=f".{key[:12]}.", suffix=".tmp", dir=p.parent)
+        try:
+            with os.fdopen(fd, "w") as f:
+                json.dump(rec, f, sort_keys=True)
+            os.replace(tmp, p)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return p
+
+
+class EntryLock:
+    """An exclusive ``flock`` on ``<key>.lock``, held until :meth:`release` or the process ends.
+
+    Closing the descriptor drops the lock, and so does the OS when the holder dies: a crashed job
+    never leaves a shape locked. The lock file itself stays (see the module doc).
+    """
+
+    def __init__(self, path: Path, fd: int):
+        self.path = path
+        self._fd: int | None = fd
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> EntryLock:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+    def __del__(self) -> None:  # a lock dropped without release must not stay held
+        try:
+            self.release()
+        except Exception:  # noqa: BLE001 - at interpreter exit os may be gone; the OS frees it
+            pass
+
+
+def with_eigen_factors(shape: PreparedShape, max_rank: int = EIG_MAX_RANK) -> PreparedShape:
+    """``shape`` with ``eig_U`` (N,R) float32 and ``eig_s`` (N,) float64 of its D.
+
+    R = min(``max_rank``, N); the eigenpairs come from ``gw.lowrank.eigen_factors`` (by
+    decreasing |λ|). Cost, measured for issue 16 on SHREC'11 geodesic D at N = 1000, one BLAS
+    thread, on the 2-core dev machine while it ran at load 4-5: the full ``eigh`` takes
+    0.55-0.7 s per shape, against 0.7-0.9 s for ``prepare_shape`` itself (0.25-0.4 s on a less
+    loaded machine); at N = 500 about 0.08 s. It needs every eigenvalue (for the truncation
+    errors), so a partial solver would not save the O(N³) reduction. ``gw.lowrank`` imports
+    torch (~5 s and +170 MB per process, once per preprocessing worker), so it is imported here,
+    where factors are computed, not at module import.
+
+    Raises:
+        ValueError: the shape carries factors of the wrong shape.
+    """
+    n = shape.D.shape[0]
+    if shape.has_factors:
+        U, s = shape.eig_U, shape.eig_s
+        if U.ndim != 2 or U.shape[0] != n or not 1 <= U.shape[1] <= n or s.shape != (n,):
+            raise ValueError(
+                f"{shape.meta.get('source', '<shape>')}: eig_U {U.shape} / eig_s {s.shape} do not "
+                f"fit D {shape.D.shape}; expected (N, R) with 1 <= R <= N and (N,)"
+            )
+        return shape
+    from gwcnn_repro.gw.lowrank import eigen_factors
+
+    U, s = eigen_factors(shape.D, max_rank=max_rank)
+    return dataclasses.replace(shape, eig_U=U.astype(np.float32), eig_s=s.astype(np.float64))
+
 
 def _with_meta(shape: PreparedShape, meta: dict) -> PreparedShape:
-    return PreparedShape(shape.points, shape.mu, shape.D, shape.features, shape.feature_names, meta)
+    return dataclasses.replace(shape, meta=meta)
 
 
 def _fsync_dir(d: Path) -> None:

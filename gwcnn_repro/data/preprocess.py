@@ -3,7 +3,23 @@
 Cache hits are loaded in the calling process (threads: the reads and checksums release the GIL);
 misses go to a joblib (loky) pool of ``n_jobs`` workers, each limited to one BLAS/OpenMP thread,
 which prepare the shape, store it in the cache and send it back. A mesh that fails is skipped and
-recorded with its reason; the run goes on.
+recorded with its reason; the run goes on. Every stored shape also gets D's eigenpairs
+(``cache.with_eigen_factors``, in the worker: 0.3-0.7 s of ``eigh`` per shape at N = 1000, about
+as long as the rest of ``prepare_shape``; and each worker imports torch for it once, ~5 s).
+
+Filled once across processes (issue 16): parallel jobs (a sweep's cells) that need the same
+uncached shapes prepare each exactly once. A worker takes the entry's lock without waiting
+(``ShapeCache.lock``, an ``flock``); a shape another job holds is left for later, the job goes on
+with the others, then waits for the held ones at the end and reads them from the cache. Under
+the lock the worker looks again (the other job may have just finished it) before preparing. A
+crashed holder's lock is dropped by the OS, and the waiter then prepares the shape itself.
+
+Failures are recorded in the cache (``<key>.failed.json``, with the reason) by whichever job tried
+the shape, and every later pass (the parallel job, or a rerun) reports it skipped with that reason
+instead of preparing it again: the key covers the file's bytes, the settings and the geometry
+code, so a ``MeshError`` is deterministic. ``retry_failed=True`` retries the failures recorded
+before the call began (e.g. an out-of-memory that was not the mesh's fault), still never one
+recorded during it; ``strict=True`` retries them too, to raise with a traceback.
 
 ``preprocess_dataset`` keeps every shape in memory (float64: 4.7 GB for SHREC'11 at N = 1000).
 ``prepare_lazy_dataset`` runs the same pass but keeps nothing: workers write to the cache and send
@@ -16,6 +32,8 @@ from __future__ import annotations
 import importlib
 import logging
 import sys
+import time
+from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -27,7 +45,7 @@ from joblib import Parallel, delayed
 from threadpoolctl import threadpool_limits
 from tqdm.auto import tqdm
 
-from gwcnn_repro.data.cache import ShapeCache, _meta_roundtrip, _with_meta
+from gwcnn_repro.data.cache import ShapeCache, _meta_roundtrip, _with_meta, with_eigen_factors
 from gwcnn_repro.data.records import ShapeRecord
 from gwcnn_repro.errors import DatasetError, MeshError
 from gwcnn_repro.geometry.types import PreparedShape
@@ -62,6 +80,8 @@ class PreparedDataset:
         n_cache_hits: how many shapes came from the cache.
         keys: ``keys[i]`` is the cache key of ``records[i]`` (file bytes, settings, code
             version); empty for a dataset built by hand.
+        n_prepared: how many shapes this call prepared (tried, failures included); the others
+            came from the cache, some of them filled by a parallel job meanwhile.
     """
 
     records: list[ShapeRecord]
@@ -69,6 +89,7 @@ class PreparedDataset:
     skipped: list[SkippedShape] = field(default_factory=list)
     n_cache_hits: int = 0
     keys: list[str] = field(default_factory=list)
+    n_prepared: int = 0
 
     def __post_init__(self) -> None:
         if len(self.records) != len(self.shapes):
@@ -93,6 +114,7 @@ class PreparedDataset:
             skipped=list(self.skipped),
             n_cache_hits=self.n_cache_hits,
             keys=[self.keys[i] for i in keep] if self.keys else [],
+            n_prepared=self.n_prepared,
         )
 
     def fit_normalizer(self, split: str = "train") -> FeatureNormalizer:
@@ -119,6 +141,7 @@ def preprocess_dataset(
     prepare_kwargs: Mapping[str, object] | None = None,
     cache_code: str | None = None,
     strict: bool = False,
+    retry_failed: bool = False,
 ) -> PreparedDataset:
     """Prepare every record with ``prepare_fn(path, n_points=..., distance=..., ...)``.
 
@@ -133,15 +156,19 @@ def preprocess_dataset(
             ``gwcnn_repro.geometry.prepare_shape``. Its dotted name is part of the key.
         prepare_kwargs: further keyword arguments of ``prepare_fn`` (json values; in the key).
         cache_code: code version in the keys; default geometry's and the package's versions.
-        strict: re-raise the first failure instead of skipping the shape.
+        strict: re-raise the first failure instead of skipping the shape (failures recorded in
+            the cache are retried, to raise them here).
+        retry_failed: retry the shapes whose failure was recorded in the cache before this call
+            began (default: report them skipped with the recorded reason; see the module doc).
 
     Returns:
         The prepared shapes of the records that succeeded, in index order, their cache keys, and
-        the skipped ones.
+        the skipped ones. Each shape carries D's eigenpairs (``eig_U``, ``eig_s``).
     """
     out = _prepare_all(
         records, n_points, distance, features, seed, n_jobs, cache_dir, use_cache, progress,
         prepare_fn, prepare_kwargs, cache_code, strict, keep_shapes=True,
+        retry_failed=retry_failed,
     )
     return PreparedDataset(
         records=[records[i] for i in out.ok],
@@ -149,6 +176,7 @@ def preprocess_dataset(
         skipped=out.skipped,
         n_cache_hits=out.n_hits,
         keys=[out.keys[i] for i in out.ok],  # type: ignore[misc]
+        n_prepared=out.n_prepared,
     )
 
 
@@ -167,6 +195,7 @@ def prepare_lazy_dataset(
     strict: bool = False,
     normalizer: FeatureNormalizer | None = None,
     dtype: torch.dtype | None = None,
+    retry_failed: bool = False,
 ) -> tuple[ShapeDataset, list[SkippedShape]]:
     """Make sure every record is in the cache, and return a lazy dataset over the entries.
 
@@ -180,9 +209,11 @@ def prepare_lazy_dataset(
         normalizer: a fitted ``FeatureNormalizer`` the items apply; usually set later with
             ``ShapeDataset.with_normalizer(ds.fit_normalizer("train"))``.
         dtype: dtype of the items' tensors; default float32.
+        retry_failed: as in :func:`preprocess_dataset`.
 
     Returns:
         ``(dataset, skipped)``: the records that succeeded in index order, and the failures.
+        Factors: ``dataset.with_factors(rank)``.
     """
     import torch
 
@@ -191,6 +222,7 @@ def prepare_lazy_dataset(
     out = _prepare_all(
         records, n_points, distance, features, seed, n_jobs, cache_dir, True, progress,
         prepare_fn, prepare_kwargs, cache_code, strict, keep_shapes=False,
+        retry_failed=retry_failed,
     )
     ds = ShapeDataset(
         [records[i] for i in out.ok],
@@ -199,8 +231,8 @@ def prepare_lazy_dataset(
         normalizer=normalizer,
         dtype=torch.float32 if dtype is None else dtype,
     )
-    log.info("lazy dataset: %d shapes (%d cache hits), %d skipped", len(ds), out.n_hits,
-             len(out.skipped))
+    log.info("lazy dataset: %d shapes (%d cache hits, %d prepared here), %d skipped", len(ds),
+             out.n_hits, out.n_prepared, len(out.skipped))
     return ds, out.skipped
 
 
@@ -214,6 +246,39 @@ class _Outcome:
     skipped: list[SkippedShape]
     n_hits: int
     cache_root: str | None
+    n_prepared: int = 0
+
+
+@dataclass
+class _Pass:
+    """The state of one pass over ``n`` records, as results come in."""
+
+    n: int
+    keys: list[str | None] = field(init=False)
+    shapes: list[PreparedShape | None] = field(init=False)
+    done: list[bool] = field(init=False)
+    reasons: dict[int, str] = field(default_factory=dict)
+    # hit (found by this process's read), filled (found under the lock: another job made it
+    # meanwhile), prepared, failed (prepared and failed), recorded (a recorded failure)
+    counts: Counter = field(default_factory=Counter)
+
+    def __post_init__(self) -> None:
+        self.keys, self.shapes, self.done = [None] * self.n, [None] * self.n, [False] * self.n
+
+    def take(self, results: Iterator[tuple], bar: tqdm) -> list[int]:
+        """Record the workers' ``(i, shape, reason, status)``; returns the busy indices."""
+        busy = []
+        for i, shape, reason, status in results:
+            if status == "busy":
+                busy.append(i)
+                continue
+            self.counts[status] += 1
+            if reason is not None:
+                self.reasons[i] = reason
+            else:
+                self.shapes[i], self.done[i] = shape, True
+            bar.update()
+        return busy
 
 
 def _prepare_all(
@@ -231,7 +296,9 @@ def _prepare_all(
     cache_code: str | None,
     strict: bool,
     keep_shapes: bool,
+    retry_failed: bool = False,
 ) -> _Outcome:
+    started = time.time()  # failures recorded from now on are honoured even by retry_failed
     fn = _resolve(prepare_fn)
     settings = {
         "n_points": int(n_points),
@@ -244,63 +311,112 @@ def _prepare_all(
     # Keys are computed even without the cache: they are the shapes' fingerprints.
     keyer = ShapeCache(cache_dir, code=cache_code)
     cache = keyer if use_cache else None
-    n = len(records)
-    shapes: list[PreparedShape | None] = [None] * n
-    reasons: dict[int, str] = {}
-    keys: list[str | None] = [None] * n
-    done = [False] * n
+    st = _Pass(len(records))
+    # strict retries every recorded failure (to raise it); retry_failed those older than the call
+    honour_after = None if strict else (started if retry_failed else 0.0)
 
-    def check(key: str) -> bool:  # a hit in the lazy pass: read (and verify) it, keep nothing
-        return cache.get(key) is not None  # type: ignore[union-attr]
-
-    with tqdm(total=n, desc="preprocess", unit="shape", disable=not progress) as bar:
-        for i, r in enumerate(records):
-            try:
-                keys[i] = keyer.key(r.path, key_settings)
-            except OSError as e:
-                reasons[i] = f"cannot read file: {e.strerror or e}"
-                bar.update()
-        hit_ids = [i for i in range(n) if keys[i] is not None]
-        todo = hit_ids
-        n_hits = 0
-        if cache is not None:
-            todo = []
-            with ThreadPoolExecutor(max(1, n_jobs)) as ex:
-                loaded = ex.map(cache.get if keep_shapes else check, [keys[i] for i in hit_ids])
-                for i, got in zip(hit_ids, loaded, strict=True):
-                    if got is None or got is False:
-                        todo.append(i)
-                    else:
-                        shapes[i] = got if keep_shapes else None
-                        done[i] = True
-                        n_hits += 1
-                        bar.update()
-        jobs = (
-            delayed(_prepare_one)(
-                i, records[i].path, fn, settings, keys[i],
-                None if cache is None else str(cache.root), cache_code, strict, keep_shapes,
-            )
-            for i in todo
+    def jobs(ids: Sequence[int], wait: bool) -> Iterator:
+        root = None if cache is None else str(cache.root)
+        return (
+            delayed(_fill_one)(i, records[i].path, fn, settings, st.keys[i], root, cache_code,
+                               strict, keep_shapes, wait, honour_after)
+            for i in ids
         )
-        for i, shape, reason in _run(jobs, n_jobs, len(todo)):
-            if reason is not None:
-                reasons[i] = reason
-            else:
-                shapes[i] = shape
-                done[i] = True
-            bar.update()
 
-    skipped = [SkippedShape(records[i].path, reasons[i]) for i in sorted(reasons)]
+    with tqdm(total=len(records), desc="preprocess", unit="shape", disable=not progress) as bar:
+        todo = _compute_keys(records, keyer, key_settings, st, bar)
+        if cache is not None:
+            todo = _read_hits(cache, todo, st, keep_shapes, n_jobs, bar)
+            todo = _recorded_failures(cache, todo, st, honour_after, bar)
+        busy = st.take(_run(jobs(todo, wait=False), n_jobs, len(todo)), bar)
+        if busy:  # held by other jobs: wait for them now that everything else is done
+            log.info("waiting for %d shapes that other jobs are preparing", len(busy))
+            bar.set_postfix_str(f"waiting for {len(busy)} held by other jobs")
+            if st.take(_run(jobs(busy, wait=True), n_jobs, len(busy)), bar):
+                raise RuntimeError("a blocking entry lock came back busy")  # cannot happen
+
+    skipped = [SkippedShape(records[i].path, st.reasons[i]) for i in sorted(st.reasons)]
     for s in skipped:
         log.warning("skipped %s: %s", s.path, s.reason)
+    c = st.counts
+    if c["recorded"]:
+        log.info("%d shapes skipped from failures recorded in the cache (retry_failed=True "
+                 "retries them)", c["recorded"])
     return _Outcome(
-        ok=[i for i in range(n) if done[i]],
-        keys=keys,
-        shapes=shapes,
+        ok=[i for i in range(len(records)) if st.done[i]],
+        keys=st.keys,
+        shapes=st.shapes,
         skipped=skipped,
-        n_hits=n_hits,
+        n_hits=c["hit"] + c["filled"],
         cache_root=None if cache is None else str(cache.root),
+        n_prepared=c["prepared"] + c["failed"],
     )
+
+
+def _compute_keys(
+    records: Sequence[ShapeRecord], keyer: ShapeCache, key_settings: dict, st: _Pass, bar: tqdm
+) -> list[int]:
+    """Fill ``st.keys``; an unreadable file is skipped. Returns the indices with a key."""
+    for i, r in enumerate(records):
+        try:
+            st.keys[i] = keyer.key(r.path, key_settings)
+        except OSError as e:
+            st.reasons[i] = f"cannot read file: {e.strerror or e}"
+            bar.update()
+    return [i for i in range(len(records)) if st.keys[i] is not None]
+
+
+def _read_hits(
+    cache: ShapeCache, ids: list[int], st: _Pass, keep_shapes: bool, n_jobs: int, bar: tqdm
+) -> list[int]:
+    """Read the cached shapes among ``ids`` (threads); returns the misses.
+
+    The lazy pass (``keep_shapes`` False) reads each hit in full too, so that a corrupt entry is
+    found (and recomputed) now, and drops it.
+    """
+
+    def check(key: str) -> bool:
+        return cache.get(key) is not None
+
+    todo = []
+    with ThreadPoolExecutor(max(1, n_jobs)) as ex:
+        loaded = ex.map(cache.get if keep_shapes else check, [st.keys[i] for i in ids])
+        for i, got in zip(ids, loaded, strict=True):
+            if got is None or got is False:
+                todo.append(i)
+            else:
+                st.shapes[i] = got if keep_shapes else None
+                st.done[i] = True
+                st.counts["hit"] += 1
+                bar.update()
+    return todo
+
+
+def _recorded_failures(
+    cache: ShapeCache, ids: list[int], st: _Pass, honour_after: float | None, bar: tqdm
+) -> list[int]:
+    """Skip the misses whose failure is recorded (and honoured); returns the others."""
+    todo = []
+    for i in ids:
+        rec = _honoured_failure(cache, st.keys[i], honour_after)  # type: ignore[arg-type]
+        if rec is None:
+            todo.append(i)
+        else:
+            st.reasons[i] = rec["reason"]
+            st.counts["recorded"] += 1
+            bar.update()
+    return todo
+
+
+def _honoured_failure(cache: ShapeCache, key: str, honour_after: float | None) -> dict | None:
+    """The failure recorded for ``key`` if it is to be honoured (recorded at or after
+    ``honour_after``; None: honour none), else None."""
+    if honour_after is None:
+        return None
+    rec = cache.get_failure(key)
+    if rec is None or float(rec.get("time", 0.0)) < honour_after:
+        return None
+    return rec
 
 
 def _run(jobs: Iterator, n_jobs: int, n_todo: int) -> Iterator[tuple]:
@@ -309,6 +425,48 @@ def _run(jobs: Iterator, n_jobs: int, n_todo: int) -> Iterator[tuple]:
     if n_jobs == 1 or n_todo == 1:
         return (f(*a, **kw) for f, a, kw in jobs)
     return Parallel(n_jobs=n_jobs, return_as="generator_unordered")(jobs)
+
+
+def _fill_one(
+    i: int,
+    path: str,
+    fn: PrepareFn,
+    settings: dict,
+    key: str | None,
+    cache_dir: str | None,
+    cache_code: str | None,
+    strict: bool,
+    return_shape: bool,
+    wait: bool,
+    honour_after: float | None,
+) -> tuple[int, PreparedShape | None, str | None, str]:
+    """Worker: prepare shape ``i`` under its entry's lock, unless another job has or holds it.
+
+    Returns:
+        ``(i, shape, reason, status)``, status one of ``"busy"`` (another job holds the lock and
+        ``wait`` is False: nothing done), ``"filled"`` (found in the cache under the lock; the
+        shape is read and returned if ``return_shape``), ``"recorded"`` (its failure was
+        recorded meanwhile), ``"prepared"`` or ``"failed"`` (prepared here; ``reason`` set).
+    """
+    if cache_dir is None or key is None:  # no cache: nothing to share with other jobs
+        i, shape, reason = _prepare_one(i, path, fn, settings, None, None, cache_code, strict,
+                                        return_shape)
+        return i, shape, reason, "prepared" if reason is None else "failed"
+    cache = ShapeCache(cache_dir, code=cache_code)
+    lock = cache.lock(key, wait=wait)
+    if lock is None:
+        return i, None, None, "busy"
+    with lock:
+        # Look again under the lock: the job that held it may have just stored (or failed) it.
+        got = cache.get(key)
+        if got is not None:
+            return i, got if return_shape else None, None, "filled"
+        rec = _honoured_failure(cache, key, honour_after)
+        if rec is not None:
+            return i, None, rec["reason"], "recorded"
+        i, shape, reason = _prepare_one(i, path, fn, settings, key, cache_dir, cache_code, strict,
+                                        return_shape)
+    return i, shape, reason, "prepared" if reason is None else "failed"
 
 
 def _prepare_one(
@@ -324,27 +482,34 @@ def _prepare_one(
 ) -> tuple[int, PreparedShape | None, str | None]:
     """Worker: prepare one shape on one BLAS/OpenMP thread and store it; raise only if strict.
 
+    The shape gets D's eigenpairs here (``with_eigen_factors``), on the worker's one thread. A
+    failure is recorded in the cache (``ShapeCache.put_failure``), strict or not, so parallel
+    jobs and later passes do not try it again (see the module doc).
+
     Returns ``(i, shape, None)`` on success (``shape`` is None unless ``return_shape``: the lazy
     pass does not ship the arrays back) and ``(i, None, reason)`` on failure.
     """
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
+    cache = ShapeCache(cache_dir, code=cache_code) if cache_dir is not None and key else None
     try:
         with threadpool_limits(limits=1):
-            shape = fn(path, **settings)
-        if cache_dir is not None and key is not None:
-            ShapeCache(cache_dir, code=cache_code).put(key, shape)
+            shape = with_eigen_factors(fn(path, **settings))
+        if cache is not None:
+            cache.put(key, shape)  # type: ignore[arg-type]
         if not return_shape:
             return i, None, None
         return i, _with_meta(shape, _meta_roundtrip(shape.meta)), None
-    except MeshError as e:
-        if strict:
-            raise
-        return i, None, str(e)
     except Exception as e:  # noqa: BLE001 - a dataset run records any failure and goes on
+        reason = str(e) if isinstance(e, MeshError) else f"{type(e).__name__}: {e}"
+        if cache is not None:
+            try:
+                cache.put_failure(key, reason)  # type: ignore[arg-type]
+            except OSError as e2:  # e.g. the disk is full: the failure itself still counts
+                log.warning("cannot record the failure of %s in the cache: %s", path, e2)
         if strict:
             raise
-        return i, None, f"{type(e).__name__}: {e}"
+        return i, None, reason
 
 
 def _resolve(prepare_fn: PrepareFn | str | None) -> PrepareFn:

@@ -1,6 +1,6 @@
 """Plain data types of the geometry pipeline.
 
-Shape legend: V vertices, F faces, N sampled points, K descriptor channels.
+Shape legend: V vertices, F faces, N sampled points, K descriptor channels, R stored eigenpairs.
 """
 
 from __future__ import annotations
@@ -41,6 +41,11 @@ class PreparedShape:
         features: (N, K) float64 raw (un-normalised) per-point descriptors.
         feature_names: K names, e.g. ("gc", "cf", "wks").
         meta: provenance (source, n_points, distance kind, seed, ...).
+        eig_U: (N, R) float32 eigenvectors of D's R largest-|λ| eigenvalues, or None. The shape
+            cache adds them to every entry (``data.cache.with_eigen_factors``); ``prepare_shape``
+            leaves them None.
+        eig_s: (N,) float64 whole spectrum of D, ordered by decreasing |λ| (so the error of any
+            truncation follows from it), or None with ``eig_U``.
     """
 
     points: np.ndarray
@@ -49,6 +54,12 @@ class PreparedShape:
     features: np.ndarray
     feature_names: tuple[str, ...]
     meta: dict = field(default_factory=dict)
+    eig_U: np.ndarray | None = None
+    eig_s: np.ndarray | None = None
+
+    @property
+    def has_factors(self) -> bool:
+        return self.eig_U is not None and self.eig_s is not None
 
     @property
     def n_points(self) -> int:
