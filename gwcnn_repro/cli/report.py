@@ -1,4 +1,7 @@
-"""``gwcnn-report --tracking-uri URI --out DIR``: table1.md … table4.md, .csv and README.md."""
+"""``gwcnn-report --tracking-uri URI --out DIR``: table1.md … table4.md, .csv and README.md.
+
+``gwcnn-report --compare solver.d_rank --cell split10_distorted --out FILE.md``: one cell under
+each value of one setting, side by side (gwcnn_repro/report/compare.py)."""
 
 from __future__ import annotations
 
@@ -20,7 +23,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI",
                                                             "sqlite:///mlflow.db"),
                    help="MLflow store (default: $MLFLOW_TRACKING_URI or sqlite:///mlflow.db)")
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--out", required=True,
+                   help="output folder (with --compare: the markdown file)")
+    p.add_argument("--compare", default=None, metavar="KEY",
+                   help="compare the runs of --cell by this setting (e.g. solver.d_rank)")
+    p.add_argument("--cell", default=None, help="the cell of --compare")
     p.add_argument("--experiment", default="gwcnn", help="MLflow experiment name")
     p.add_argument("--profile", default=None,
                    help="only runs of this profile (default: each cell's latest settings)")
@@ -28,6 +35,20 @@ def main(argv: list[str] | None = None) -> int:
     code_dir = Path(__file__).resolve().parents[2]
     prov = (f"- report made by: `{command_line()}` at commit `{git_commit(cwd=code_dir)}`\n"
             f"- machine: {machine_summary()}\n")
+    if args.compare:
+        from gwcnn_repro.report.compare import collect_groups, render_comparison
+
+        if not args.cell:
+            p.error("--compare needs --cell")
+        groups = collect_groups(args.tracking_uri, args.cell, args.compare, args.experiment,
+                                args.profile)
+        if not groups:
+            p.error(f"no FINISHED run of cell {args.cell!r} in {args.tracking_uri}")
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(render_comparison(args.cell, args.compare, groups, prov))
+        print(out)
+        return 0
     for path in write_reports(args.tracking_uri, args.out, args.experiment, args.profile,
                               provenance=prov):
         print(path)

@@ -123,6 +123,12 @@ class ShapeBatch:
     factors: LowRankMetric | None = None
     ranks: list[int] | None = None
 
+    @property
+    def metric(self) -> Tensor | LowRankMetric:
+        """D as the metric alignment layer takes it: the factors when the items carry them
+        (the GW products then cost O(M·N·r)), else the dense (B,N,N) D."""
+        return self.factors if self.factors is not None else self.D
+
     def __len__(self) -> int:
         return len(self.keys)
 

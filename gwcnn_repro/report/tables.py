@@ -49,6 +49,24 @@ class CellRuns:
     kept_epoch: list[int] = field(default_factory=list)
     val_cold: list[tuple[float, float]] = field(default_factory=list)
     wall_s: list[float] = field(default_factory=list)
+    #: how the GW products took the metrics (:func:`solver_form`), one per distinct value
+    solver_forms: list[str] = field(default_factory=list)
+
+
+def solver_form(params: dict) -> str:
+    """How a run's GW products took D and D0, from its logged ``solver.*`` params (a key left
+    out of the config is at its default: dense)."""
+    d = params.get("solver.d_rank", "None")
+    d0 = params.get("solver.d0_rank", "None")
+    tol = params.get("solver.d_rank_tol", "0.005")
+    if d in ("None", "null") and d0 in ("None", "null"):
+        return "exact GW products (dense D and D0)"
+    parts = []
+    if d not in ("None", "null"):
+        parts.append(f"D factored (rank {d}" + (f", tolerance {tol})" if d == "auto" else ")"))
+    if d0 not in ("None", "null"):
+        parts.append(f"fixed D0 factored (rank {d0})")
+    return "low-rank GW products: " + ", ".join(parts)
 
 
 def mean_std(values: list[float]) -> tuple[float, float]:
@@ -102,6 +120,9 @@ def collect(uri: str, experiment: str = "gwcnn", profile: str | None = None
                 cr.kept_epoch.append(int(m["siamese_best_epoch"]))
                 cr.val_cold.append((m.get("siamese_val_cold_initial", math.nan),
                                     m.get("siamese_val_cold_best", math.nan)))
+            form = solver_form(par)
+            if form not in cr.solver_forms:
+                cr.solver_forms.append(form)
             if run.info.end_time and run.info.start_time:
                 cr.wall_s.append((run.info.end_time - run.info.start_time) / 1000)
             cr.last_end = max(cr.last_end, run.info.end_time or 0)
@@ -211,6 +232,8 @@ def render_markdown(table: int, rows: list[dict], cells: dict[str, CellRuns]) ->
         folds = f", folds {c.folds}" if c.folds else ""
         lines.append(f"- `{c.cell}`: profile `{c.profile}`, seeds {c.seeds}{folds}, settings hash "
                      f"`{c.settings_hash}`, commit {', '.join(f'`{g}`' for g in c.git_commits)}")
+        if c.solver_forms:
+            lines.append(f"  - solver: {'; '.join(c.solver_forms)}")
         for cmd in c.commands:
             lines.append(f"  - command: `{cmd}`")
         how = _how_it_ran(c)

@@ -17,6 +17,7 @@ and cache roots come from ``cfg.paths``, never from the environment.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -362,6 +363,10 @@ def prepare_cell_data(cfg: CellConfig) -> CellData:
                   names)
     ds = ds.with_normalizer(ds.fit_normalizer("train",
                                               FeatureNormalizer(clip=cfg.features.normalize)))
+    if cfg.solver.d_rank is not None and cfg.model.kind == "gwcnn":
+        # D in factored form from the cache's eigenpairs (solver.d_rank); batches then carry
+        # both, and the layer is handed the factors (ShapeBatch.metric).
+        ds = ds.with_factors(cfg.solver.d_rank, cfg.solver.d_rank_tol)
     return CellData(
         data=ChannelSubset(ds, cfg.features.channels), class_names=names,
         skipped=[(s.path, s.reason) for s in skipped],
@@ -384,33 +389,60 @@ def _check_splits(records, splits, what: str, names: list[str] | None = None) ->
 # --- stage 2: D0 --------------------------------------------------------------------------------
 
 
-def fit_d0(data: CellData, cfg: CellConfig, out_dir: Path | None = None) -> D0Fit:
+def fit_d0(data: CellData, cfg: CellConfig, out_dir: Path | None = None,
+           hooks=None) -> D0Fit:
     """Stage 2: the initial grid for a fixed cell; for a learned one, the Siamese stage on the
-    training split (D0 selected on cold validation maps), saved under ``out_dir``."""
+    training split (D0 selected on cold validation maps), saved under ``out_dir``. ``hooks``
+    (:class:`~gwcnn_repro.train.checkpoint.CellHooks`): live metrics, checkpoints, stops."""
     if cfg.grid.kind != "learned":
         return D0Fit(D0=data.D0_init)
     r = cfg.resources
     ml = learn_metric(data.train, cfg.metric_learning, cfg.solver, data.D0_init, seed=cfg.seed,
-                      device=r.device, progress=r.progress)
+                      device=r.device, progress=r.progress, hooks=hooks)
     return D0Fit(D0=ml.D0, learned=ml)
 
 
 # --- stage 3: maps ------------------------------------------------------------------------------
 
 
-def map_shapes(data: CellData, D0: Tensor, cfg: CellConfig, timings: bool = True) -> MappedShapes:
+def map_shapes(data: CellData, D0: Tensor, cfg: CellConfig, timings: bool = True,
+               hooks=None) -> MappedShapes:
     """Stage 3: cold maps of every shape (train and test alike) at D0, through the Γ cache;
-    with ``timings``, also the paper's three per-shape GW timings on a few training shapes."""
+    with ``timings``, also the paper's three per-shape GW timings on a few training shapes.
+    With ``hooks``, every shape read is a safe point: a stop there loses nothing (each solved
+    Γ is in the cache already)."""
     r = cfg.resources
     t0 = time.perf_counter()
-    images, info = map_images(data.data, D0, cfg.solver, device=r.device,
-                              cache_dir=cfg.paths.gamma, progress=r.progress)
+    ds = data.data
+    if hooks is not None:
+        ds = _Watched(ds, lambda k: hooks.safe_point("maps", 0, f"item{k}"))
+    with hooks.guarded("maps") if hooks is not None else contextlib.nullcontext():
+        images, info = map_images(ds, D0, cfg.solver, device=r.device,
+                                  cache_dir=cfg.paths.gamma, progress=r.progress)
     maps = MappedShapes(images=images, D0=D0, hits=info["hits"], solved=info["solved"],
                         seconds=time.perf_counter() - t0,
                         seconds_per_solve=info["seconds_per_solve"])
     if timings:
         maps.gw_timings = gw_timings(data.train, D0, cfg)
     return maps
+
+
+class _Watched:
+    """A dataset whose every item read first calls ``at(k)`` (k: the reads so far)."""
+
+    def __init__(self, ds, at):
+        self.ds, self.at, self.reads = ds, at, 0
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def __getitem__(self, i: int):
+        self.at(self.reads)
+        self.reads += 1
+        return self.ds[i]
+
+    def __getattr__(self, name: str):
+        return getattr(self.ds, name)
 
 
 def gw_timings(ds, D0: Tensor, cfg: CellConfig, n_shapes: int = 4) -> dict:
@@ -431,9 +463,11 @@ def gw_timings(ds, D0: Tensor, cfg: CellConfig, n_shapes: int = 4) -> dict:
 
     tc = now()
     with torch.no_grad():
-        layer(b.D, b.mu, b.features, shape_ids=b.shape_ids, mask=b.mask, fingerprints=b.keys)
+        layer(b.metric, b.mu, b.features, shape_ids=b.shape_ids, mask=b.mask,
+              fingerprints=b.keys)
     t0 = now()
-    img = layer(b.D, b.mu, b.features, shape_ids=b.shape_ids, mask=b.mask, fingerprints=b.keys)
+    img = layer(b.metric, b.mu, b.features, shape_ids=b.shape_ids, mask=b.mask,
+                fingerprints=b.keys)
     t1 = now()
     (img**2).sum().backward()
     t2 = now()
@@ -444,9 +478,11 @@ def gw_timings(ds, D0: Tensor, cfg: CellConfig, n_shapes: int = 4) -> dict:
 # --- stage 4: classifier ------------------------------------------------------------------------
 
 
-def classify(data: CellData, maps: MappedShapes, cfg: CellConfig) -> Classification:
+def classify(data: CellData, maps: MappedShapes, cfg: CellConfig,
+             hooks=None) -> Classification:
     """Stage 4: the CNN on the training images at a fixed D0 (the held-out ModelNet fold
-    selects its epoch); then, if asked, CNN and D0 end to end and cold maps at the new D0."""
+    selects its epoch); then, if asked, CNN and D0 end to end and cold maps at the new D0.
+    ``hooks``: the CNN's live metrics, checkpoints and stops (not the fine-tuning's)."""
     r = cfg.resources
     labels, tr = data.labels, data.mask("train")
     val = None
@@ -455,7 +491,7 @@ def classify(data: CellData, maps: MappedShapes, cfg: CellConfig) -> Classificat
         val = (maps.images[va], labels[va])
     clf = train_classifier(maps.images[tr], labels[tr], len(data.class_names), cfg.trainer,
                            cfg.model, seed=cfg.seed, device=r.device, progress=r.progress,
-                           val=val)
+                           val=val, hooks=hooks)
     if cfg.trainer.finetune_epochs == 0:
         return Classification(result=clf, maps=maps)
     from gwcnn_repro.gw import LearnableMetric, MetricAlignment
@@ -515,12 +551,18 @@ def classify_histogram(data: CellData, cfg: CellConfig) -> tuple[Evaluation, flo
 # --- the chain ----------------------------------------------------------------------------------
 
 
-def run_cell(cfg: CellConfig) -> CellResult:
+def run_cell(cfg: CellConfig, hooks=None) -> CellResult:
     """Run one cell: the five stages, then the artifacts under ``cfg.paths.output_dir``.
+
+    Args:
+        hooks: a :class:`~gwcnn_repro.train.checkpoint.CellHooks` (the CLI's): every epoch's
+            metrics as it ends, checkpoints of the Siamese stage and the classifier (a cell
+            with some resumes from them), stops at safe points. None: none of that.
 
     Raises:
         SettingError: a bad setting (names it).
         DatasetError: the dataset is missing or a split is empty.
+        Preempted: a signal stopped it at a safe point (its state is checkpointed).
     """
     t_start = time.perf_counter()
     out = Path(cfg.paths.output_dir) if cfg.paths.output_dir else None
@@ -529,9 +571,9 @@ def run_cell(cfg: CellConfig) -> CellResult:
         ev, seconds = classify_histogram(data, cfg)
         res = CellResult(data=data, evaluation=ev, baseline_s=seconds)
     else:
-        d0 = fit_d0(data, cfg)
-        maps = map_shapes(data, d0.D0, cfg)
-        clf = classify(data, maps, cfg)
+        d0 = fit_d0(data, cfg, hooks=hooks)
+        maps = map_shapes(data, d0.D0, cfg, hooks=hooks)
+        clf = classify(data, maps, cfg, hooks=hooks)
         res = CellResult(data=data, evaluation=evaluate(data, clf, cfg), d0=d0,
                          classification=clf, _first_maps=maps,
                          _n_val=int(data.mask(cfg.select_split).sum()) if cfg.select_split

@@ -147,7 +147,7 @@ def map_images(
             items = [ds[i] for i in idx]
             b = collate_shapes(items).to(device)
             t0 = time.perf_counter()
-            groups = layer.solve_plans(b.D, b.mu, mask=b.mask)
+            groups = layer.solve_plans(b.metric, b.mu, mask=b.mask)
             t_solve += time.perf_counter() - t0
             (_, sol), = groups
             gamma = sol.gamma
