@@ -4,10 +4,11 @@
 
 Two shapes of different classes are prepared by the geometry pipeline; D0 starts as the
 distorted 32×32 grid and is optimised by gradient descent through the implicit GW backward, on
-warm-started maps (5 iterations from the previous step's Γ, paper §3.2). The warm chain can
-drift from what a fresh solve gives at the same D0 (measured: warm 34.9 against cold 51.5 at the
-last step), so every ``cold_every`` steps the loss is also measured with fresh cold solves
-(``n_iter_cold`` outer iterations), and the D0 kept is the one with the smallest *cold* loss;
+warm-started maps (``settings.n_iter_warm`` = 5 iterations from the previous step's Γ, paper
+§3.2). The warm chain can drift from what a fresh solve gives at the same D0 (measured: warm
+34.9 against cold 51.5 at the last step), so every ``cold_every`` steps the loss is also
+measured with fresh cold solves (``settings.n_iter_cold`` outer iterations), and the D0 kept is
+the one with the smallest *cold* loss;
 ``cold_refresh_every`` optionally restarts the warm chain cold.
 """
 
@@ -22,7 +23,7 @@ from tqdm import tqdm
 
 from gwcnn_repro.geometry import FeatureNormalizer, prepare_shape
 from gwcnn_repro.geometry.types import PreparedShape
-from gwcnn_repro.gw import MetricAlignment
+from gwcnn_repro.gw import GWSettings, MetricAlignment
 
 
 @dataclass
@@ -78,17 +79,19 @@ def run_toy_experiment(
     n_points: int = 1000,
     feature: str = "wks",
     grid_size: int = 32,
-    alpha: float = 0.005,
+    settings: GWSettings | None = None,
     steps: int = 40,
     lr: float = 0.05,
-    n_iter: int = 5,
-    n_iter_cold: int = 50,
     cold_every: int = 5,
     cold_refresh_every: int = 0,
     seed: int = 0,
     progress: bool = True,
 ) -> ToyResult:
-    """Optimise D0 for consistency of two shapes' mapped descriptor (paper Fig. 3)."""
+    """Optimise D0 for consistency of two shapes' mapped descriptor (paper Fig. 3).
+
+    ``settings`` are the GW layer's (None: ``GWSettings()``, the paper's α = 0.005 and 50 cold /
+    5 warm outer iterations).
+    """
     shapes = [
         s
         if isinstance(s, PreparedShape)
@@ -101,9 +104,7 @@ def run_toy_experiment(
     if shapes[0].n_points != shapes[1].n_points:
         raise ValueError("toy experiment expects both shapes prepared with the same n_points")
     D, mu, f = _tensors(shapes, feats, torch.float32)
-    layer = MetricAlignment(
-        grid_size=grid_size, alpha=alpha, n_iter=n_iter, n_iter_cold=n_iter_cold
-    )
+    layer = MetricAlignment(settings, grid_size=grid_size)
     D0_init = layer.metric().detach().clone()
 
     def cold_eval() -> tuple[float, np.ndarray, float]:

@@ -1,4 +1,4 @@
-"""`gwcnn-bench gw` end to end on a tiny problem: it runs, reports every row and writes a report.
+"""`gwcnn-bench gw` end to end on a tiny problem: it runs, reports every form and writes a report.
 
 Timings themselves are not asserted (speed is shown by the benchmark, not by a timed test)."""
 
@@ -8,21 +8,45 @@ import re
 
 from gwcnn_repro.bench import main
 
+FORMS = ("| dense |", "| factored D (r=8) |", "| factored D and D0 (r=8, q=")
+POTS = ("POT numpy float64, stopThr 1e-09", "POT numpy float64, stopThr 1e-06",
+        "POT torch float32, stopThr 1e-09", "POT torch float32, stopThr 1e-06")
 
-def test_gw_bench_prints_ours_and_pot_and_writes_report(tmp_path, capsys, monkeypatch):
+
+def test_gw_bench_prints_every_form_and_pot_and_writes_report(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("GWCNN_DATA", str(tmp_path / "no-data"))  # random cloud, no mesh needed
     report = tmp_path / "gw.md"
-    main(["gw", "--n", "40", "--grid", "4", "--iters", "2", "3", "--repeats", "1",
-          "--alpha", "0.05", "--batch", "2", "--report", str(report)])
+    main(["gw", "--n", "40", "--grid", "4", "--cold-iters", "6", "--warm-iters", "2",
+          "--repeats", "1", "--alpha", "0.05", "--d-rank", "8", "--d0-rank", "auto",
+          "--batch", "2", "--report", str(report)])
     out = capsys.readouterr().out
-    for row in ("ours forward, 2 it, cold", "ours backward (implicit), 3 it",
-                "POT numpy float64, stopThr 1e-09, 2 it", "POT torch float32, stopThr 1e-06, 3 it",
-                "ours forward, batch 2, 3 it", "one product D0·T·D"):
-        assert row in out
+    for row in FORMS + POTS + ("forward, batch 2, 6 it, cold", "Load average"):
+        assert row in out, row
     # Same problem: POT's plan agrees with ours (eps = 4 alpha) far below the plan's scale.
     diffs = [float(x) for x in re.findall(r"max\|T_ours−T_POT\|/max T = ([0-9.e+-]+)", out)]
-    assert len(diffs) == 8 and max(diffs) < 1e-3
-    ratios = re.findall(r"ours / POT best = ([0-9.]+)", out)
-    assert len(ratios) == 2 and all(float(r) > 0 for r in ratios)
+    assert len(diffs) == 4 and max(diffs) < 1e-3
+    # Each form's cold, warm and (with a dense D0) step times, and its Γ error against the
+    # exact solve: small for dense float32 (rounding), larger for a rank-8 D of 40 points.
+    rows = {line.split("|")[1].strip(): line.split("|")[2:-1] for line in out.splitlines()
+            if line.startswith("| dense") or line.startswith("| factored")}
+    assert len(rows) == 3
+    for form, cells in rows.items():
+        times = [c.strip() for c in cells[:4]]
+        assert all(float(t) > 0 for t in times[:3]), form
+        assert (times[3] == "—") == ("D0" in form)  # no gradient in a factored (fixed) D0
+        assert float(cells[5]) < (1e-3 if form == "dense" else 0.5)
+    ratios = re.findall(r"ours / POT best = ([0-9.]+) \(forward, 6 it, cold\); ([0-9.]+)", out)
+    assert len(ratios) == 3 and all(float(r) > 0 for pair in ratios for r in pair)
     text = report.read_text()
-    assert "git commit:" in text and "machine:" in text and "ours forward, 3 it, cold" in text
+    assert "git commit:" in text and "machine:" in text and "| dense |" in text
+
+
+def test_gw_accuracy_mode_writes_its_table(tmp_path, capsys, shrec_dir):
+    report = tmp_path / "acc.md"
+    main(["gw", "--accuracy", "2", "--n", "60", "--grid", "4", "--cold-iters", "5",
+          "--report", str(report)])
+    out = capsys.readouterr().out
+    for rank in ("| auto |", "| 32 |", "| 64 |"):
+        assert rank in out
+    text = report.read_text()
+    assert "Low-rank distance factors" in text and "coupling total variation" in text

@@ -28,7 +28,7 @@ from gwcnn_repro.data import dataset as dataset_mod
 from gwcnn_repro.data.preprocess import _prepare_one, _resolve
 from gwcnn_repro.errors import DatasetError
 from gwcnn_repro.geometry import FeatureNormalizer
-from gwcnn_repro.gw import MetricAlignment
+from gwcnn_repro.gw import GWSettings, MetricAlignment
 
 N_POINTS = 60  # small N: these tests check plumbing, not descriptor quality
 KW = {"n_points": N_POINTS, "n_jobs": 2, "progress": False}
@@ -215,8 +215,8 @@ def test_padded_batch_maps_like_each_shape_alone(synthetic, cache_dir, dtype, si
         )
         items.append(ds.with_normalizer(ds.fit_normalizer("train"))[j])
     b = collate_shapes(items)
-    layer = MetricAlignment(grid_size=4, n_iter_cold=10, learn_metric=False, warm_start=False,
-                            sinkhorn_tol=sinkhorn_tol)
+    layer = MetricAlignment(GWSettings(n_iter_cold=10, sinkhorn_tol=sinkhorn_tol), grid_size=4,
+                            learn_metric=False, warm_start=False)
     with torch.no_grad():
         batched = layer(b.D, b.mu, b.features, mask=b.mask)  # (B,K,4,4)
         assert batched.dtype == dtype and batched.shape == (3, 3, 4, 4)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from gwcnn_repro.gw import gw_solve, make_grid_metric
+from gwcnn_repro.gw import GWSettings, gw_solve, make_grid_metric
 from gwcnn_repro.gw._solver import saved_couplings
 
 # Central differences with eps = 1e-6 on a function with O(1) second derivatives are accurate to
@@ -17,6 +17,11 @@ GRADCHECK = dict(eps=1e-6, atol=1e-5, rtol=1e-4)
 IMPLICIT_VS_UNROLLED_ATOL = 1e-9
 
 SOLVE = dict(sinkhorn_tol=1e-14, sinkhorn_max_iter=200_000)
+
+
+def tight(**kw) -> GWSettings:
+    """Settings converged far below the gradient checks' tolerances (``kw``: alpha, eta)."""
+    return GWSettings(**SOLVE, **kw)
 
 
 def rand_metric(n: int, dim: int, seed: int) -> torch.Tensor:
@@ -32,9 +37,9 @@ def rand_measure(n: int, seed: int) -> torch.Tensor:
     return mu / mu.sum()
 
 
-def loss_fn(M, N, mu0, mu, weights, **kw):
+def loss_fn(M, N, mu0, mu, weights, n_iter, **kw):
     def f(D0, D):
-        return (gw_solve(D0, D, mu0, mu, **kw, **SOLVE).gamma * weights).sum()
+        return (gw_solve(D0, D, mu0, mu, tight(**kw), n_iter=n_iter).gamma * weights).sum()
 
     return f
 
@@ -75,7 +80,7 @@ def test_gradcheck_single_point():
     D0 = rand_metric(4, 2, 0).requires_grad_()
     D = torch.zeros(1, 1, dtype=torch.float64)
     mu0, mu = torch.full((4,), 0.25, dtype=torch.float64), torch.ones(1, dtype=torch.float64)
-    g = gw_solve(D0, D, mu0, mu, alpha=0.05, n_iter=3).gamma
+    g = gw_solve(D0, D, mu0, mu, GWSettings(alpha=0.05), n_iter=3).gamma
     (grad,) = torch.autograd.grad((g * torch.arange(4.0, dtype=torch.float64)[:, None]).sum(), D0)
     assert torch.isfinite(grad).all() and grad.abs().max() < 1e-12
 
@@ -89,10 +94,8 @@ def test_implicit_equals_unrolled(eta):
     w = torch.randn(M, N, dtype=torch.float64, generator=torch.Generator().manual_seed(14))
     grads = {}
     for mode in ("implicit", "unrolled"):
-        L = (
-            gw_solve(D0, D, mu0, mu, alpha=0.02, n_iter=5, eta=eta, backward=mode, **SOLVE).gamma
-            * w
-        ).sum()
+        sol = gw_solve(D0, D, mu0, mu, tight(alpha=0.02, eta=eta), n_iter=5, backward=mode)
+        L = (sol.gamma * w).sum()
         grads[mode] = torch.autograd.grad(L, (D0, D))
     for gi, gu in zip(grads["implicit"], grads["unrolled"], strict=True):
         assert gi.abs().max() > 1e-3  # a real signal, not two zeros agreeing
@@ -113,9 +116,9 @@ def test_batched_gradient_with_shared_d0_and_padding():
     for i, n in enumerate(sizes):
         Di, mui = rand_metric(n, 3, i), rand_measure(n, 5 + i)
         D[i, :n, :n], mu[i, :n], mask[i, :n] = Di, mui, True
-        L = (gw_solve(D0, Di, mu0, mui, alpha=0.05, n_iter=3, **SOLVE).gamma * w[i, :, :n]).sum()
+        L = (gw_solve(D0, Di, mu0, mui, tight(alpha=0.05), n_iter=3).gamma * w[i, :, :n]).sum()
         expected += torch.autograd.grad(L, D0)[0]
-    L = (gw_solve(D0, D, mu0, mu, mask=mask, alpha=0.05, n_iter=3, **SOLVE).gamma * w).sum()
+    L = (gw_solve(D0, D, mu0, mu, tight(alpha=0.05), n_iter=3, mask=mask).gamma * w).sum()
     (got,) = torch.autograd.grad(L, D0)
     assert torch.allclose(got, expected, atol=1e-10)
 
@@ -126,7 +129,7 @@ def test_float32_gradient_is_finite_at_paper_alpha():
     D = torch.cdist(X, X)
     D = D / D.max()
     mu0, mu = torch.full((64,), 1 / 64), torch.full((60,), 1 / 60)
-    g = gw_solve(D0, D, mu0, mu, alpha=0.005, n_iter=5).gamma
+    g = gw_solve(D0, D, mu0, mu, n_iter=5).gamma
     (grad,) = torch.autograd.grad(g[:10].sum() - g[10:20].sum(), D0)
     assert torch.isfinite(grad).all() and grad.abs().max() > 0
 
@@ -144,7 +147,7 @@ def test_gradcheck_measures_through_softmax(eta, M, N):
 
     def f(th0, th):
         mu0, mu = torch.softmax(th0, 0), torch.softmax(th, 0)
-        sol = gw_solve(D0, D, mu0, mu, alpha=0.05, n_iter=4, eta=eta, **SOLVE)
+        sol = gw_solve(D0, D, mu0, mu, tight(alpha=0.05, eta=eta), n_iter=4)
         return (sol.gamma * w).sum()
 
     assert torch.autograd.gradcheck(f, (th0, th), **GRADCHECK)
@@ -157,7 +160,7 @@ def test_measure_gradient_implicit_equals_unrolled_and_padding_is_inert():
     th_n = torch.randn(n, dtype=torch.float64, generator=g)
     w = torch.randn(M, Nmax, dtype=torch.float64, generator=g)
     mu0 = torch.full((M,), 1 / M, dtype=torch.float64)
-    kw = dict(alpha=0.05, n_iter=3, eta=0.7, **SOLVE)
+    kw = dict(settings=tight(alpha=0.05, eta=0.7), n_iter=3)
 
     def grad_unpadded(mode):
         th = th_n.clone().requires_grad_()
@@ -198,7 +201,7 @@ def test_float32_gradient_matches_float64():
     for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 1e-6)):
         D0g = D0.to(dtype).clone().requires_grad_()
         g = gw_solve(
-            D0g, D.to(dtype), mu0.to(dtype), mu.to(dtype), alpha=0.005, n_iter=5, sinkhorn_tol=tol
+            D0g, D.to(dtype), mu0.to(dtype), mu.to(dtype), GWSettings(sinkhorn_tol=tol), n_iter=5
         ).gamma
         (g * w.to(dtype)).sum().backward()
         grads.append(D0g.grad.double())
@@ -213,7 +216,7 @@ def test_implicit_backward_stores_only_the_outer_couplings():
     D0 = rand_metric(M, 2, 40).requires_grad_()
     D, mu0, mu = rand_metric(N, 3, 41), rand_measure(M, 42), rand_measure(N, 43)
 
-    gamma = gw_solve(D0, D, mu0, mu, alpha=0.05, n_iter=n_iter, **SOLVE).gamma
+    gamma = gw_solve(D0, D, mu0, mu, tight(alpha=0.05), n_iter=n_iter).gamma
     Ts = saved_couplings(gamma)
     assert len(Ts) == n_iter + 1 and all(t.shape == (1, M, N) for t in Ts)
 
@@ -221,6 +224,6 @@ def test_implicit_backward_stores_only_the_outer_couplings():
     with torch.autograd.graph.saved_tensors_hooks(
         lambda t: saved.append(t.numel()) or t, lambda t: t
     ):
-        sol = gw_solve(D0, D, mu0, mu, alpha=0.05, n_iter=n_iter, backward="unrolled", **SOLVE)
+        sol = gw_solve(D0, D, mu0, mu, tight(alpha=0.05), n_iter=n_iter, backward="unrolled")
     # At least one (M,N) tensor per inner iteration, several times the implicit mode's I + 1.
     assert sum(saved) >= sum(sol.inner_iters) * M * N > 5 * (n_iter + 1) * M * N

@@ -5,8 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from gwcnn_repro.errors import GWInputError
+from gwcnn_repro.errors import GWInputError, SettingError
 from gwcnn_repro.gw import (
+    GWSettings,
     LearnableMetric,
     MetricAlignment,
     apply_d4,
@@ -30,7 +31,7 @@ def shape_batch(B: int, N: int, seed: int = 0):
 def test_distorted_grid_formula():
     k = 5
     reg = grid_points(k, dtype=torch.float64)
-    dis = grid_points(k, 1.1, 1.2, dtype=torch.float64)
+    dis = grid_points(k, (1.1, 1.2), dtype=torch.float64)
     x, y = reg[:, 0], reg[:, 1]
     assert torch.allclose(dis[:, 0], x * (1 + 0.1 * y))
     assert torch.allclose(dis[:, 1], y * (1 + 0.2 * x))
@@ -83,7 +84,7 @@ def test_learnable_metric_rejects_bad_init():
 def test_constant_descriptor_gives_constant_image():
     D, mu, _ = shape_batch(2, 40)
     f = torch.full((2, 40, 1), 3.5)
-    layer = MetricAlignment(grid_size=6, n_iter_cold=10, alpha=0.01)
+    layer = MetricAlignment(GWSettings(n_iter_cold=10, alpha=0.01), grid_size=6)
     img = layer(D, mu, f)
     assert img.shape == (2, 1, 6, 6)
     assert torch.allclose(img, torch.full_like(img, 3.5), atol=1e-4)  # Γμ = 1
@@ -91,7 +92,7 @@ def test_constant_descriptor_gives_constant_image():
 
 def test_layer_output_equals_gamma_mu_f_and_warm_starts_per_id():
     D, mu, f = shape_batch(3, 30)
-    layer = MetricAlignment(grid_size=5, n_iter=3, n_iter_cold=15, alpha=0.02)
+    layer = MetricAlignment(GWSettings(n_iter_warm=3, n_iter_cold=15, alpha=0.02), grid_size=5)
     img = layer(D, mu, f, shape_ids=["a", "b", "c"])
     gamma = layer.solve(D, mu)  # no ids: a fresh cold solve, same as the first call
     expected = torch.bmm(gamma, mu[:, :, None] * f).transpose(1, 2).reshape(3, 2, 5, 5)
@@ -109,7 +110,7 @@ def test_layer_gradient_reaches_metric_and_respects_mask():
     mask[1, 12:] = False
     mu[1] = torch.where(mask[1], torch.full((20,), 1 / 12), torch.zeros(20))
     f[1, 12:] = float("nan")  # junk in the padding must not reach the output
-    layer = MetricAlignment(grid_size=4, n_iter_cold=5, alpha=0.02)
+    layer = MetricAlignment(GWSettings(n_iter_cold=5, alpha=0.02), grid_size=4)
     img = layer(D, mu, f, mask=mask)
     assert torch.isfinite(img).all()
     img.square().sum().backward()
@@ -119,7 +120,7 @@ def test_layer_gradient_reaches_metric_and_respects_mask():
 
 def test_layer_follows_input_dtype():
     D, mu, f = shape_batch(1, 10)
-    layer = MetricAlignment(grid_size=3, n_iter_cold=3, alpha=0.05)
+    layer = MetricAlignment(GWSettings(n_iter_cold=3, alpha=0.05), grid_size=3)
     img = layer(D.double(), mu.double(), f.double())
     assert img.dtype == torch.float64
 
@@ -133,7 +134,28 @@ def test_layer_rejects_bad_shapes():
         layer(D, mu, f, shape_ids=["only-one"])
 
 
-def test_store_dtype_by_name_as_a_config_gives_it():
-    assert MetricAlignment(grid_size=3, store_dtype="float16").store_dtype == torch.float16
-    with pytest.raises(GWInputError, match="store_dtype"):
-        MetricAlignment(grid_size=3, store_dtype="float17")
+def test_store_dtype_comes_from_the_settings():
+    assert MetricAlignment(grid_size=3).store_dtype == torch.float16
+    layer = MetricAlignment(GWSettings(store_dtype="float32"), grid_size=3)
+    assert layer.store_dtype == torch.float32 and layer.settings.store_dtype == "float32"
+    with pytest.raises(SettingError, match="store_dtype"):
+        GWSettings(store_dtype="float17")
+    with pytest.raises(GWInputError, match="settings must be a GWSettings"):
+        MetricAlignment({"alpha": 0.01}, grid_size=3)
+
+
+def test_fingerprint_tag_follows_the_settings_key_and_the_grid():
+    """The warm-start tag is one derivation from settings.key() and the grid: it changes with
+    anything that changes Γ and ignores what does not (the backward's n_iter_grad, the store
+    dtype)."""
+    tag = MetricAlignment(grid_size=3)._settings_tag
+    same = [GWSettings(n_iter_grad=50), GWSettings(store_dtype="float32")]
+    assert all(MetricAlignment(s, grid_size=3)._settings_tag == tag for s in same)
+    other = [MetricAlignment(GWSettings(alpha=0.01), grid_size=3),
+             MetricAlignment(GWSettings(n_iter_warm=4), grid_size=3),
+             MetricAlignment(GWSettings(d_rank=16), grid_size=3),
+             MetricAlignment(grid_size=4),
+             MetricAlignment(grid_size=3, grid="regular"),
+             MetricAlignment(grid_size=3, distortion=(1.2, 1.1))]
+    tags = {layer._settings_tag for layer in other}
+    assert tag not in tags and len(tags) == len(other)

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from gwcnn_repro.errors import GWInputError
-from gwcnn_repro.gw import MetricAlignment, WarmStart, gw_solve
+from gwcnn_repro.gw import GWSettings, MetricAlignment, WarmStart, gw_solve
 from gwcnn_repro.gw._solver import saved_couplings
 
 # A cold solve reproduced by the layer, both in float64 at a tight Sinkhorn tolerance: only
@@ -29,11 +29,13 @@ def cloud_problem(N: int, seed: int, dtype=torch.float64):
     return (D / D.max())[None], (mu / mu.sum())[None], f[None]
 
 
-def small_layer(**kw) -> MetricAlignment:
-    args = dict(grid_size=4, alpha=0.02, n_iter=3, n_iter_cold=30, store_dtype="float64")
-    args.update(TIGHT)
-    args.update(kw)
-    return MetricAlignment(**args).double()
+def small_layer(grid_size: int = 4, store_backing: str = "memory", store_dir=None,
+                **settings) -> MetricAlignment:
+    """A float64 layer at a tight tolerance; ``settings``: GWSettings fields to change."""
+    args = dict(alpha=0.02, n_iter_warm=3, n_iter_cold=30, store_dtype="float64", **TIGHT)
+    args.update(settings)
+    return MetricAlignment(GWSettings(**args), grid_size=grid_size, store_backing=store_backing,
+                           store_dir=store_dir).double()
 
 
 def test_same_id_other_shape_starts_cold():
@@ -101,7 +103,7 @@ def test_store_moves_with_the_module():
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_store_follows_layer_to_cuda():
     D, mu, f = cloud_problem(12, 4, torch.float32)
-    layer = MetricAlignment(grid_size=4, alpha=0.02, n_iter_cold=10).cuda()
+    layer = MetricAlignment(GWSettings(alpha=0.02, n_iter_cold=10), grid_size=4).cuda()
     layer(D.cuda(), mu.cuda(), f.cuda(), shape_ids=["a"])
     assert layer.store._entries["a"].gamma.is_cuda
     layer.cpu()
@@ -120,29 +122,29 @@ def test_twin_shares_metric_store_and_stats():
 
 
 def test_cold_solve_differentiates_only_its_last_iterations():
-    """cold_grad='last' keeps n_iter + 1 couplings (it kept n_iter_cold + 1 before), and its
-    gradient equals that of n_iter warm iterations from the detached (n_iter_cold − n_iter)-th
-    iterate: the paper's warm-start gradient."""
+    """By default (n_iter_grad None) a cold solve keeps n_iter_warm + 1 couplings (it kept
+    n_iter_cold + 1 before), and its gradient equals that of n_iter_warm warm iterations from the
+    detached (n_iter_cold − n_iter_warm)-th iterate: the paper's warm-start gradient."""
     D, mu, f = cloud_problem(20, 6)
     n_iter, n_cold = 3, 12
-    layer = small_layer(n_iter=n_iter, n_iter_cold=n_cold)
+    layer = small_layer(n_iter_warm=n_iter, n_iter_cold=n_cold)
     img = layer(D, mu, f)
     assert len(saved_couplings(img)) == n_iter + 1
     (img**2).sum().backward()
     g_last = layer.metric.W.grad.clone()
 
-    full = small_layer(n_iter=n_iter, n_iter_cold=n_cold, cold_grad="all")
+    full = small_layer(n_iter_warm=n_iter, n_iter_cold=n_cold, n_iter_grad=n_cold)
     img_full = full(D, mu, f)
     assert len(saved_couplings(img_full)) == n_cold + 1
     assert torch.allclose(img, img_full, atol=SAME_SOLVE_ATOL)  # same forward
 
     # Reference: no-grad prefix, then a differentiated warm start.
-    ref = small_layer(n_iter=n_iter, n_iter_cold=n_cold)
+    ref = small_layer(n_iter_warm=n_iter, n_iter_cold=n_cold)
     D0 = ref.metric()
     mu0 = torch.full((16,), 1 / 16, dtype=torch.float64)
     with torch.no_grad():
-        pre = gw_solve(D0, D, mu0, mu, alpha=0.02, n_iter=n_cold - n_iter, **TIGHT)
-    sol = gw_solve(D0, D, mu0, mu, alpha=0.02, n_iter=n_iter, init=WarmStart(pre.gamma), **TIGHT)
+        pre = gw_solve(D0, D, mu0, mu, ref.settings, n_iter=n_cold - n_iter)
+    sol = gw_solve(D0, D, mu0, mu, ref.settings, n_iter=n_iter, init=WarmStart(pre.gamma))
     cells = torch.bmm(sol.gamma, mu[:, :, None] * f)
     (cells**2).sum().backward()
     assert g_last.abs().max() > 1e-6
@@ -151,13 +153,13 @@ def test_cold_solve_differentiates_only_its_last_iterations():
 
 def test_non_converged_solve_is_logged_and_counted(caplog):
     D, mu, f = cloud_problem(20, 7, torch.float32)
-    layer = MetricAlignment(grid_size=4, alpha=0.005, n_iter_cold=3, sinkhorn_max_iter=2)
+    layer = MetricAlignment(GWSettings(n_iter_cold=3, sinkhorn_max_iter=2), grid_size=4)
     with caplog.at_level(logging.WARNING, logger="gwcnn_repro.gw.layer"):
         layer(D, mu, f, shape_ids=["T42"])
     assert layer.stats["not_converged"] == 1
     assert any("T42" in r.getMessage() and "did not converge" in r.getMessage()
                for r in caplog.records)
-    ok = MetricAlignment(grid_size=4, alpha=0.05, n_iter_cold=3)
+    ok = MetricAlignment(GWSettings(alpha=0.05, n_iter_cold=3), grid_size=4)
     ok(D, mu, f, shape_ids=["T42"])
     assert ok.stats["not_converged"] == 0
 
@@ -192,7 +194,7 @@ def test_finite_differences_through_the_layer_on_a_real_mesh_from_a_warm_start(s
     D = torch.as_tensor(s.D)[None]
     mu = torch.as_tensor(s.mu)[None]
     f = torch.as_tensor((s.features - s.features.mean()) / s.features.std())[None]
-    layer = small_layer(grid_size=5, alpha=0.01, n_iter=5, n_iter_cold=40)
+    layer = small_layer(grid_size=5, alpha=0.01, n_iter_warm=5, n_iter_cold=40)
     with torch.no_grad():
         layer(D, mu, f, shape_ids=["real"])  # fill the store: the next calls are warm
     snapshot = layer.store.state_dict()
@@ -222,10 +224,10 @@ def test_finite_differences_through_the_layer_on_a_real_mesh_from_a_warm_start(s
 
 
 def test_cold_path_memory_shrinks_with_batch():
-    """cold_grad='last' on a batch keeps (n_iter+1)·B·M·N floats for the backward."""
+    """By default a cold batch keeps (n_iter_warm+1)·B·M·N floats for the backward."""
     D1, mu1, f1 = cloud_problem(16, 9)
     D2, mu2, f2 = cloud_problem(16, 10)
     D, mu, f = torch.cat([D1, D2]), torch.cat([mu1, mu2]), torch.cat([f1, f2])
-    layer = small_layer(n_iter=2, n_iter_cold=10)
+    layer = small_layer(n_iter_warm=2, n_iter_cold=10)
     kept = sum(t.numel() for t in saved_couplings(layer(D, mu, f)))
-    assert kept == 3 * 2 * 16 * 16  # "all" would keep 11 · 2 · 16 · 16
+    assert kept == 3 * 2 * 16 * 16  # n_iter_grad=10 would keep 11 · 2 · 16 · 16

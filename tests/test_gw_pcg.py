@@ -8,7 +8,7 @@ import pytest
 import torch
 from test_gw_solver import rand_measure, rand_metric
 
-from gwcnn_repro.gw import _implicit, gw_solve, make_grid_metric
+from gwcnn_repro.gw import GWSettings, _implicit, gw_solve, make_grid_metric
 from gwcnn_repro.gw._implicit import _pcg
 
 # float64: CG stops at 100·eps relative residual, so PCG and direct gradients agree to ~1e-12
@@ -22,20 +22,22 @@ FLOAT32_ERROR_FACTOR, FLOAT32_ERROR_FLOOR = 2.0, 1e-5
 
 @pytest.fixture(autouse=True)
 def pcg_on(monkeypatch):
-    """The path is off by default (_implicit.PCG_ENABLED); these tests switch it on."""
+    """The path is on by default (_implicit.PCG_ENABLED); these tests make sure of it."""
     monkeypatch.setattr(_implicit, "PCG_ENABLED", True)
 
 
-def test_pcg_is_off_by_default(monkeypatch):
+def test_pcg_is_on_by_default(monkeypatch):
     monkeypatch.undo()
-    assert _implicit.PCG_ENABLED is False
+    assert _implicit.PCG_ENABLED is True
 
 
-def grads(D0, D, mu0, mu, w, mask=None, **kw):
+def grads(D0, D, mu0, mu, w, mask=None, n_iter=None, n_iter_grad=None, **settings):
+    """Gradients in D0, D, mu; ``settings``: GWSettings fields (alpha, sinkhorn_tol, ...)."""
     D0 = D0.clone().requires_grad_()
     D = D.clone().requires_grad_()
     mu = mu.clone().requires_grad_()
-    sol = gw_solve(D0, D, mu0, mu, mask=mask, **kw)
+    sol = gw_solve(D0, D, mu0, mu, GWSettings(**settings), n_iter=n_iter,
+                   n_iter_grad=n_iter_grad, mask=mask)
     (sol.plan * w).sum().backward()
     return D0.grad, D.grad, mu.grad
 

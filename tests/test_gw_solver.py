@@ -8,8 +8,15 @@ import ot
 import pytest
 import torch
 
-from gwcnn_repro.errors import GWInputError
-from gwcnn_repro.gw import WarmStart, entropic_gw, gw_alg1_reference, gw_solve, make_grid_metric
+from gwcnn_repro.errors import GWInputError, SettingError
+from gwcnn_repro.gw import (
+    GWSettings,
+    WarmStart,
+    entropic_gw,
+    gw_alg1_reference,
+    gw_solve,
+    make_grid_metric,
+)
 
 # float64 projections converged to 1e-13 leave plan differences near 1e-10 after 30 outer
 # iterations (the iteration amplifies rounding by the sharpness 1/alpha); 1e-8 of the plan's
@@ -53,9 +60,8 @@ def test_matches_pot_with_eps_4alpha(alpha, M, N):
     Alg. 1's exp(D0 T D/alpha) with eta = 1 exactly when eps = 4 alpha."""
     D0, D = rand_metric(M, 2, 0), rand_metric(N, 3, 1)
     mu0, mu = rand_measure(M, 2), rand_measure(N, 3)
-    sol = gw_solve(
-        D0, D, mu0, mu, alpha=alpha, n_iter=30, sinkhorn_tol=1e-13, sinkhorn_max_iter=50_000
-    )
+    settings = GWSettings(alpha=alpha, sinkhorn_tol=1e-13, sinkhorn_max_iter=50_000)
+    sol = gw_solve(D0, D, mu0, mu, settings, n_iter=30)
     T = sol.coupling(mu0, mu).numpy()
     T_pot = ot.gromov.entropic_gromov_wasserstein(
         D0.numpy(),
@@ -77,7 +83,7 @@ def test_eps_alpha_is_a_different_problem():
     """Guard against the tempting mistake eps = alpha: it must NOT match."""
     D0, D = rand_metric(30, 2, 0), rand_metric(30, 3, 1)
     mu0, mu = uniform(30), uniform(30)
-    T = gw_solve(D0, D, mu0, mu, alpha=0.05, n_iter=20).coupling(mu0, mu).numpy()
+    T = gw_solve(D0, D, mu0, mu, GWSettings(alpha=0.05), n_iter=20).coupling(mu0, mu).numpy()
     T_pot = ot.gromov.entropic_gromov_wasserstein(
         D0.numpy(), D.numpy(), mu0.numpy(), mu.numpy(), epsilon=0.05, max_iter=20, tol=0.0
     )
@@ -90,17 +96,8 @@ def test_matches_alg1_reference(eta, alpha):
     M, N = 16, 11
     D0, D = rand_metric(M, 2, 4), rand_metric(N, 3, 5)
     mu0, mu = rand_measure(M, 6), rand_measure(N, 7)
-    g = gw_solve(
-        D0,
-        D,
-        mu0,
-        mu,
-        alpha=alpha,
-        n_iter=8,
-        eta=eta,
-        sinkhorn_tol=1e-14,
-        sinkhorn_max_iter=200_000,
-    ).gamma.numpy()
+    settings = GWSettings(alpha=alpha, eta=eta, sinkhorn_tol=1e-14, sinkhorn_max_iter=200_000)
+    g = gw_solve(D0, D, mu0, mu, settings, n_iter=8).gamma.numpy()
     ref = gw_alg1_reference(D0.numpy(), D.numpy(), mu0.numpy(), mu.numpy(), alpha, 8, eta)
     assert np.isfinite(g).all()
     assert np.abs(g - ref).max() <= REF_RTOL * max(1.0, ref.max())
@@ -114,7 +111,7 @@ def test_marginals(dtype, tol):
     D0, D = rand_metric(M, 2, 0, dtype), rand_metric(N, 3, 1, dtype)
     mu0, mu = uniform(M, dtype), rand_measure(N, 2, dtype)
     sinkhorn_tol = 1e-12 if dtype == torch.float64 else 1e-6
-    sol = gw_solve(D0, D, mu0, mu, alpha=0.01, n_iter=10, sinkhorn_tol=sinkhorn_tol)
+    sol = gw_solve(D0, D, mu0, mu, GWSettings(alpha=0.01, sinkhorn_tol=sinkhorn_tol), n_iter=10)
     assert sol.converged
     check_marginals(sol.gamma, mu0, mu, tol)
     assert (sol.gamma >= 0).all()
@@ -127,7 +124,7 @@ def test_float32_small_alpha_is_finite(alpha):
     D0 = make_grid_metric(16, "distorted")
     D = rand_metric(N, 3, 3, torch.float32)
     mu0, mu = uniform(M, torch.float32), uniform(N, torch.float32)
-    sol = gw_solve(D0, D, mu0, mu, alpha=alpha, n_iter=20)
+    sol = gw_solve(D0, D, mu0, mu, GWSettings(alpha=alpha), n_iter=20)
     assert torch.isfinite(sol.gamma).all()
     assert sol.converged
     check_marginals(sol.gamma, mu0, mu, MARGINAL_TOL_F32)
@@ -144,7 +141,8 @@ def test_isometric_copy_gives_permutation():
     # Sinkhorn converges slowly on a 20-point problem this sharp (inherent: the log-domain
     # reference is as slow); capping the inner iterations keeps the test at a few seconds and
     # the warm-started potentials carry the progress from one outer iteration to the next.
-    gamma = gw_solve(D0, D, mu, mu, alpha=0.001, n_iter=60, sinkhorn_max_iter=500).gamma
+    settings = GWSettings(alpha=0.001, sinkhorn_max_iter=500)
+    gamma = gw_solve(D0, D, mu, mu, settings, n_iter=60).gamma
     T = gamma / n / n
     assert torch.equal(T.argmax(dim=0), perm)
     # Entropy keeps the map soft, but each point sends far more than the uniform share 1/n to
@@ -168,7 +166,8 @@ def test_ties_in_grid_metric():
     mu0, mu = uniform(25), rand_measure(20, 1)
     T = (
         gw_solve(
-            D0, D, mu0, mu, alpha=0.02, n_iter=15, sinkhorn_tol=1e-13, sinkhorn_max_iter=50_000
+            D0, D, mu0, mu, GWSettings(alpha=0.02, sinkhorn_tol=1e-13, sinkhorn_max_iter=50_000),
+            n_iter=15,
         )
         .coupling(mu0, mu)
         .numpy()
@@ -191,6 +190,7 @@ def test_batched_equals_per_shape_with_padding():
     M = 36
     D0 = make_grid_metric(6, "distorted", dtype=torch.float64)
     sizes = [20, 14, 9]
+    settings = GWSettings(alpha=0.01, sinkhorn_tol=1e-12)
     Nmax = max(sizes)
     D = torch.zeros(3, Nmax, Nmax, dtype=torch.float64)
     mu = torch.zeros(3, Nmax, dtype=torch.float64)
@@ -200,10 +200,10 @@ def test_batched_equals_per_shape_with_padding():
         Di, mui = rand_metric(n, 3, 20 + i), rand_measure(n, 30 + i)
         D[i, :n, :n], mu[i, :n], mask[i, :n] = Di, mui, True
         singles.append(
-            gw_solve(D0, Di, uniform(M), mui, alpha=0.01, n_iter=10, sinkhorn_tol=1e-12).gamma
+            gw_solve(D0, Di, uniform(M), mui, settings, n_iter=10).gamma
         )
     D[2, 9:, :] = 7.0  # junk in the padding must not leak into the map
-    sol = gw_solve(D0, D, uniform(M), mu, alpha=0.01, n_iter=10, mask=mask, sinkhorn_tol=1e-12)
+    sol = gw_solve(D0, D, uniform(M), mu, settings, n_iter=10, mask=mask)
     for i, n in enumerate(sizes):
         assert torch.allclose(sol.gamma[i, :, :n], singles[i], atol=1e-9, rtol=1e-7)
         assert (sol.gamma[i, :, n:] == 0).all()
@@ -213,7 +213,7 @@ def test_batched_equals_per_shape_with_padding():
 def test_dtype_and_device_preserved(dtype):
     D0 = make_grid_metric(4, dtype=dtype)
     D = rand_metric(10, 3, 0, dtype)
-    sol = gw_solve(D0, D, uniform(16, dtype), uniform(10, dtype), n_iter=3, alpha=0.05)
+    sol = gw_solve(D0, D, uniform(16, dtype), uniform(10, dtype), GWSettings(alpha=0.05), n_iter=3)
     assert sol.gamma.dtype == dtype and sol.gamma.device == D.device
     assert sol.gamma.shape == (16, 10)
 
@@ -233,19 +233,20 @@ def test_warm_start_continues_iteration():
     """5 iterations warm-started from 10 equal 15 from scratch (eta = 1 needs only Gamma)."""
     D0, D = rand_metric(30, 2, 0), rand_metric(25, 3, 1)
     mu0, mu = uniform(30), rand_measure(25, 2)
-    kw = dict(alpha=0.02, sinkhorn_tol=1e-13, sinkhorn_max_iter=50_000)
-    first = gw_solve(D0, D, mu0, mu, n_iter=10, **kw)
-    cont = gw_solve(D0, D, mu0, mu, n_iter=5, init=first.warm_start(), **kw)
-    full = gw_solve(D0, D, mu0, mu, n_iter=15, **kw)
+    settings = GWSettings(alpha=0.02, sinkhorn_tol=1e-13, sinkhorn_max_iter=50_000)
+    first = gw_solve(D0, D, mu0, mu, settings, n_iter=10)
+    cont = gw_solve(D0, D, mu0, mu, settings, n_iter=5, init=first.warm_start())
+    full = gw_solve(D0, D, mu0, mu, settings, n_iter=15)
     assert torch.allclose(cont.gamma, full.gamma, atol=1e-8)
     # The warm potentials make the first projection of the continuation cheaper than cold.
-    cold_first = gw_solve(D0, D, mu0, mu, n_iter=5, init=WarmStart(first.gamma), **kw)
+    cold_first = gw_solve(D0, D, mu0, mu, settings, n_iter=5, init=WarmStart(first.gamma))
     assert cont.inner_iters[0] < cold_first.inner_iters[0]
 
 
 def test_diagnostics_report_nonconvergence():
     D0, D = rand_metric(30, 2, 0), rand_metric(25, 3, 1)
-    sol = gw_solve(D0, D, uniform(30), uniform(25), alpha=0.001, n_iter=2, sinkhorn_max_iter=2)
+    settings = GWSettings(alpha=0.001, sinkhorn_max_iter=2)
+    sol = gw_solve(D0, D, uniform(30), uniform(25), settings, n_iter=2)
     assert not sol.converged
     assert sol.inner_iters == (2, 2)
     assert float(sol.marginal_error) > 1e-6
@@ -260,9 +261,9 @@ def test_diagnostics_report_nonconvergence():
         (lambda a: a.update(mu0=-a["mu0"]), "mu0 must be positive"),
         (lambda a: a.update(D=a["D"].clone().fill_(float("nan"))), "NaN"),
         (lambda a: a.update(D=a["D"].float()), "share one dtype"),
-        (lambda a: a.update(alpha=0.0), "alpha must be positive"),
-        (lambda a: a.update(eta=1.5), "eta must be in"),
-        (lambda a: a.update(n_iter=0), "n_iter"),
+        (lambda a: a.update(n_iter=0), "n_iter must be"),
+        (lambda a: a.update(n_iter=3, n_iter_grad=4), "n_iter_grad must be"),
+        (lambda a: a.update(settings={"alpha": 0.01}), "settings must be a GWSettings"),
         (lambda a: a.update(backward="magic"), "backward must be"),
         (lambda a: a.update(D=a["D"].long()), "floating point"),
     ],
@@ -273,3 +274,25 @@ def test_bad_inputs_raise_value_errors(change, message):
     with pytest.raises(GWInputError, match=message) as info:
         gw_solve(**args)
     assert isinstance(info.value, ValueError)
+
+
+@pytest.mark.parametrize(
+    "field,value", [("alpha", 0.0), ("eta", 1.5), ("n_iter_cold", 0), ("sinkhorn_tol", 2.0)]
+)
+def test_bad_settings_name_the_field(field, value):
+    """Solver settings are checked once, where they are made (GWSettings), naming the field."""
+    with pytest.raises(SettingError, match=f"solver.{field}={value!r}") as info:
+        GWSettings(**{field: value})
+    assert isinstance(info.value, ValueError)
+
+
+def test_defaults_come_from_the_settings():
+    """gw_solve(settings=None) is GWSettings(): n_iter from n_iter_cold, alpha 0.005."""
+    D0, D = rand_metric(12, 2, 0, torch.float32), rand_metric(9, 3, 1, torch.float32)
+    mu0, mu = uniform(12, torch.float32), uniform(9, torch.float32)
+    default = gw_solve(D0, D, mu0, mu)
+    explicit = gw_solve(D0, D, mu0, mu, GWSettings(), n_iter=GWSettings().n_iter_cold)
+    assert default.n_outer == 50 and default.n_grad == 50
+    assert torch.equal(default.plan, explicit.plan)
+    short = gw_solve(D0, D, mu0, mu, GWSettings(n_iter_cold=7))
+    assert short.n_outer == 7

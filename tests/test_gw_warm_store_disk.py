@@ -25,7 +25,7 @@ def test_disk_entries_equal_memory_entries(tmp_path, dtype):
     for sid in ("a", "b"):
         m, d = mem.lookup(sid, "fp-" + sid, 7), disk.lookup(sid, "fp-" + sid, 7)
         assert d.gamma.dtype == dtype and d.gamma.shape == (16, 7)
-        assert torch.equal(m.gamma, d.gamma) and torch.equal(m.G, d.G)
+        assert torch.equal(m.gamma, d.gamma) and torch.equal(m.potentials, d.potentials)
     assert disk.lookup("a", "other", 7) is None and disk.is_stale("a", "other")
     with pytest.raises(GWInputError, match="points"):
         disk.lookup("a", "fp-a", 8)

@@ -133,3 +133,22 @@ def test_smoke_job_logs_to_mlflow_server_on_postgres(postgres, tmp_path):
         row = conn.execute("SELECT status FROM runs WHERE run_uuid = %s",
                            (run.info.run_id,)).fetchone()
     assert row == ("FINISHED",)
+
+
+def test_simultaneous_claims_on_postgres_give_one_run(postgres):
+    """The server-store claim (gwcnn_repro/tracking/claim.py: a claim tag read back, the
+    earliest live one winning) on a real PostgreSQL store: four processes claiming one cell x
+    seed at the same instant leave one run, the others report it running."""
+    from mlflow import MlflowClient
+    from test_checkpoint import _race
+
+    from gwcnn_repro.tracking import ensure_store
+
+    uri = postgres["uri"]
+    exp = ensure_store(uri, "gwcnn")  # the schema and experiment first, as the sweep callback
+    claims = _race(uri, exp, server=True)
+    assert sorted(s for s, _ in claims) == ["run", "running", "running", "running"]
+    winner = next(r for s, r in claims if s == "run")
+    assert {r for s, r in claims if s == "running"} == {winner}
+    runs = MlflowClient(uri).search_runs([exp], "tags.config_hash = 'hh'")
+    assert [r.info.run_id for r in runs] == [winner]

@@ -74,7 +74,7 @@ def smoke(tmp_path_factory, cache):
     assert p.returncode == 0, p.stdout[-4000:]
     print(f"smoke paper sweep: {seconds:.1f} s")
     return {"work": work, "uri": f"sqlite:///{work / 'mlflow.db'}", "out": p.stdout,
-            "seconds": seconds}
+            "seconds": seconds, "cache": cache}
 
 
 def test_smoke_sweep_logs_every_cell_and_seed_once(smoke):
@@ -135,15 +135,25 @@ def test_a_learned_cell_logs_params_metrics_curves_and_artifacts(smoke):
     assert "gw_initial_s" in m or m["maps_cached"] == m["n_train"] + m["n_test"]
     assert any("gw_initial_s" in r.data.metrics for r in _children(smoke["uri"]))
     client = MlflowClient(smoke["uri"])
-    steps = [h.step for h in client.get_metric_history(run.info.run_id, "siamese_val_loss_cold")]
-    assert steps == [0, 1, 2]  # the initial D0, then 2 smoke epochs
-    assert len(client.get_metric_history(run.info.run_id, "classifier_loss")) == 20
+    steps = [h.step for h in client.get_metric_history(run.info.run_id, "val/siamese_loss_cold")]
+    assert sorted(steps) == [0, 1, 2]  # the initial D0, then 2 smoke epochs
+    assert len(client.get_metric_history(run.info.run_id, "train/siamese_loss_warm")) == 2
+    for key in ("train/classifier_loss", "train/classifier_accuracy"):
+        assert sorted(m.step for m in client.get_metric_history(run.info.run_id, key)) == \
+            list(range(1, 21))
+    # logged live, as each epoch ended: the first Siamese epoch well before the last classifier
+    first = client.get_metric_history(run.info.run_id, "val/siamese_loss_cold")
+    last = client.get_metric_history(run.info.run_id, "train/classifier_loss")
+    assert min(m.timestamp for m in first) < max(m.timestamp for m in last)
     root = Path(client.download_artifacts(run.info.run_id, "", str(smoke["work"] / "dl")))
     for rel in ("config.yaml", "confusion.json", "metrics.json", "plots/tsne_learned.png",
                 "plots/tsne_grid.png", "plots/mapped_images.png", "plots/confusion.png",
-                "model/learned_D0.pt", "hydra/overrides.yaml"):
+                "model/learned_D0.pt", "hydra/overrides.yaml", "logs/gwcnn-run.log"):
         assert (root / rel).stat().st_size > 50, rel
     assert "n_points: 50" in (root / "config.yaml").read_text()
+    assert "classifier: epoch 20 of 20," in (root / "logs/gwcnn-run.log").read_text()
+    assert not (smoke["cache"] / "checkpoints").exists() or not any(
+        (smoke["cache"] / "checkpoints").iterdir())  # removed when the runs FINISHED
 
 
 def test_report_has_the_papers_values_and_ours(smoke):
@@ -198,7 +208,8 @@ def test_single_configuration_without_multirun(smoke, cache):
 
 def test_resume_after_sigkill_redoes_only_the_killed_job(tmp_path, cache):
     """Kill a sequential sweep while its second job runs; the rerun keeps the finished run,
-    marks the killed one KILLED and runs the rest: one FINISHED run per cell x seed."""
+    resumes the killed one where it has a checkpoint (the same run, FINISHED) or else marks it
+    KILLED and redoes it, and runs the rest: one FINISHED run per cell x seed."""
     from mlflow import MlflowClient
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
@@ -238,14 +249,20 @@ def test_resume_after_sigkill_redoes_only_the_killed_job(tmp_path, cache):
     after = {r.info.run_id: r for r in _children(uri)}
     client = MlflowClient(uri)
     for i in finished:  # kept, not redone
-        assert after[i].info.status == "FINISHED"
+        assert after[i].info.status == "FINISHED" and "resume_count" not in after[i].data.tags
+    resumed = set()
     for i in running:
-        assert after[i].info.status == "KILLED"
-        assert client.get_run(i).data.tags.get("killed_by")
+        tags = client.get_run(i).data.tags
+        if after[i].info.status == "FINISHED":  # it had a checkpoint: the same run went on
+            assert tags["resume_count"] == "1" and tags["resumed_from"]
+            resumed.add(i)
+        else:
+            assert after[i].info.status == "KILLED" and tags.get("killed_by")
     done = [r for r in after.values() if r.info.status == "FINISHED"]
     hashes = [r.data.tags["config_hash"] for r in done]
     assert len(hashes) == len(set(hashes)) == 3  # table2's 3 cells x 1 seed, no duplicate
     new = [r for r in done if r.info.run_id not in before]
     assert all(r.info.start_time >= killed_at - 1000 for r in new)
-    assert len(new) == 3 - len(finished)
+    assert len(new) == 3 - len(finished) - len(resumed)
+    print(f"killed: {len(running)}, resumed from a checkpoint: {len(resumed)}")
     assert len(_parents(uri)) == 1  # the table 2 parent, reused by the rerun

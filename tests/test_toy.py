@@ -6,14 +6,15 @@ import numpy as np
 
 from gwcnn_repro.data import make_synthetic_shape
 from gwcnn_repro.geometry import prepare_shape
+from gwcnn_repro.gw import GWSettings
 from gwcnn_repro.toy import plot_toy, run_toy_experiment
 
 
 def test_learning_d0_improves_consistency(tmp_path):
     a = prepare_shape(make_synthetic_shape("biped", seed=0), n_points=120, features=("wks",))
     b = prepare_shape(make_synthetic_shape("tripod", seed=1), n_points=120, features=("wks",))
-    r = run_toy_experiment(a, b, grid_size=8, steps=12, lr=0.05, n_iter=3, n_iter_cold=30,
-                           cold_every=4, progress=False)
+    r = run_toy_experiment(a, b, grid_size=8, settings=GWSettings(n_iter_warm=3, n_iter_cold=30),
+                           steps=12, lr=0.05, cold_every=4, progress=False)
     assert np.isfinite(r.losses).all()
     # The kept D0 is the one with the smallest cold loss among the checks (step 0 included),
     # and the final cold evaluation reproduces it.

@@ -1,34 +1,60 @@
-"""``gwcnn-bench``: speed figures, measured in one run, ours against POT on the same problem.
+"""``gwcnn-bench gw``: speed of the GW layer per form of the metrics, against POT, in one run.
 
 ``gwcnn-bench gw`` solves the paper's problem (N ≈ 1000 shape points, a 32×32 distorted grid,
-alpha = 0.005) with our solver and with POT's ``entropic_gromov_wasserstein`` at eps = 4·alpha
-(the same iteration, see ``gwcnn_repro.gw._solver``), on the numpy and torch backends, and
-prints forward and backward times next to the GEMM-bound estimate (I products D0·T·D).
+alpha = 0.005) with our solver with D and D0 dense, with D factored (D ≈ U·diag(s)·Uᵀ, rank
+``--d-rank``), and with both factored (D0's rank ``--d0-rank``), and with POT's
+``entropic_gromov_wasserstein`` at eps = 4·alpha (the same iteration, see
+``gwcnn_repro.gw._solver``) on the numpy and torch backends. Per form: one product D0·T·D, a
+cold ``--cold-iters`` forward, a warm ``--warm-iters`` forward (from the cold map), a warm step
+(forward and backward in D0), the Sinkhorn iterations, and the map's relative error against
+the exact solve (dense, float64, converged projections); then the ratios to POT's best time.
+
+``gwcnn-bench gw --accuracy 20`` instead measures, on 20 real SHREC'11 shapes, how far the
+factored maps (rank auto / 32 / 64 / 128, float64) are from the exact one, and writes
+``reports/gw_lowrank_accuracy.md`` (or ``--report``).
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
+import os
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from gwcnn_repro.gw import gw_solve, make_grid_metric
-from gwcnn_repro.gw._solver import saved_couplings
+from gwcnn_repro.gw import (
+    GWSettings,
+    LowRankMetric,
+    factor_grid_metric,
+    factor_metric,
+    gw_solve,
+    make_grid_metric,
+)
 from gwcnn_repro.provenance import provenance_block
+
+#: Sinkhorn tolerance of the exact reference solve: float64, far below the benchmark's 1e-6.
+EXACT_SINKHORN_TOL = 1e-10
 
 
 @dataclass
-class Row:
-    what: str
-    seconds: float
+class FormRow:
+    """The figures of one form of the metrics (or of POT)."""
+
+    form: str
+    product: float | None = None
+    cold: float | None = None
+    warm: float | None = None
+    step: float | None = None
+    inner: str = ""
+    gamma_error: str = ""
     note: str = ""
+    extra: dict = field(default_factory=dict)
 
 
 def _sync(device: torch.device) -> None:
@@ -47,6 +73,14 @@ def best_time(fn: Callable[[], object], repeats: int, device: torch.device) -> f
         _sync(device)
         best = min(best, time.perf_counter() - t0)
     return best
+
+
+def load_average() -> str:
+    """The 1, 5 and 15 minute load averages (other jobs share this machine)."""
+    try:
+        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    except OSError:  # pragma: no cover - not Linux
+        return " ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 def _shape_problem(args) -> tuple[np.ndarray, np.ndarray, str]:
@@ -68,125 +102,60 @@ def _shape_problem(args) -> tuple[np.ndarray, np.ndarray, str]:
     return D / D.max(), np.full(args.n, 1.0 / args.n), f"random ellipsoid cloud, n={args.n}"
 
 
-def bench_gw(args) -> str:
-    device = torch.device(args.device)
-    dtype = getattr(torch, args.dtype)
-    D_np, mu_np, label = _shape_problem(args)
-    D0 = make_grid_metric(args.grid, "distorted", dtype=dtype, device=device)
-    M, N = D0.shape[0], D_np.shape[0]
-    D = torch.as_tensor(D_np, dtype=dtype, device=device)
-    mu = torch.as_tensor(mu_np, dtype=dtype, device=device)
-    mu0 = torch.full((M,), 1.0 / M, dtype=dtype, device=device)
-    kw = dict(alpha=args.alpha)
-    rows: list[Row] = []
-    r = args.repeats
-
-    T = (mu0[:, None] * mu[None, :])[None]
-    gemm = best_time(lambda: torch.matmul(torch.matmul(D0, T), D), max(r, 5), device)
-    rows.append(Row("one product D0·T·D (GEMM bound per iteration)", gemm))
-
-    results: dict[str, float] = {}
-    for iters in args.iters:
-        fwd = best_time(lambda it=iters: gw_solve(D0, D, mu0, mu, n_iter=it, **kw), r, device)
-        sol = gw_solve(D0, D, mu0, mu, n_iter=iters, **kw)
-        results[f"ours_{iters}"] = fwd
-        rows.append(
-            Row(
-                f"ours forward, {iters} it, cold",
-                fwd,
-                f"GEMM bound {iters * gemm:.3f}s; Sinkhorn its {sum(sol.inner_iters)}; "
-                f"marginal err {float(sol.marginal_error):.1e}",
-            )
-        )
-        D0g = D0.clone().requires_grad_()
-        W = torch.randn(M, N, generator=torch.Generator().manual_seed(0)).to(device, dtype)
-
-        def fwd_bwd(it=iters, D0g=D0g, W=W):
-            t0 = time.perf_counter()
-            g = gw_solve(D0g, D, mu0, mu, n_iter=it, **kw).gamma
-            _sync(device)
-            t1 = time.perf_counter()
-            (g * W).sum().backward()
-            _sync(device)
-            D0g.grad = None
-            return t1 - t0, time.perf_counter() - t1
-
-        times = [fwd_bwd() for _ in range(r)]
-        fwd_g, bwd = min(t[0] for t in times), min(t[1] for t in times)
-        results[f"ours_bwd_{iters}"] = bwd
-        rows.append(Row(f"ours forward with grad (keeps T^0..T^I), {iters} it", fwd_g))
-        rows.append(
-            Row(
-                f"ours backward (implicit), {iters} it",
-                bwd,
-                f"{bwd / fwd:.2f}x forward, {bwd / fwd_g:.2f}x forward with grad",
-            )
-        )
-        if iters > args.grad_iters:
-            rows += _bench_cold_grad(D0, D, mu0, mu, iters, args, device, W)
-        if args.pot:
-            rows += _bench_pot(D0, D, mu0, mu, iters, args, sol.coupling(mu0, mu), results)
-
-    # Warm start: 5 outer iterations from a converged map (paper §3.2, 0.2 s in 2017).
-    warm = gw_solve(D0, D, mu0, mu, n_iter=max(args.iters), **kw).warm_start()
-    t = best_time(lambda: gw_solve(D0, D, mu0, mu, n_iter=5, init=warm, **kw), r, device)
-    rows.append(Row("ours forward, 5 it, warm (from previous map)", t))
-
-    if args.batch > 1:
-        rows += _bench_batch(D0, D, mu0, mu, args, device, dtype)
-
-    lines = [
-        f"Problem: {label}; grid {args.grid}x{args.grid} distorted (M={M}); alpha={args.alpha};"
-        f" {args.dtype} on {device}; best of {r}",
-        "",
-        "| what | seconds | note |",
-        "|---|---:|---|",
-    ]
-    lines += [f"| {row.what} | {row.seconds:.4f} | {row.note} |" for row in rows]
-    for iters in args.iters:
-        pots = [v for k, v in results.items() if k.startswith("pot_") and k.endswith(f"_{iters}")]
-        if pots:
-            ratio = results[f"ours_{iters}"] / min(pots)
-            lines.append(f"\nForward, {iters} it: ours / POT best = {ratio:.3f}")
-    return "\n".join(lines)
+def _rank(value: str) -> int | str:
+    return value if value == "auto" else int(value)
 
 
-def _kept_bytes(t: torch.Tensor) -> int:
-    """Bytes of the couplings the GW node keeps for its backward (found in t's graph)."""
-    return sum(x.numel() * x.element_size() for x in saved_couplings(t))
+def _rel_error(x: torch.Tensor, ref: torch.Tensor) -> float:
+    return float((x.double() - ref).norm() / ref.norm())
 
 
-def _bench_cold_grad(D0, D, mu0, mu, iters, args, device, W) -> list[Row]:
-    """A cold solve differentiated through all its iterations (before issue 6) or through the
-    last ``--grad-iters`` only (after; what ``MetricAlignment`` does by default)."""
-    rows = []
-    for label, n_grad in (("all (before)", None), (f"last {args.grad_iters} (after)",
-                                                   args.grad_iters)):
-        D0g = D0.clone().requires_grad_()
-        best_f = best_b = float("inf")
-        kept = 0
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            g = gw_solve(D0g, D, mu0, mu, n_iter=iters, n_iter_grad=n_grad, alpha=args.alpha)
-            _sync(device)
-            t1 = time.perf_counter()
-            kept = _kept_bytes(g.plan)
-            (g.gamma * W).sum().backward()
-            _sync(device)
-            best_f, best_b = min(best_f, t1 - t0), min(best_b, time.perf_counter() - t1)
-            D0g.grad = None
-
-        # The couplings kept for the backward are the memory that grows with the iterations
-        # (process RSS is no measure here: the allocator keeps freed blocks from earlier rows).
-        U = D0.shape[0] * D.shape[-1] * D.element_size()
-        rows.append(Row(f"cold {iters} it, differentiate {label}: forward with grad", best_f,
-                        f"keeps {kept / 2**20:.1f} MiB of couplings = {kept / U:.0f} U "
-                        f"(U = M·N·{D.element_size()} B per shape)"))
-        rows.append(Row(f"cold {iters} it, differentiate {label}: backward", best_b))
-    return rows
+# -- the speed table ---------------------------------------------------------------------
 
 
-def _bench_pot(D0, D, mu0, mu, iters, args, T_ours, results) -> list[Row]:
+def _time_form(name, D0x, Dx, mu0, mu, args, settings, device, W, exact) -> FormRow:
+    """Cold, warm and warm-step times of one form; Γ's error against ``exact``."""
+    r, ci, wi = args.repeats, args.cold_iters, args.warm_iters
+    row = FormRow(name)
+    T = (mu0[:, None] * mu[None, :])[None]  # (1,M,N) the product coupling
+    row.product = _product_time(D0x, Dx, T, settings, r, device)
+    row.cold = best_time(lambda: gw_solve(D0x, Dx, mu0, mu, settings, n_iter=ci), r, device)
+    cold = gw_solve(D0x, Dx, mu0, mu, settings, n_iter=ci)
+    init = cold.warm_start()
+    row.warm = best_time(
+        lambda: gw_solve(D0x, Dx, mu0, mu, settings, n_iter=wi, init=init), r, device
+    )
+    warm = gw_solve(D0x, Dx, mu0, mu, settings, n_iter=wi, init=init)
+    row.inner = f"{sum(cold.inner_iters)} / {sum(warm.inner_iters)}"
+    row.gamma_error = f"{_rel_error(cold.gamma, exact):.1e}"
+    if not isinstance(D0x, LowRankMetric):  # a factored D0 is a fixed grid: no gradient
+
+        def step() -> None:
+            D0g = D0x.detach().clone().requires_grad_()
+            sol = gw_solve(D0g, Dx, mu0, mu, settings, n_iter=wi, init=init)
+            (sol.plan * W).sum().backward()
+
+        row.step = best_time(step, r, device)
+    return row
+
+
+def _product_time(D0x, Dx, T, settings, repeats, device) -> float:
+    """One outer iteration's product D0·T·D in the form the solver uses."""
+    from gwcnn_repro.gw._products import GWProducts
+
+    D0d, F0 = (None, D0x) if isinstance(D0x, LowRankMetric) else (D0x, None)
+    if isinstance(Dx, LowRankMetric):
+        Dd, F = None, LowRankMetric(Dx.U[None], Dx.s[None])
+    else:
+        Dd, F = Dx[None], None
+    prod = GWProducts(D0d, F0, Dd, F, settings.eta / settings.alpha)
+    prod.prepare(T)
+    out = torch.empty_like(T)
+    return best_time(lambda: prod.kernel_into(T, None, out), max(repeats, 5), device)
+
+
+def _pot_rows(D0, D, mu0, mu, args) -> list[FormRow]:
+    """POT's entropic GW at eps = 4·alpha, cold (POT has no warm start), on two backends."""
     import ot
 
     rows = []
@@ -198,101 +167,245 @@ def _bench_pot(D0, D, mu0, mu, iters, args, T_ours, results) -> list[Row]:
     for name, conv in variants:
         C1, C2, p, q = map(conv, (D0, D, mu0, mu))
         for stop in (1e-9, 1e-6):  # POT's default inner tolerance, and one as loose as ours
+            row = FormRow(f"POT {name}, stopThr {stop:g}")
 
-            def run(C1=C1, C2=C2, p=p, q=q, stop=stop):
+            def run(iters, C1=C1, C2=C2, p=p, q=q, stop=stop):
                 with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
                     warnings.simplefilter("ignore")
                     return ot.gromov.entropic_gromov_wasserstein(
-                        C1,
-                        C2,
-                        p,
-                        q,
-                        loss_fun="square_loss",
-                        epsilon=eps,
-                        max_iter=iters,
-                        tol=0.0,
-                        solver="PGD",
-                        stopThr=stop,
+                        C1, C2, p, q, loss_fun="square_loss", epsilon=eps, max_iter=iters,
+                        tol=0.0, solver="PGD", stopThr=stop,
                     )
 
-            t = best_time(run, max(1, args.pot_repeats), torch.device("cpu"))
-            T_pot = np.asarray(run().cpu() if torch.is_tensor(C1) else run(), dtype=np.float64)
-            diff = np.abs(T_ours.detach().cpu().double().numpy() - T_pot).max() / T_pot.max()
-            key = f"pot_{name}_{stop:g}_{iters}"
-            results[key] = t
-            rows.append(
-                Row(
-                    f"POT {name}, stopThr {stop:g}, {iters} it",
-                    t,
-                    f"max|T_ours−T_POT|/max T = {diff:.1e}; "
-                    f"marginal err {_marginal_error(T_pot, p, q):.1e}",
-                )
-            )
+            cpu = torch.device("cpu")
+            row.cold = best_time(lambda r=run: r(args.cold_iters), args.pot_repeats, cpu)
+            row.warm = best_time(lambda r=run: r(args.warm_iters), args.pot_repeats, cpu)
+            T = run(args.cold_iters)
+            row.extra["plan"] = np.asarray(T.cpu() if torch.is_tensor(T) else T, np.float64)
+            rows.append(row)
     return rows
 
 
-def _marginal_error(T: np.ndarray, p, q) -> float:
-    """Relative L1 error of the worse of the two marginals of any plan (ours: the rows; POT ends
-    on a row update, so for it: the columns)."""
-    p, q = (np.asarray(x.cpu() if torch.is_tensor(x) else x, dtype=np.float64) for x in (p, q))
-    row = np.abs(T.sum(axis=1) - p).sum() / p.sum()
-    col = np.abs(T.sum(axis=0) - q).sum() / q.sum()
-    return float(max(row, col))
+def _pot_agreement(rows: list[FormRow], T_ours: np.ndarray) -> None:
+    for row in rows:
+        T_pot = row.extra.pop("plan")
+        diff = np.abs(T_ours - T_pot).max() / T_pot.max()
+        row.note = f"max|T_ours−T_POT|/max T = {diff:.1e} (cold); warm column: POT cold"
 
 
-def _bench_batch(D0, D, mu0, mu, args, device, dtype) -> list[Row]:
-    """B copies of the shape with small symmetric noise, so every map differs."""
+def bench_gw(args) -> str:
+    device = torch.device(args.device)
+    dtype = getattr(torch, args.dtype)
+    load_before = load_average()
+    D_np, mu_np, label = _shape_problem(args)
+    D0 = make_grid_metric(args.grid, "distorted", dtype=dtype, device=device)
+    M, N = D0.shape[0], D_np.shape[0]
+    D = torch.as_tensor(D_np, dtype=dtype, device=device)
+    mu = torch.as_tensor(mu_np, dtype=dtype, device=device)
+    mu0 = torch.full((M,), 1.0 / M, dtype=dtype, device=device)
+    settings = GWSettings(alpha=args.alpha)
+    W = torch.randn(M, N, generator=torch.Generator().manual_seed(0)).to(device, dtype)
+    F = factor_metric(D, rank=args.d_rank, tol=args.d_tol)
+    F0 = factor_grid_metric(D0, rank=args.d0_rank, tol=args.d_tol)
+    d_err = float((F.dense() - D).norm() / D.norm())
+    d0_err = float((F0.dense() - D0).norm() / D0.norm())
+    exact = _exact_gamma(D0, D, mu0, mu, args)
+
+    rows = [
+        _time_form("dense", D0, D, mu0, mu, args, settings, device, W, exact),
+        _time_form(f"factored D (r={F.rank})", D0, F, mu0, mu, args, settings, device, W,
+                   exact),
+        _time_form(f"factored D and D0 (r={F.rank}, q={F0.rank})", F0, F, mu0, mu, args,
+                   settings, device, W, exact),
+    ]
+    if args.pot:
+        pot = _pot_rows(D0, D, mu0, mu, args)
+        T_ours = gw_solve(D0, D, mu0, mu, settings, n_iter=args.cold_iters).coupling(mu0, mu)
+        _pot_agreement(pot, T_ours.detach().cpu().double().numpy())
+        rows += pot
+    batch = _bench_batch(D0, F, mu0, mu, args, settings, device) if args.batch > 1 else []
+    head = [
+        f"Problem: {label}; grid {args.grid}x{args.grid} distorted (M={M}); alpha={args.alpha};"
+        f" {args.dtype} on {device} ({torch.get_num_threads()} threads); best of {args.repeats}"
+        f" (POT: {args.pot_repeats})",
+        f"Load average (1, 5, 15 min) before: {load_before}; after: {load_average()}",
+        f"Ranks: D r={F.rank} ({args.d_rank}, D rel. Frobenius error {d_err:.1e}); "
+        f"D0 q={F0.rank} ({args.d0_rank}, D0 rel. error {d0_err:.1e}); tol {args.d_tol:g}",
+        f"Γ error: ‖Γ − Γ_exact‖_F / ‖Γ_exact‖_F after {args.cold_iters} cold iterations, "
+        f"Γ_exact dense float64 at Sinkhorn tolerance {EXACT_SINKHORN_TOL:g}",
+        "",
+    ]
+    return "\n".join(head + _table(rows, args) + _ratios(rows, args) + batch)
+
+
+def _exact_gamma(D0, D, mu0, mu, args) -> torch.Tensor:
+    exact = GWSettings(alpha=args.alpha, sinkhorn_tol=EXACT_SINKHORN_TOL, sinkhorn_max_iter=50_000)
+    with torch.no_grad():
+        sol = gw_solve(D0.double(), D.double(), mu0.double(), mu.double(), exact,
+                       n_iter=args.cold_iters)
+    return sol.gamma
+
+
+def _fmt(x: float | None) -> str:
+    return "—" if x is None else f"{x:.4f}"
+
+
+def _table(rows: list[FormRow], args) -> list[str]:
+    ci, wi = args.cold_iters, args.warm_iters
+    lines = [
+        f"| form | one product D0·T·D (s) | forward, {ci} it, cold (s) | forward, {wi} it, warm "
+        f"(s) | step, {wi} it, warm, forward + backward in D0 (s) | Sinkhorn its (cold / warm) "
+        "| Γ rel. error | note |",
+        "|---|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r.form} | {_fmt(r.product)} | {_fmt(r.cold)} | {_fmt(r.warm)} | "
+            f"{_fmt(r.step)} | {r.inner} | {r.gamma_error} | {r.note} |"
+        )
+    return lines
+
+
+def _ratios(rows: list[FormRow], args) -> list[str]:
+    pot = [r for r in rows if r.form.startswith("POT")]
+    if not pot:
+        return []
+    best_cold, best_warm = min(r.cold for r in pot), min(r.warm for r in pot)
+    out = ["", f"POT best: {best_cold:.4f} s ({args.cold_iters} it), {best_warm:.4f} s "
+           f"({args.warm_iters} it, cold)", ""]
+    for r in rows:
+        if r in pot:
+            continue
+        out.append(f"- {r.form}: ours / POT best = {r.cold / best_cold:.3f} "
+                   f"(forward, {args.cold_iters} it, cold); {r.warm / best_warm:.3f} "
+                   f"(forward, {args.warm_iters} it, ours warm)")
+    return out
+
+
+def _bench_batch(D0, F, mu0, mu, args, settings, device) -> list[str]:
+    """B copies of the factored shape with small symmetric noise in U, so every map differs."""
     B = args.batch
     g = torch.Generator().manual_seed(1)
-    noise = (torch.rand(B, *D.shape, generator=g) * 0.02).to(device, dtype)
-    Db = D[None] + 0.5 * (noise + noise.transpose(1, 2))
-    Db = Db * (1 - torch.eye(D.shape[0], device=device, dtype=dtype))
-    Db = Db / Db.amax(dim=(1, 2), keepdim=True)
+    noise = (torch.randn(B, *F.U.shape, generator=g) * 1e-3).to(device, F.dtype)
+    Fb = LowRankMetric(F.U[None] + noise, F.s[None].expand(B, -1).contiguous())
     mub = mu[None].expand(B, -1).contiguous()
-    rows = []
-    for iters in args.iters:
-        t = best_time(
-            lambda it=iters: gw_solve(D0, Db, mu0, mub, n_iter=it, alpha=args.alpha), 1, device
-        )
-        rows.append(Row(f"ours forward, batch {B}, {iters} it", t, f"{t / B:.4f}s per shape"))
-    D0g = D0.clone().requires_grad_()
-    sol = gw_solve(D0g, Db, mu0, mub, n_iter=5, alpha=args.alpha)
-    _sync(device)
+    lines = ["", f"Batch of {B} (factored D, dense D0):", ""]
+    t = best_time(lambda: gw_solve(D0, Fb, mu0, mub, settings, n_iter=args.cold_iters), 1,
+                  device)
+    lines.append(f"- forward, batch {B}, {args.cold_iters} it, cold: {t:.4f} s "
+                 f"({t / B:.4f} s per shape)")
+    return lines
+
+
+# -- the accuracy table ------------------------------------------------------------------
+
+
+ACCURACY_RANKS: tuple[int | str, ...] = ("auto", 32, 64, 128)
+
+
+def bench_accuracy(args) -> str:
+    """Γ of factored D against the exact solve on ``args.accuracy`` real SHREC'11 shapes."""
+    from gwcnn_repro.geometry import prepare_shape
+    from gwcnn_repro.settings import data_root
+
+    paths = sorted((data_root() / "shrec_16").glob("*/*/*.obj"))
+    if not paths:
+        raise SystemExit(f"no SHREC'11 meshes under {data_root() / 'shrec_16'} (set GWCNN_DATA)")
+    step = max(1, len(paths) // args.accuracy)
+    paths = paths[::step][: args.accuracy]
+    D0 = make_grid_metric(args.grid, "distorted", dtype=torch.float64)
+    M = D0.shape[0]
+    mu0 = torch.full((M,), 1.0 / M, dtype=torch.float64)
+    exact = GWSettings(alpha=args.alpha, sinkhorn_tol=EXACT_SINKHORN_TOL, sinkhorn_max_iter=50_000)
+    per_rank: dict[str, list[tuple[int, float, float, float]]] = {str(r): [] for r in
+                                                                   ACCURACY_RANKS}
     t0 = time.perf_counter()
-    sol.gamma.square().sum().backward()
-    _sync(device)
-    t = time.perf_counter() - t0
-    rows.append(Row(f"ours backward, batch {B}, 5 it", t, f"{t / B:.4f}s per shape"))
-    return rows
+    load_before = load_average()
+    for path in paths:
+        s = prepare_shape(path, n_points=args.n, distance="geodesic", features=("gc",))
+        D = torch.as_tensor(s.D, dtype=torch.float64)
+        mu = torch.as_tensor(s.mu, dtype=torch.float64)
+        ref = gw_solve(D0, D, mu0, mu, exact, n_iter=args.cold_iters)
+        T_ref = ref.coupling(mu0, mu)
+        for rank in ACCURACY_RANKS:
+            F = factor_metric(D, rank=rank, tol=args.d_tol)
+            sol = gw_solve(D0, F, mu0, mu, exact, n_iter=args.cold_iters)
+            tv = 0.5 * float((sol.coupling(mu0, mu) - T_ref).abs().sum())
+            per_rank[str(rank)].append((F.rank, _rel_error(F.dense(), D),
+                                        _rel_error(sol.gamma, ref.gamma), tv))
+    return _accuracy_table(per_rank, paths, args, time.perf_counter() - t0, load_before)
+
+
+def _accuracy_table(per_rank, paths, args, seconds, load_before) -> str:
+    def span(values, fmt="{:.1e}") -> str:
+        return f"{fmt.format(min(values))} – {fmt.format(max(values))}"
+
+    lines = [
+        f"Shapes: {len(paths)} SHREC'11 meshes ({', '.join(p.name for p in paths)}), geodesic D,"
+        f" n={args.n}; grid {args.grid}x{args.grid} distorted; alpha={args.alpha}; "
+        f"{args.cold_iters} cold iterations; float64, Sinkhorn tolerance "
+        f"{EXACT_SINKHORN_TOL:g}; each factored map against the exact (dense) one.",
+        f"'auto': the smallest rank with D rel. Frobenius error <= {args.d_tol:g}. "
+        f"Γ error ‖Γ_r − Γ‖_F / ‖Γ‖_F; TV = ½ Σ |T_r − T| (couplings).",
+        f"Took {seconds:.0f} s; load average before {load_before}, after {load_average()}.",
+        "",
+        "| rank | ranks used | D rel. Frobenius error | Γ rel. error (min – max) | Γ rel. error "
+        "(median) | coupling total variation |",
+        "|---|---|---|---|---:|---|",
+    ]
+    for rank, vals in per_rank.items():
+        ranks = [v[0] for v in vals]
+        used = str(ranks[0]) if len(set(ranks)) == 1 else f"{min(ranks)} – {max(ranks)}"
+        lines.append(
+            f"| {rank} | {used} | {span([v[1] for v in vals])} | {span([v[2] for v in vals])} | "
+            f"{float(np.median([v[2] for v in vals])):.1e} | {span([v[3] for v in vals])} |"
+        )
+    return "\n".join(lines)
+
+
+# -- the command -------------------------------------------------------------------------
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("gw", help="GW layer: ours vs POT, forward and backward")
+    p = sub.add_parser("gw", help="GW layer per form (dense, factored) vs POT; --accuracy")
     p.add_argument("--n", type=int, default=1000, help="shape points N")
     p.add_argument("--grid", type=int, default=32, help="grid side k (M = k*k)")
     p.add_argument("--alpha", type=float, default=0.005)
-    p.add_argument("--iters", type=int, nargs="+", default=[5, 50])
+    p.add_argument("--cold-iters", type=int, default=50, help="outer iterations of a cold map")
+    p.add_argument("--warm-iters", type=int, default=5, help="outer iterations of a warm map")
+    p.add_argument("--d-rank", type=_rank, default=64, help="rank of D: an int or 'auto'")
+    p.add_argument("--d0-rank", type=_rank, default="auto", help="rank of D0: an int or 'auto'")
+    p.add_argument("--d-tol", type=float, default=5e-3,
+                   help="relative Frobenius error a rank 'auto' allows (D and D0)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--pot-repeats", type=int, default=1)
     p.add_argument("--no-pot", dest="pot", action="store_false")
     p.add_argument("--batch", type=int, default=1, help="also time a batch of this many shapes")
-    p.add_argument("--grad-iters", type=int, default=5,
-                   help="iterations a cold solve differentiates (the 'after' rows)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     p.add_argument("--shape", default=None, help="mesh file (default: first SHREC'11 mesh)")
-    p.add_argument("--report", default=None, help="also write the table to this markdown file")
+    p.add_argument("--accuracy", type=int, default=0, metavar="S",
+                   help="instead: Γ error of factored D (ranks auto/32/64/128) on S real shapes")
+    p.add_argument("--report", default=None, help="also write the table to this markdown file "
+                   "(--accuracy: default reports/gw_lowrank_accuracy.md)")
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
-    table = bench_gw(args)
+    if args.accuracy:
+        title = "Low-rank distance factors: the map's error against the exact solve"
+        table = bench_accuracy(args)
+        report = args.report or "reports/gw_lowrank_accuracy.md"
+        command = "gwcnn-bench gw --accuracy"
+    else:
+        title, table, report, command = "GW layer benchmark", bench_gw(args), args.report, \
+            "gwcnn-bench gw"
     print(table)
-    if args.report:
-        out = Path(args.report)
+    if report:
+        out = Path(report)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(
-            "# GW layer benchmark\n\nGenerated by `gwcnn-bench gw`; do not edit by hand.\n\n"
+            f"# {title}\n\nGenerated by `{command}`; do not edit by hand.\n\n"
             + provenance_block(args.device)
             + "\n"
             + table

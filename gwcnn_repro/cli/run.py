@@ -4,9 +4,12 @@
     gwcnn-run -m experiment=paper profile=smoke hydra.sweep.dir=DIR   # every table
 
 :func:`main` is the thin Hydra shell; :func:`run` a plain function of the composed config, as
-lightning-hydra-template's ``train(cfg)``: build the typed config, ask the store whether the
-hash is done, open the child run, run the cell (or the figure), log it. A bad setting exits
-with one line naming the key, the value and what is allowed (no traceback).
+lightning-hydra-template's ``train(cfg)``: build the typed config, claim the run hash in the
+store (:mod:`gwcnn_repro.tracking.claim`: done, running elsewhere, resumed from its checkpoint,
+or new), run the cell (or the figure) with the checkpointing hooks of
+:mod:`gwcnn_repro.train.checkpoint`, log it. A bad setting exits with one line naming the key,
+the value and what is allowed (no traceback). SIGTERM / SIGINT checkpoint at the next safe
+point, mark the run KILLED and exit 128 + the signal (a sweep's job: a failed job).
 """
 
 from __future__ import annotations
@@ -71,11 +74,15 @@ class Job:
 
 
 def run(cfg: DictConfig) -> dict:
-    """Run one cell x seed unless the store already has it FINISHED.
+    """Run one cell x seed unless the store already has it FINISHED or someone runs it now;
+    a KILLED run of it with a checkpoint is resumed (the same run, from the checkpoint).
 
     Returns:
         ``{"status": "finished" | "skipped" | "running", "run_id", "config_hash", "cell",
-        "seed", "metrics"}`` (metrics only when it ran).
+        "seed", "metrics", "resumed_from"}`` (metrics and resumed_from only when it ran).
+
+    Raises:
+        Preempted: SIGTERM or SIGINT stopped it (checkpointed; the run is KILLED).
     """
     from gwcnn_repro.train.config import CellConfig
 
@@ -85,7 +92,15 @@ def run(cfg: DictConfig) -> dict:
     from mlflow import MlflowClient
 
     from gwcnn_repro.tracking import ensure_store, job_hash
-    from gwcnn_repro.tracking.runs import child_run, resume_state
+    from gwcnn_repro.tracking.claim import claim_run
+    from gwcnn_repro.tracking.runs import tracked_run
+    from gwcnn_repro.train.checkpoint import (
+        CellHooks,
+        Checkpointer,
+        KillPoint,
+        checkpoint_dir,
+        stop_on_signals,
+    )
 
     h = job_hash(cell_cfg, conf.get("figure"))
     summary = {"cell": job.cell, "seed": job.seed, "config_hash": h,
@@ -94,19 +109,32 @@ def run(cfg: DictConfig) -> dict:
     uri = str(tr["uri"])
     exp_id = ensure_store(uri, str(tr["experiment"]))
     client = MlflowClient(tracking_uri=uri)
-    state, run_id = resume_state(client, exp_id, h)
-    if state != "run":
-        log.info("%s seed %d (%s): %s as run %s", job.what, job.seed, h, state, run_id)
-        return {**summary, "status": "skipped" if state == "done" else "running",
-                "run_id": run_id}
-    tags, parent_id, created = _run_tags(conf, cell_cfg, job, h, uri, exp_id)
-    with child_run(client, exp_id, tags, close_parent=parent_id if created else None) as rid:
-        metrics = _execute(client, rid, conf, cell_cfg, job, tags)
-    return {**summary, "status": "finished", "run_id": rid, "metrics": metrics}
+    ckpt = Checkpointer(checkpoint_dir(cell_cfg.paths.cache_dir, h))
+    claim = claim_run(client, uri, exp_id, h, resumable=ckpt.resume_label,
+                      new_run=lambda: _run_tags(conf, cell_cfg, job, h, uri, exp_id))
+    if claim.state in ("done", "running"):
+        if claim.state == "done" and ckpt.manifest().get("run_id") == claim.run_id:
+            ckpt.clear()  # left by a run killed between FINISHED and its clean-up
+        log.info("%s seed %d (%s): %s as run %s", job.what, job.seed, h, claim.state,
+                 claim.run_id)
+        return {**summary, "status": "skipped" if claim.state == "done" else "running",
+                "run_id": claim.run_id}
+    if claim.state == "run":
+        ckpt.start(claim.run_id, config_hash=h)
+    hooks = CellHooks(ckpt, every_s=cell_cfg.resources.checkpoint_every_s,
+                      attempt=claim.resume_count, kill_at=KillPoint.from_env())
+    with tracked_run(client, claim.run_id, close_parent=claim.close_parent,
+                     attempt=claim.resume_count) as rid, stop_on_signals(hooks):
+        metrics = _execute(client, rid, conf, cell_cfg, job, claim, hooks)
+    if not cell_cfg.resources.keep_checkpoints:
+        ckpt.clear()
+    return {**summary, "status": "finished", "run_id": rid, "metrics": metrics,
+            "resumed_from": claim.resumed_from}
 
 
 def _run_tags(conf: dict, cell_cfg, job: Job, h: str, uri: str, exp_id: str):
-    """The child's tags and its parent run (created if missing): (tags, parent id, created)."""
+    """The tags of a new child and the parent to close with it (one this call created for a
+    single run outside a sweep, else None)."""
     from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
 
     from gwcnn_repro.provenance import command_line, git_commit
@@ -130,17 +158,24 @@ def _run_tags(conf: dict, cell_cfg, job: Job, h: str, uri: str, exp_id: str):
         **({"figure": job.figure} if job.figure else {}),
         **({"fold": str(job.fold)} if job.fold is not None else {}),
     }
-    return tags, parent_id, created
+    return tags, parent_id if created else None
 
 
-def _execute(client, run_id: str, conf: dict, cell_cfg, job: Job, tags: dict) -> dict:
+def _execute(client, run_id: str, conf: dict, cell_cfg, job: Job, claim, hooks) -> dict:
     """Log the config, run the cell (or draw the figure), log the result; the headline
-    metrics."""
+    metrics. A resumed run keeps its params (they cannot change) and adds its config as
+    ``config.resume<n>.yaml``; its metrics go on from the steps it has."""
     import time
 
-    from gwcnn_repro.tracking.record import log_cell_result, log_config
+    from gwcnn_repro.tracking.record import MetricLogger, log_cell_result, log_config
 
-    log_config(client, run_id, conf, OmegaConf.to_yaml(conf))
+    yaml_text = OmegaConf.to_yaml(conf)
+    if claim.state == "resume":
+        client.log_text(run_id, yaml_text, f"config.resume{claim.resume_count}.yaml")
+        hooks.log_metrics = MetricLogger.of_run(client, run_id)
+    else:
+        log_config(client, run_id, conf, yaml_text)
+        hooks.log_metrics = MetricLogger(client, run_id)
     if cell_cfg.resources.torch_threads:
         import torch
 
@@ -151,19 +186,20 @@ def _execute(client, run_id: str, conf: dict, cell_cfg, job: Job, tags: dict) ->
         from gwcnn_repro.provenance import machine_summary
 
         data_env = f"GWCNN_DATA={cell_cfg.paths.data_dir} "
-        command = tags["command"]
+        command = claim.tags["command"]
         return run_figure_job(client, run_id, conf, cell_cfg, {
             "command": command if "GWCNN_DATA=" in command else data_env + command,
-            "git_commit": tags["git_commit"], "profile": job.profile,
+            "git_commit": claim.tags["git_commit"], "profile": job.profile,
             "machine": machine_summary(cell_cfg.resources.device)})
     from gwcnn_repro.train.experiment import run_cell
 
     t0 = time.perf_counter()
-    res = run_cell(cell_cfg)
-    log_cell_result(client, run_id, res, cell_cfg.paths.output_dir)
-    log.info("%s seed %d: accuracy %.3f, mAP %.3f in %.1f s (run %s)", job.what, job.seed,
+    res = run_cell(cell_cfg, hooks=hooks)
+    hooks.flush()
+    log_cell_result(client, run_id, res, cell_cfg.paths.output_dir, logger=hooks.log_metrics)
+    log.info("%s seed %d: accuracy %.3f, mAP %.3f in %.1f s (run %s%s)", job.what, job.seed,
              res.metrics["test_accuracy"], res.metrics["test_map"], time.perf_counter() - t0,
-             run_id)
+             run_id, f", resumed from {claim.resumed_from}" if claim.resumed_from else "")
     return {k: res.metrics[k] for k in ("test_accuracy", "test_map")}
 
 
@@ -200,6 +236,7 @@ def main(cfg: DictConfig) -> dict:
     from hydra.types import RunMode
 
     from gwcnn_repro.errors import SettingError
+    from gwcnn_repro.train.checkpoint import Preempted
 
     hc = HydraConfig.get()
     multirun = hc.mode == RunMode.MULTIRUN
@@ -214,6 +251,12 @@ def main(cfg: DictConfig) -> dict:
         # SystemExit passes through Hydra's error report: one line, no traceback.
         print(setting_error_line(e, cfg), file=sys.stderr)
         raise SystemExit(2) from None
+    except Preempted as e:
+        if multirun:  # a failed job of the sweep (the sweep exits non-zero)
+            raise
+        print(f"gwcnn-run: {e}; checkpointed, the run is KILLED (rerun to resume)",
+              file=sys.stderr)
+        raise SystemExit(128 + e.signum) from None
 
 
 if __name__ == "__main__":

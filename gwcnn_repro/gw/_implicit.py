@@ -3,7 +3,7 @@
 Shape legend: B batch, M rows (grid cells), N columns (shape points).
 
 For P = exp(C + F ⊕ G) with P·1 = a and Pᵀ·1 = b, and W = P ⊙ ∂L/∂P (= ∂L/∂log P), the
-stationarity conditions give (derivation in NOTES.md, "Implicit differentiation"):
+stationarity conditions give (derivation in docs/gradients.md, §2–3):
 
     H [x; y] = [W·1; Wᵀ·1],   H = [[diag(a), P], [Pᵀ, diag(b)]],
     ∂L/∂C = W − P ⊙ (x ⊕ y).
@@ -19,8 +19,8 @@ factor of the first system (:class:`SchurFactor`) preconditions conjugate gradie
 ones, which touch S only through two (M,N) matrix-vector products per iteration. On SHREC'11
 (n = 1000, 32x32 grid, cond(S) ~ 4e3) CG met its tolerance in 1–2 iterations, and the solution
 differed from a fresh Cholesky solve by 1.7e-5 relative, the float32 direct solve's own error.
-A system that CG does not solve within ``PCG_MAX_ITER`` falls back to the direct solve.
-In Siamese training that happened on every system, so the path is off (``PCG_ENABLED``).
+A system that CG does not solve within ``PCG_MAX_ITER`` falls back to the direct solve, whose
+factor then preconditions the next system (``PCG_ENABLED`` switches the path off).
 """
 
 from __future__ import annotations
@@ -31,14 +31,22 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-#: Off by default. In Siamese training (D0 changing each step, warm starts from the previous
-#: epoch), CG missed its float32 tolerance on every system and fell back (16 of 16 on SHREC'11
-#: at n = 1000), so a warm step cost 0.623 s/shape against 0.347 s with the direct solve
-#: (same run, /tmp A/B of 2 x 16 shapes). It met the tolerance in 1 iteration only on
-#: converged cold solves at a fixed D0. Kept, tested, for a better stopping rule later.
-PCG_ENABLED = False
-#: CG iterations allowed on a preconditioned system before the direct solve takes over.
-PCG_MAX_ITER = 25
+from gwcnn_repro.gw._sinkhorn import batched_mv, batched_vm
+
+#: On by default. An earlier measurement in Siamese training (before the Sinkhorn changes of
+#: issue 16 and with a 25-iteration cap) saw CG miss its float32 tolerance on every system and
+#: fall back, so a warm step cost 0.623 s/shape against 0.347 s direct. Measured again on real
+#: SHREC'11 shapes (n = 1000, float32): warm 5-iteration steps after D0 perturbations of
+#: 0.2-20 % or a different grid distortion, and a Siamese loop (2 x 2 shapes, Adam lr 0.01,
+#: 5 steps of drift between visits, dense and rank-64 D): every system after the first met the
+#: tolerance in 1-3 iterations (no fallback), the gradient within 6e-8 of the direct solve's
+#: (both 1e-5 from float64), the backward 0.35 -> 0.16 s at 1 thread. ``SOLVE_STATS`` counts
+#: fallbacks; ``PCG_MAX_ITER`` bounds what a failed attempt costs (about 2 matvecs a step).
+PCG_ENABLED = True
+#: CG iterations allowed on a preconditioned system before the direct solve takes over: the
+#: converging systems above needed at most 3; a failed attempt then costs at most ~8 matvec
+#: pairs (~5 ms at n = 1000), a seventh of a direct solve.
+PCG_MAX_ITER = 8
 #: CG stops at this relative residual ‖r − S·z‖/‖r‖, in units of the solve dtype's machine
 #: epsilon: 100·eps is 1.2e-5 in float32 (the direct float32 solve's residual is of that order
 #: at cond(S) ~ 1e3–1e4) and 2.2e-14 in float64, where the gradient checks run.
@@ -125,6 +133,8 @@ def sinkhorn_implicit_vjp(
     return_xy: bool = False,
     precond: SchurFactor | None = None,
     return_factor: bool = False,
+    overwrite_W: bool = False,
+    work: Tensor | None = None,
 ) -> Tensor | tuple:
     """Vector-Jacobian product of the Sinkhorn projection C -> P at its fixed point.
 
@@ -143,6 +153,9 @@ def sinkhorn_implicit_vjp(
             falls back to the direct solve if CG does not converge.
         return_factor: also return the :class:`SchurFactor` to precondition the next system
             (``precond`` itself when it was used; None if S could not be factorised).
+        overwrite_W: W is the caller's scratch: ∂L/∂C is formed in its memory (when the
+            dtypes agree).
+        work: (B,M,N) scratch buffer in the solve dtype for x ⊕ y (saves an allocation).
 
     Returns:
         (B,M,N) ∂L/∂C, in P's dtype (then x, y with ``return_xy``; then the factor with
@@ -169,20 +182,22 @@ def sinkhorn_implicit_vjp(
                                 or precond.L.shape[0] != B):
         precond = None
     factor = precond
+    # The diagonal scalings diag(1/a), diag(1/b) are applied to vectors; only the direct
+    # solve forms a scaled copy of P (a (B,M,N) pass the CG systems do not need).
     if side == "N":
         # Eliminate x: (diag(b) − Pᵀ diag(1/a) P) y = s2 − Pᵀ (s1 / a).
-        Q = P64 / a64[:, :, None]
         n_valid = valid.sum(dim=1)  # (B,)
-        r = (s2 - torch.bmm(Q.transpose(1, 2), s1[:, :, None])[:, :, 0]) * valid
+        r = (s2 - batched_vm(s1 / a64, P64)) * valid
 
         def matvec(v: Tensor) -> Tensor:
-            Pv = torch.bmm(P64, v[:, :, None])  # (B,M,1)
-            out = (b64 + (1.0 - valid)) * v - torch.bmm(Q.transpose(1, 2), Pv)[:, :, 0]
+            Pv = batched_mv(P64, v)  # (B,M)
+            out = (b64 + (1.0 - valid)) * v - batched_vm(Pv / a64, P64)
             if mask is None:
                 return out + v.sum(dim=1, keepdim=True) / N
             return out + valid * ((valid * v).sum(dim=1) / n_valid)[:, None]
 
         def direct() -> tuple[Tensor, Tensor | None]:
+            Q = P64 / a64[:, :, None]
             S = torch.bmm(Q.transpose(1, 2), P64).neg_()  # (B,N,N), negated in place
             S.diagonal(dim1=1, dim2=2).add_(b64 + (1.0 - valid))  # padded rows: identity
             if mask is None:
@@ -192,14 +207,14 @@ def sinkhorn_implicit_vjp(
             return _chol_solve(S, r)
     else:
         # Eliminate y: (diag(a) − P diag(1/b) Pᵀ) x = s1 − P (s2 / b).
-        Q = P64 / b_safe[:, None, :]
-        r = s1 - torch.bmm(Q, s2[:, :, None])[:, :, 0]
+        r = s1 - batched_mv(P64, s2 / b_safe)
 
         def matvec(v: Tensor) -> Tensor:
-            Ptv = torch.bmm(P64.transpose(1, 2), v[:, :, None])  # (B,N,1)
-            return a64 * v - torch.bmm(Q, Ptv)[:, :, 0] + v.sum(dim=1, keepdim=True) / M
+            Ptv = batched_vm(v, P64) / b_safe  # (B,N)
+            return a64 * v - batched_mv(P64, Ptv) + v.sum(dim=1, keepdim=True) / M
 
         def direct() -> tuple[Tensor, Tensor | None]:
+            Q = P64 / b_safe[:, None, :]
             S = torch.bmm(Q, P64.transpose(1, 2)).neg_()  # (B,M,M), negated in place
             S.diagonal(dim1=1, dim2=2).add_(a64)
             S.add_(1.0 / M)  # the ridge c·11ᵀ, in place
@@ -218,11 +233,15 @@ def sinkhorn_implicit_vjp(
         factor = None if L is None else SchurFactor(L, side)
     if side == "N":
         y = z
-        x = (s1 - torch.bmm(P64, y[:, :, None])[:, :, 0]) / a64
+        x = (s1 - batched_mv(P64, y)) / a64
     else:
         x = z
-        y = (s2 - torch.bmm(P64.transpose(1, 2), x[:, :, None])[:, :, 0]) / b_safe * valid
-    gC = (W64 - P64 * (x[:, :, None] + y[:, None, :])).to(out_dtype)
+        y = (s2 - batched_vm(x, P64)) / b_safe * valid
+    # ∂L/∂C = W − P ⊙ (x ⊕ y), in three passes (x ⊕ y formed once, the rest in place).
+    if work is None or work.dtype != solve_dtype:
+        work = None
+    xy = torch.add(x[:, :, None], y[:, None, :], out=work).mul_(P64)
+    gC = (W64.sub_(xy) if overwrite_W else W64 - xy).to(out_dtype)
     out: tuple = (gC,)
     if return_xy:
         out += (x.to(out_dtype), y.to(out_dtype))

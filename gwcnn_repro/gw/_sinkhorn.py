@@ -7,22 +7,32 @@ such that the coupling P = exp(C + F ⊕ G) has P·1 = a and Pᵀ·1 = b. Two im
 
 - :func:`sinkhorn_stabilized`: the fast path, no autograd. Scaling iterations on an
   absorbed kernel (Schmitzer 2019, "Stabilized sparse scaling algorithms", Alg. 2): the kernel
-  exp(C + F ⊕ G) is formed with the current potentials folded in, so its entries stay in range
+  2^(C + F ⊕ G) is formed with the current potentials folded in, so its entries stay in range
   even at alpha = 1e-3 in float32, and the cheap u/v scalings are absorbed back into F, G
-  whenever they leave a safe range.
-- :func:`sinkhorn_log`: the slow, obviously correct log-domain reference (logsumexp updates),
-  differentiable by plain autograd; used by the unrolled reference mode and the tests.
+  whenever they leave a safe range. It works in **base-2 logs** (P = 2^(C + F ⊕ G)): torch's
+  CPU exp2 takes half the time of exp (1.1 against 2.2 ms for 1M float32 on one core), and
+  the GW solver folds log2(e) into its products for free. It returns the plan factored,
+  P = diag(u)·K·diag(v) (:class:`ScaledKernel`), since the next GW product does not need P
+  itself and forming it costs two (B,M,N) passes.
+- :func:`sinkhorn_log`: the slow, obviously correct log-domain reference (logsumexp updates, in
+  natural logs), differentiable by plain autograd; used by the unrolled reference mode and the
+  tests.
 
-Padded columns (``mask`` False) carry b = 0; their kernel entries are -inf and their potentials 0.
+Padded columns (``mask`` False) carry b = 0; their kernel entries are 0 and their potentials 0.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
+
+#: log2(e): a natural-log kernel C is the base-2 kernel C·LOG2E.
+LOG2E = 1.0 / math.log(2.0)
 
 # Scalings u, v are absorbed into the potentials once they leave [1/_ABSORB, _ABSORB]; far from
 # float32's 3e38 limit so one more matvec cannot overflow, yet rarely hit after a warm start.
@@ -36,14 +46,51 @@ _RATE_ITERS = 4
 _MAX_RATE = 0.99
 
 
-def _log_floor(dtype: torch.dtype) -> float:
-    """Smallest exponent kept before exp: just above the log of the smallest normal number.
+def batched_mv(A: Tensor, x: Tensor) -> Tensor:
+    """(B,m) A·x for A (B,m,n), x (B,n).
 
-    exp() of arguments that underflow to subnormals or zero takes a slow path on CPUs (measured
-    here: 19 ms instead of 0.3 ms for a 1024x1000 float32 block at alpha = 0.005). Entries clamped
-    this way are below 1e-33 (float32) of their row maximum, far under any tolerance we use.
+    torch.bmm(A, x[:, :, None]) takes a slow batched path for B > 1 (measured here: 5 ms for
+    B = 2 at 1024x1000, against 0.25 ms a shape as a row vector times Aᵀ); B = 1 uses mv.
     """
-    return math.log(torch.finfo(dtype).tiny) + 5.0
+    if A.shape[0] == 1:
+        return torch.mv(A[0], x[0])[None]
+    return torch.bmm(x[:, None, :], A.transpose(1, 2))[:, 0, :]
+
+
+def batched_vm(x: Tensor, A: Tensor) -> Tensor:
+    """(B,n) xᵀ·A for x (B,m), A (B,m,n)."""
+    if A.shape[0] == 1:
+        return torch.mv(A[0].T, x[0])[None]
+    return torch.bmm(x[:, None, :], A)[:, 0, :]
+
+
+def _log2_floor(dtype: torch.dtype) -> float:
+    """Smallest base-2 exponent kept before exp2: 64 times the smallest normal number.
+
+    exp2() of arguments that underflow to subnormals or zero takes a slow path on CPUs (measured
+    here for exp: 39 ms instead of 2.3 ms for a 1024x1000 float32 block of values in [-200, 0]).
+    After the row maximum is subtracted, entries clamped this way are below 2^-120 ≈ 1e-36
+    (float32) of their row maximum, far under any tolerance we use.
+    """
+    return math.log2(torch.finfo(dtype).tiny) + 6.0
+
+
+@dataclass(frozen=True)
+class ScaledKernel:
+    """A coupling kept factored, P = diag(u)·K·diag(v).
+
+    Attributes:
+        K: (B,M,N) the absorbed kernel (in a buffer the solver reuses).
+        u: (B,M) row scaling. v: (B,N) column scaling (0 on padded columns).
+    """
+
+    K: Tensor
+    u: Tensor
+    v: Tensor
+
+    def plan(self) -> Tensor:
+        """(B,M,N) P, formed in place of K (two passes over it)."""
+        return self.K.mul_(self.u[:, :, None]).mul_(self.v[:, None, :])
 
 
 @dataclass(frozen=True)
@@ -51,20 +98,23 @@ class SinkhornResult:
     """Output of one projection.
 
     Attributes:
-        P: (B,M,N) the coupling, rows summing to a and columns to b.
-        F: (B,M) row potentials, P = exp(C + F ⊕ G).
-        G: (B,N) column potentials (0 on padded columns).
+        P: (B,M,N) the coupling, rows summing to a and columns to b (:func:`sinkhorn_log`);
+            None from :func:`sinkhorn_stabilized`, which returns ``kernel`` instead.
+        F: (B,M) row potentials, P = exp(C + F ⊕ G) (base 2 for :func:`sinkhorn_stabilized`).
+        G: (B,N) column potentials (0 on padded columns), in the same base.
         n_iter: scaling iterations used.
         error: (B,) L1 error of the row marginal (columns are exact after the last v-update).
         omega: the over-relaxation used at the end, to seed the next projection of a sequence.
+        kernel: the coupling as diag(u)·K·diag(v) (:func:`sinkhorn_stabilized`).
     """
 
-    P: Tensor
+    P: Tensor | None
     F: Tensor
     G: Tensor
     n_iter: int
     error: Tensor
     omega: float | None = None
+    kernel: ScaledKernel | None = None
 
 
 def _masked_log_kernel(C: Tensor, mask: Tensor | None, inplace: bool = False) -> Tensor:
@@ -78,19 +128,45 @@ def _masked_log_kernel(C: Tensor, mask: Tensor | None, inplace: bool = False) ->
 def _absorbed_kernel(
     C: Tensor, a: Tensor, G: Tensor | None, out: Tensor | None = None
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Kernel E = exp(C + F ⊕ G) with F = −(row max), and the row scaling u that balances rows.
+    """Kernel E = 2^(C + F ⊕ G) with F = −(row max), and the row scaling u that balances rows.
 
     Subtracting each row's maximum means no entry exceeds 1, whatever C and G are, so nothing
-    overflows even at alpha = 1e-3 in float32; u = a / (E·1) then makes the rows exact.
-    Returns E (B,M,N), F (B,M) and u (B,M).
+    overflows even at alpha = 1e-3 in float32; u = a / (E·1) then makes the rows exact. C is
+    left intact (absorptions rebuild the kernel from it). Returns E (B,M,N) (in ``out`` when
+    given), F (B,M) and u (B,M).
     """
-    Z = C if G is None else C + G[:, None, :]  # (B,M,N)
-    m = Z.amax(dim=-1, keepdim=True)  # (B,M,1)
-    m = torch.where(torch.isfinite(m), m, torch.zeros_like(m))
-    E = Z.sub_(m) if G is not None else torch.sub(Z, m, out=out)
-    E.clamp_(min=_log_floor(E.dtype)).exp_()
+    if G is None:
+        m = C.amax(dim=-1, keepdim=True)  # (B,M,1)
+        m = torch.where(torch.isfinite(m), m, torch.zeros_like(m))
+        E = torch.sub(C, m, out=out)
+    else:
+        E = torch.add(C, G[:, None, :], out=out)  # (B,M,N)
+        m = E.amax(dim=-1, keepdim=True)
+        m = torch.where(torch.isfinite(m), m, torch.zeros_like(m))
+        E.sub_(m)
+    E.clamp_(min=_log2_floor(E.dtype)).exp2_()
     r = E.sum(dim=-1)  # (B,M)
     return E, -m[:, :, 0], a / r
+
+
+#: A row shift is trusted when the shifted kernel's row sums lie in [2^-SHIFT_RANGE,
+#: 2^SHIFT_RANGE]: its row maxima are then within 2^(SHIFT_RANGE + log2 N) of 1, so nothing
+#: overflows and the clamp at 2^-120 stays below 2^-80 of every row's maximum.
+_SHIFT_RANGE = 30.0
+
+
+def _shifted_kernel(C: Tensor, a: Tensor, out: Tensor | None) -> tuple[Tensor, Tensor] | None:
+    """Kernel E = 2^C for a C that already holds a row shift; (E, u) or None if the shift is off.
+
+    Saves the row-maximum pass and the subtraction of :func:`_absorbed_kernel` (2 of its 5
+    passes) when the caller's shift is good, as the previous projection's potentials are.
+    """
+    E = torch.clamp(C, min=_log2_floor(C.dtype), out=out).exp2_()
+    r = E.sum(dim=-1)  # (B,M)
+    lo, hi = torch.stack(torch.aminmax(r)).tolist()
+    if not (2.0**-_SHIFT_RANGE <= lo and hi <= 2.0**_SHIFT_RANGE):
+        return None
+    return E, a / r
 
 
 def _sor_omega(ratio: float, steps: int, omega: float) -> float:
@@ -117,15 +193,16 @@ def sinkhorn_stabilized(
     omega: float | None = None,
     omega_init: float = 1.0,
     out: Tensor | None = None,
-    overwrite_C: bool = False,
+    row_shifted: bool = False,
 ) -> SinkhornResult:
-    """Fast Sinkhorn projection (no autograd).
+    """Fast Sinkhorn projection (no autograd) of the **base-2** log-kernel C: P = 2^(C + F ⊕ G).
 
     Warm starts are the caller's: shift C by the previous column potentials (C + G0) and add G0
     back to the returned G. The solver fuses that shift into its GEMM.
 
     Args:
-        C: (B,M,N) log-kernel.
+        C: (B,M,N) base-2 log-kernel, the caller's scratch: its padded columns are set to −inf
+            in place; it is otherwise left intact (absorptions rebuild the kernel from it).
         a: (B,M) positive row marginal.
         b: (B,N) column marginal, zero on padded columns.
         mask: (B,N) bool, False on padded columns.
@@ -138,69 +215,188 @@ def sinkhorn_stabilized(
             shape at alpha = 0.005 this cut 50 outer iterations from 853 scaling iterations to
             about 600, and it stays at ω ≈ 1 on easy problems, where relaxation would hurt.
         omega_init: starting ω of the adaptive rule.
-        out: (B,M,N) buffer to build the coupling in (saves an allocation); may alias nothing
-            else that is read here.
-        overwrite_C: C is the caller's scratch buffer: mask its padded columns in place
-            instead of copying it (a (B,M,N) copy per projection in batched solves).
+        out: (B,M,N) buffer for the kernel K (saves an allocation); may alias nothing else that
+            is read here.
+        row_shifted: C already holds a row shift that puts each row's sum near 1 (the solver
+            passes the previous projection's row potentials minus log2 a); the kernel is then
+            formed without subtracting row maxima, unless the row sums leave
+            [2^-30, 2^30] (:func:`_shifted_kernel`). F is returned relative to that shift.
+
+    Returns:
+        A :class:`SinkhornResult` with ``kernel`` = diag(u)·K·diag(v) (``P`` is None: call
+        ``kernel.plan()`` to form it) and base-2 potentials.
     """
     if omega is not None and not 0 < omega < 2:
         raise ValueError(f"sinkhorn over-relaxation omega must be in (0, 2), got {omega}")
-    adaptive = omega is None
-    w = omega_init if omega is None else omega
     with torch.no_grad():
-        C = _masked_log_kernel(C, mask, inplace=overwrite_C)
-        G = torch.zeros_like(b)
-        K, F, u = _absorbed_kernel(C, a, None, out)
-        mass = a.sum(dim=-1)  # (B,)
-        v = torch.ones_like(b)
-        ones_b = torch.ones_like(b)
-        n_done = 0
-        err = torch.full_like(mass, float("inf"))
+        C = _masked_log_kernel(C, mask, inplace=True)
+        shifted = _shifted_kernel(C, a, out) if row_shifted else None
+        if shifted is not None:
+            (K, u), F = shifted, torch.zeros_like(a)
+        else:
+            K, F, u = _absorbed_kernel(C, a, None, out)
+        state = _Scalings(K, F, u, a, b, mask, omega_init if omega is None else omega)
+        n_done = state.run(C, tol, max_iter, adaptive=omega is None)
+        u, v, err = state.torch_scalings()
+        F_out = state.F + torch.log2(u)
+        G_out = state.G + torch.log2(torch.where(v > 0, v, torch.ones_like(b)))
+        if mask is not None:
+            G_out.masked_fill_(~mask, 0.0)
+        return SinkhornResult(
+            P=None, F=F_out, G=G_out, n_iter=n_done, error=err, omega=state.w,
+            kernel=ScaledKernel(state.K, u, v),
+        )
+
+
+#: Run the scaling loop of CPU projections on numpy views of the same memory (one OpenBLAS
+#: thread). Measured on this project's 2-core AMD EPYC (1024x1000 float32 kernel): torch's
+#: (MKL) gemv took 0.10-0.13 ms and numpy's single-threaded OpenBLAS gemv 0.07-0.09 ms; numpy's
+#: elementwise ops on 1000-vectors cost about 1 µs against torch's 2-4 µs; a whole scaling
+#: iteration 0.41 ms in torch against 0.17 ms in numpy. OpenBLAS is held to one thread while
+#: the loop runs: its idle threads spin and slowed the torch GEMMs and exp2 after it by 2-7x.
+NUMPY_SCALING = True
+
+
+class _Scalings:
+    """The state of one stabilized projection: kernel K = 2^(C + F ⊕ G), scalings u, v.
+
+    K, F, G are torch tensors; u, v and the error live in the loop's backend (torch tensors,
+    or numpy views on the CPU, see ``NUMPY_SCALING``) and come back as torch via
+    :meth:`torch_scalings`.
+    """
+
+    def __init__(self, K, F, u, a, b, mask, w):
+        self.K, self.F, self.a, self.b, self.mask, self.w = K, F, a, b, mask, w
+        self.G = torch.zeros_like(b)
+        self.np = NUMPY_SCALING and K.device.type == "cpu" and _openblas_limit() is not None
+        self.squeeze = self.np and K.shape[0] == 1  # B = 1: 1-D vectors, 2-D K (fastest)
+        self.u = self._back(u)
+        self.v = self._back(torch.ones_like(b))
+        inv_mass = 1.0 / a.sum(dim=-1)  # (B,)
+        self.inv_mass = self._back(inv_mass) if not self.squeeze else float(inv_mass)
+        self.err = self._back(torch.full_like(inv_mass, float("inf")))
+        self.tiny = torch.finfo(K.dtype).tiny  # guards 0/0 on padded columns (b = 0 there)
+
+    def _back(self, t: Tensor):
+        """A torch tensor in the loop's backend (a numpy view shares its memory)."""
+        if not self.np:
+            return t
+        x = t.numpy()
+        return x[0] if self.squeeze and x.ndim > 1 and x.shape[0] == 1 else x
+
+    def _torch(self, x) -> Tensor:
+        if not self.np:
+            return x
+        t = torch.from_numpy(x)
+        return t[None] if self.squeeze and t.ndim == 1 else t
+
+    def torch_scalings(self) -> tuple[Tensor, Tensor, Tensor]:
+        """(u (B,M), v (B,N), error (B,)) as torch tensors."""
+        err = self._torch(self.err)
+        return self._torch(self.u), self._torch(self.v), err.reshape(-1)
+
+    def _rebuild(self, C: Tensor) -> None:
+        """Absorb v into G and form the kernel again from C (into K's own buffer)."""
+        self.K, self.F, u = _absorbed_kernel(C, self.a, self.G, out=self.K)
+        self.u = self._back(u)
+        self.v = self._back(torch.ones_like(self.b))
+
+    def run(self, C: Tensor, tol: float, max_iter: int, adaptive: bool) -> int:
+        """Scaling iterations until the row error is below ``tol``; returns how many ran."""
+        if not self.np:
+            return self._run(C, tol, max_iter, adaptive, _torch_step)
+        with _openblas_limit()(limits=1, user_api="blas"):
+            return self._run(C, tol, max_iter, adaptive, _numpy_step)
+
+    def _run(self, C, tol, max_iter, adaptive, step) -> int:
+        back = (self._back(self.a), self._back(self.b), self.inv_mass, self.tiny)
+        K = self._back(self.K)
         errs: list[float] = []
-        tiny = torch.finfo(K.dtype).tiny  # guards 0/0 on padded columns (b = 0 there)
+        n_done = 0
         for it in range(1, max_iter + 1):
             n_done = it
-            c = torch.bmm(u[:, None, :], K)[:, 0, :]  # (B,N) column sums of diag(u)·K
-            v = b / c.clamp_min_(tiny)
-            r = torch.bmm(K, v[:, :, None])[:, :, 0]  # (B,M) row sums of K·diag(v)
-            err = (u * r - a).abs_().sum(dim=-1) / mass
-            u_next = a / r.clamp_min_(tiny)
-            if w != 1.0:
-                u_next = u * (u_next / u).pow_(w)
-            # One host sync per iteration for the convergence and the absorption tests.
-            worst, u_max, v_max, u_min = torch.stack(
-                (err.max(), u_next.max(), v.max(), u_next.min())
-            ).tolist()
+            v, err, u_next, (worst, u_max, v_max, u_min) = step(K, self.u, *back, self.w)
+            self.v, self.err = v, err
             if not math.isfinite(worst):
                 # A column of the kernel underflowed completely: one exact log-domain column
                 # step, then rebuild the kernel around it, without relaxation.
-                G = _log_col_update(C, F + torch.log(u), b, mask)
-                K, F, u = _absorbed_kernel(C, a, G)
-                w, errs = 1.0, []
+                F = self.F + torch.log2(self._torch(self.u))
+                self.G = _log2_col_update(C, F, self.b, self.mask)
+                self._rebuild(C)
+                K, self.w, errs = self._back(self.K), 1.0, []
                 continue
             if worst < tol:
                 break  # keep u: the error was measured for it
             errs.append(worst)
             if len(errs) > _RATE_ITERS and errs[-1] >= errs[-1 - _RATE_ITERS]:
-                w = 1.0  # relaxation is not helping here: plain Sinkhorn always converges
+                self.w = 1.0  # relaxation is not helping here: plain Sinkhorn always converges
             elif adaptive and len(errs) % _RATE_ITERS == 0 and len(errs) > _RATE_ITERS:
-                w = _sor_omega(errs[-1] / errs[-1 - _RATE_ITERS], _RATE_ITERS, w)
-            u = u_next
+                self.w = _sor_omega(errs[-1] / errs[-1 - _RATE_ITERS], _RATE_ITERS, self.w)
+            self.u = u_next
             if max(u_max, v_max) > _ABSORB or u_min < 1 / _ABSORB:
-                G = G + torch.log(torch.where(v > 0, v, ones_b))
-                K, F, u = _absorbed_kernel(C, a, G)
-                v = torch.ones_like(b)
-        P = K.mul_(u[:, :, None]).mul_(v[:, None, :])
-        F_out = F + torch.log(u)
-        G_out = G + torch.log(torch.where(v > 0, v, ones_b))
-        if mask is not None:
-            G_out = G_out.masked_fill(~mask, 0.0)
-        return SinkhornResult(P=P, F=F_out, G=G_out, n_iter=n_done, error=err, omega=w)
+                vt = self._torch(v)
+                self.G = self.G + torch.log2(torch.where(vt > 0, vt, torch.ones_like(vt)))
+                self._rebuild(C)
+                K = self._back(self.K)
+        return n_done
 
 
-def _log_col_update(C: Tensor, F: Tensor, b: Tensor, valid: Tensor | None) -> Tensor:
-    lse = torch.logsumexp(C + F[:, :, None], dim=1)  # (B,N)
-    G = torch.log(b) - lse
+def _torch_step(K, u, a, b, inv_mass, tiny, w):
+    """One scaling iteration on torch tensors: K (B,M,N), u, a (B,M), b (B,N), inv_mass (B,).
+
+    Returns v, the row error (B,), the next u, and (worst error, max u, max v, min u) as
+    floats: one host sync per iteration for the convergence and absorption tests."""
+    c = batched_vm(u, K)  # (B,N) column sums of diag(u)·K
+    v = b / c.clamp_min_(tiny)
+    r = batched_mv(K, v)  # (B,M) row sums of K·diag(v)
+    err = torch.addcmul(a, u, r, value=-1.0).abs_().sum(dim=-1).mul_(inv_mass)
+    u_next = a / r.clamp_min_(tiny)
+    if w != 1.0:
+        u_next.div_(u).pow_(w).mul_(u)
+    stats = torch.stack((err.max(), u_next.max(), v.max(), u_next.min())).tolist()
+    return v, err, u_next, stats
+
+
+def _numpy_step(K, u, a, b, inv_mass, tiny, w):
+    """:func:`_torch_step` on numpy arrays; K (M,N) with 1-D vectors when B = 1."""
+    if K.ndim == 2:
+        c = u @ K
+        np.maximum(c, tiny, out=c)
+        v = b / c
+        r = K @ v
+    else:
+        c = np.matmul(u[:, None, :], K)[:, 0, :]
+        np.maximum(c, tiny, out=c)
+        v = b / c
+        r = np.matmul(K, v[:, :, None])[:, :, 0]
+    e = u * r
+    e -= a
+    np.abs(e, out=e)
+    err = np.atleast_1d(e.sum(axis=-1) * inv_mass)
+    np.maximum(r, tiny, out=r)
+    u_next = a / r
+    if w != 1.0:
+        u_next /= u
+        u_next **= w
+        u_next *= u
+    stats = (float(err.max()), float(u_next.max()), float(v.max()), float(u_next.min()))
+    return v, err, u_next, stats
+
+
+@functools.cache
+def _openblas_limit():
+    """threadpoolctl's limiter for the BLAS numpy uses, or None (then the loop runs in torch)."""
+    try:
+        from threadpoolctl import ThreadpoolController
+    except ImportError:  # pragma: no cover - scikit-learn brings it
+        return None
+    return ThreadpoolController().limit
+
+
+def _log2_col_update(C: Tensor, F: Tensor, b: Tensor, valid: Tensor | None) -> Tensor:
+    """Exact base-2 column potentials G = log2 b − log2 Σ_i 2^(C + F)."""
+    lse = torch.logsumexp((C + F[:, :, None]) / LOG2E, dim=1) * LOG2E  # (B,N)
+    G = torch.log2(b) - lse
     if valid is not None:
         G = torch.where(valid, G, torch.zeros_like(G))
     return G
@@ -219,7 +415,7 @@ def sinkhorn_log(
 
     Slow (two full exp passes per iteration) and memory-hungry under autograd, but each line is
     the textbook update, so it serves as ground truth for :func:`sinkhorn_stabilized` and for the
-    implicit gradient.
+    implicit gradient. Natural logs: P = exp(C + F ⊕ G).
     """
     C = _masked_log_kernel(C, mask)
     loga = torch.log(a)

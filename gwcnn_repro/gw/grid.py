@@ -16,28 +16,40 @@ from gwcnn_repro.errors import GWInputError
 
 def grid_points(
     k: int,
-    alpha_x: float = 1.0,
-    alpha_y: float = 1.0,
+    distortion: tuple[float, float] = (1.0, 1.0),
     dtype: torch.dtype = torch.float32,
     device: torch.device | str | None = None,
 ) -> Tensor:
     """Cell centres of a k×k grid on [0,1]², optionally distorted (paper §4).
 
-    The distortion is x' = x·(1 + (αx − 1)·y) and y' = y·(1 + (αy − 1)·x), applied to the
-    original coordinates; αx = αy = 1 gives the regular grid. The paper uses αx = 1.1, αy = 1.2
-    to break the grid's symmetries, which would otherwise make the GW map ambiguous.
+    With ``distortion`` = (sx, sy) the centres move to x' = x·(1 + (sx − 1)·y) and
+    y' = y·(1 + (sy − 1)·x), applied to the original coordinates; (1, 1) gives the regular
+    grid. The paper uses (1.1, 1.2) to break the grid's symmetries, which would otherwise make
+    the GW map ambiguous. (The paper calls these factors αx, αy; they are unrelated to the
+    solver's entropic α.)
 
     Returns:
         (M, 2) points, column 0 = x (grows with c), column 1 = y (grows with r).
     """
     if k < 1:
         raise GWInputError(f"grid size must be >= 1, got {k}")
+    sx, sy = _distortion(distortion)
     t = torch.linspace(0.0, 1.0, k, dtype=torch.float64) if k > 1 else torch.zeros(1)
     y, x = torch.meshgrid(t, t, indexing="ij")  # (k,k): y varies along rows
     x, y = x.reshape(-1), y.reshape(-1)
-    xd = x * (1.0 + (alpha_x - 1.0) * y)
-    yd = y * (1.0 + (alpha_y - 1.0) * x)
+    xd = x * (1.0 + (sx - 1.0) * y)
+    yd = y * (1.0 + (sy - 1.0) * x)
     return torch.stack([xd, yd], dim=-1).to(dtype=dtype, device=device)
+
+
+def _distortion(distortion: Sequence[float]) -> tuple[float, float]:
+    try:
+        sx, sy = (float(v) for v in distortion)
+    except (TypeError, ValueError):
+        raise GWInputError(f"distortion must be a pair (sx, sy), got {distortion!r}") from None
+    if not (sx > 0 and sy > 0):
+        raise GWInputError(f"distortion factors must be positive, got {distortion!r}")
+    return sx, sy
 
 
 def grid_metric(points: Tensor, normalize: bool = True) -> Tensor:
@@ -51,16 +63,16 @@ def grid_metric(points: Tensor, normalize: bool = True) -> Tensor:
 def make_grid_metric(
     k: int = 32,
     kind: str = "distorted",
-    alpha_x: float = 1.1,
-    alpha_y: float = 1.2,
+    distortion: tuple[float, float] = (1.1, 1.2),
     dtype: torch.dtype = torch.float32,
     device: torch.device | str | None = None,
 ) -> Tensor:
-    """D0 for ``kind`` "regular" or "distorted" (αx, αy only used for the latter)."""
+    """D0 for ``kind`` "regular" or "distorted" (``distortion`` = (sx, sy) only used for the
+    latter, see :func:`grid_points`)."""
     if kind == "regular":
-        pts = grid_points(k, 1.0, 1.0, dtype, device)
+        pts = grid_points(k, (1.0, 1.0), dtype, device)
     elif kind == "distorted":
-        pts = grid_points(k, alpha_x, alpha_y, dtype, device)
+        pts = grid_points(k, distortion, dtype, device)
     else:
         raise GWInputError(f"grid kind must be 'regular' or 'distorted', got {kind!r}")
     return grid_metric(pts)

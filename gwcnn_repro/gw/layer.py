@@ -5,22 +5,24 @@ Shape legend: B batch, N points (padded), K descriptor channels, k grid side, M 
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 from collections import Counter
 from collections.abc import Hashable, Sequence
-from typing import Literal
 
 import torch
 from torch import Tensor, nn
 
 from gwcnn_repro.errors import GWInputError
-from gwcnn_repro.gw._solver import Backward, GWSolution, WarmStart, gw_solve
+from gwcnn_repro.gw._solver import Backward, GWSolution, Metric, WarmStart, gw_solve
 from gwcnn_repro.gw.grid import LearnableMetric, images_from_cells, make_grid_metric
+from gwcnn_repro.gw.lowrank import LowRankMetric, factor_grid_metric, factor_metric
+from gwcnn_repro.gw.settings import GWSettings
 from gwcnn_repro.gw.warm_store import make_store, tensor_fingerprint
 
 log = logging.getLogger(__name__)
 
-ColdGrad = Literal["last", "all"]
 
 class MetricAlignment(nn.Module):
     """Maps per-point descriptors f (B,N,K) to images f0 = Γ·diag(μ)·f, reshaped (B,K,k,k).
@@ -28,37 +30,33 @@ class MetricAlignment(nn.Module):
     Γ is the entropic GW map between the shape (D, μ) and the grid (D0, μ0 uniform), with D0 a
     :class:`LearnableMetric`. With ``shape_ids``, each shape's Γ and potentials are kept in a
     :class:`WarmStartStore` and the next call on the *same problem* starts from them with
-    ``n_iter`` outer iterations (paper §3.2: 5 iterations from the previous epoch's Γ); shapes
-    seen for the first time, or whose fingerprint changed, get ``n_iter_cold`` (paper: 50).
+    ``settings.n_iter_warm`` outer iterations (paper §3.2: 5 iterations from the previous
+    epoch's Γ); shapes seen for the first time, or whose fingerprint changed, get
+    ``settings.n_iter_cold`` (paper: 50). Each solve differentiates its last
+    ``settings.grad_iters_for(n_iter)`` iterations (by default the warm count: a cold solve's
+    first iterations run without a graph, at a ninth of the memory and backward time of all).
 
     The store lives on the layer's device (it moves with ``.to()``) and is part of
     ``state_dict()``, so a checkpoint resumes warm.
 
     Args:
+        settings: the solver's settings (None: ``GWSettings()``, the paper's); the store dtype
+            is ``settings.store_dtype`` (float16 by default: see :class:`WarmStartStore`).
         grid_size: k (paper: 32).
         grid: "distorted" (paper §4) or "regular".
-        alpha: entropic regularisation (paper: 0.005).
-        n_iter: outer iterations from a warm start.
-        n_iter_cold: outer iterations from the product coupling.
-        cold_grad: "last" (default): a cold solve differentiates only its last ``n_iter``
-            iterations, as a warm one does (the first ones run without a graph; measured at
-            B·M·N = 1M: a ninth of the memory and of the backward time of "all"); "all"
-            differentiates the whole cold chain.
-        eta: step size of Alg. 1.
+        distortion: (sx, sy) factors of the distorted grid (paper: 1.1, 1.2).
         learn_metric: whether D0 is a trainable parameter.
         warm_start: keep per-shape state between calls (requires ``shape_ids`` in forward).
-        store_dtype: dtype of the stored Γ, a torch.dtype or its name as configs give it
-            (float16 by default: see :class:`WarmStartStore`).
-        sinkhorn_tol, sinkhorn_max_iter, backward: passed to :func:`gw_solve`.
-        alpha_x, alpha_y: grid distortion factors (paper: 1.1, 1.2).
-        metric: share this :class:`LearnableMetric` (and then grid, grid_size and the
-            distortion are taken from it; see :meth:`twin`).
+        metric: share this :class:`LearnableMetric` (and then grid_size is taken from it; see
+            :meth:`twin`).
         store_backing: "memory" (default) keeps the stored Γ in RAM; "disk" writes each to a
             file (:class:`~gwcnn_repro.gw.warm_store.DiskWarmStartStore`), so a long training
             run holds O(batch) maps. Identical values either way.
         store_dir: parent folder of a disk store's temporary files (default: ``$TMPDIR``).
+        backward: passed to :func:`gw_solve`.
 
     Attributes:
+        settings: the :class:`GWSettings` every solve uses.
         stats: counts since construction (or :meth:`reset_stats`): ``solves`` (shapes solved),
             ``cold``, ``warm``, ``stale`` (cold because the stored fingerprint differed) and
             ``not_converged`` (shapes whose Sinkhorn projections missed the tolerance; each is
@@ -67,32 +65,25 @@ class MetricAlignment(nn.Module):
 
     def __init__(
         self,
+        settings: GWSettings | None = None,
+        *,
         grid_size: int = 32,
         grid: str = "distorted",
-        alpha: float = 0.005,
-        n_iter: int = 5,
-        n_iter_cold: int = 50,
-        cold_grad: ColdGrad = "last",
-        eta: float = 1.0,
+        distortion: tuple[float, float] = (1.1, 1.2),
         learn_metric: bool = True,
         warm_start: bool = True,
-        store_dtype: torch.dtype | str = torch.float16,
-        sinkhorn_tol: float = 1e-6,
-        sinkhorn_max_iter: int = 2000,
-        backward: Backward = "implicit",
-        alpha_x: float = 1.1,
-        alpha_y: float = 1.2,
         metric: LearnableMetric | None = None,
         store_backing: str = "memory",
         store_dir: str | None = None,
+        backward: Backward = "implicit",
     ):
         super().__init__()
-        if cold_grad not in ("last", "all"):
-            raise GWInputError(f"cold_grad must be 'last' or 'all', got {cold_grad!r}")
-        if n_iter < 1 or n_iter_cold < 1:
-            raise GWInputError(f"n_iter and n_iter_cold must be >= 1, got {n_iter}, {n_iter_cold}")
+        if settings is None:
+            settings = GWSettings()
+        if not isinstance(settings, GWSettings):
+            raise GWInputError(f"settings must be a GWSettings, got {type(settings).__name__}")
         if metric is None:
-            D0 = make_grid_metric(grid_size, grid, alpha_x=alpha_x, alpha_y=alpha_y)
+            D0 = make_grid_metric(grid_size, grid, distortion=distortion)
             metric = LearnableMetric(D0, learnable=learn_metric)
         else:
             k = int(round(metric.size**0.5))
@@ -101,22 +92,17 @@ class MetricAlignment(nn.Module):
             grid_size = k
         self.grid_size = grid_size
         self.metric = metric
-        self.alpha, self.eta = alpha, eta
-        self.n_iter, self.n_iter_cold = n_iter, n_iter_cold
-        self.cold_grad: ColdGrad = cold_grad
+        self.settings = settings
         self.warm_start = warm_start
-        dtype = getattr(torch, store_dtype, None) if isinstance(store_dtype, str) else store_dtype
-        if not isinstance(dtype, torch.dtype):
-            raise GWInputError(f"store_dtype must name a torch dtype, got {store_dtype!r}")
-        self.sinkhorn_tol, self.sinkhorn_max_iter = sinkhorn_tol, sinkhorn_max_iter
         self.backward_mode: Backward = backward
-        # Settings that define Γ for a given shape: part of every warm-start fingerprint, so a
-        # store loaded into a layer with another grid or alpha is never used.
-        self._settings_tag = (
-            f"k={grid_size};grid={grid};ax={alpha_x};ay={alpha_y};alpha={alpha};eta={eta}"
+        # What defines Γ for a given shape: part of every warm-start fingerprint, so a store
+        # loaded into a layer with another grid or solver setting is never used.
+        self._settings_tag = problem_tag(settings, grid_size, grid, distortion)
+        self.store = make_store(
+            store_backing, settings.store_torch_dtype, metric.W.device, store_dir
         )
-        self.store = make_store(store_backing, dtype, metric.W.device, store_dir)
         self._owns_store = True
+        self._d0_factors: tuple | None = None  # (key of the metric's state, factors)
         self.stats: Counter[str] = Counter()
         self.last_solutions: list[GWSolution] = []
 
@@ -172,40 +158,54 @@ class MetricAlignment(nn.Module):
 
     # -- solving -----------------------------------------------------------------------------
 
-    def _solve(self, D0, D, mu0, mu, mask, n_iter, n_grad, init) -> GWSolution:
+    def _solve(self, D0, D, mu0, mu, mask, n_iter, init) -> GWSolution:
         return gw_solve(
             D0,
             D,
             mu0,
             mu,
-            alpha=self.alpha,
+            self.settings,
             n_iter=n_iter,
-            n_iter_grad=n_grad,
-            eta=self.eta,
+            n_iter_grad=self.settings.grad_iters_for(n_iter),
             init=init,
             mask=mask,
-            sinkhorn_tol=self.sinkhorn_tol,
-            sinkhorn_max_iter=self.sinkhorn_max_iter,
             backward=self.backward_mode,
         )
 
-    def _fingerprints(self, D, mu, valid, fingerprints) -> list[str]:
+    def _fingerprints(self, D: Metric, mu: Tensor, valid: Tensor, fingerprints) -> list[str]:
+        B = mu.shape[0]
         if fingerprints is not None:
-            if len(fingerprints) != D.shape[0]:
-                raise GWInputError(
-                    f"got {len(fingerprints)} fingerprints for a batch of {D.shape[0]}"
-                )
+            if len(fingerprints) != B:
+                raise GWInputError(f"got {len(fingerprints)} fingerprints for a batch of {B}")
             base = [str(fp) for fp in fingerprints]
         else:
-            base = []
-            for i in range(D.shape[0]):
-                cols = valid[i]
-                base.append(tensor_fingerprint(D[i][cols][:, cols], mu[i][cols]))
+            base = [_shape_fingerprint(D, mu, valid, i) for i in range(B)]
         return [f"{b}|{self._settings_tag}" for b in base]
+
+    def _grid_metric(self, dtype: torch.dtype, device: torch.device) -> Metric:
+        """D0 as the products take it: dense, or factored once (``settings.d0_rank``) when the
+        metric is fixed (a learned D0 stays dense: its gradient needs every entry)."""
+        D0 = self.metric()
+        if self.settings.d0_rank is None or D0.requires_grad:
+            return D0.to(dtype=dtype, device=device)
+        W = self.metric.W
+        key = (W.data_ptr(), W._version, dtype, device)
+        if self._d0_factors is None or self._d0_factors[0] != key:
+            F0 = factor_grid_metric(D0.detach(), self.settings.d0_rank, self.settings.d_rank_tol)
+            self._d0_factors = (key, F0.to(dtype=dtype, device=device))
+        return self._d0_factors[1]
+
+    def _shape_metric(self, D: Metric, mask: Tensor | None) -> Metric:
+        """D as the products take it: factors pass through; a dense D is factored when
+        ``settings.d_rank`` asks for it (an eigendecomposition per shape and call, about 0.2 s
+        at n = 1000: a data pipeline should pass the factors it cached instead)."""
+        if isinstance(D, LowRankMetric) or self.settings.d_rank is None:
+            return D
+        return factor_metric(D, self.settings.d_rank, self.settings.d_rank_tol, mask)
 
     def solve_plans(
         self,
-        D: Tensor,
+        D: Metric,
         mu: Tensor,
         shape_ids: Sequence[Hashable] | None = None,
         mask: Tensor | None = None,
@@ -215,18 +215,21 @@ class MetricAlignment(nn.Module):
         """Solve a batch in (at most) two groups, cold and warm; returns (batch indices, solution)
         per group, and updates the store. See :meth:`forward` for the arguments."""
         if D.ndim != 3 or mu.ndim != 2:
+            what = "factors U (B,N,r)" if isinstance(D, LowRankMetric) else "D (B,N,N)"
+            got = tuple((D.U if isinstance(D, LowRankMetric) else D).shape)
             raise GWInputError(
-                f"MetricAlignment expects D (B,N,N), mu (B,N); got {D.shape}, {mu.shape}"
+                f"MetricAlignment expects {what} and mu (B,N); got {got}, {tuple(mu.shape)}"
             )
         B, N = mu.shape
         if shape_ids is not None and len(shape_ids) != B:
             raise GWInputError(f"got {len(shape_ids)} shape ids for a batch of {B}")
-        D0 = self.metric().to(dtype=D.dtype, device=D.device)
-        mu0 = torch.full((self.n_cells,), 1.0 / self.n_cells, dtype=D.dtype, device=D.device)
-        valid = mask if mask is not None else torch.ones(B, N, dtype=torch.bool, device=D.device)
+        D0 = self._grid_metric(mu.dtype, mu.device)
+        mu0 = torch.full((self.n_cells,), 1.0 / self.n_cells, dtype=mu.dtype, device=mu.device)
+        valid = mask if mask is not None else torch.ones(B, N, dtype=torch.bool, device=mu.device)
         use_store = self.warm_start and shape_ids is not None
         n_valid = valid.sum(dim=1).tolist()
         fps = self._fingerprints(D, mu, valid, fingerprints) if use_store else None
+        D = self._shape_metric(D, mask)
         entries = {}
         if use_store:
             for i in range(B):
@@ -237,28 +240,21 @@ class MetricAlignment(nn.Module):
                     self.stats["stale"] += 1
         warm = sorted(entries)
         cold = [i for i in range(B) if i not in entries]
-        n_grad_cold = self.n_iter_cold if self.cold_grad == "all" else min(
-            self.n_iter, self.n_iter_cold
-        )
         groups: list[tuple[list[int], GWSolution]] = []
         self.last_solutions = []
-        for idx, n_iter, n_grad in (
-            (cold, self.n_iter_cold, n_grad_cold),
-            (warm, self.n_iter, self.n_iter),
-        ):
+        for idx, n_iter in ((cold, self.settings.n_iter_cold), (warm, self.settings.n_iter_warm)):
             if not idx:
                 continue
             whole = len(idx) == B  # the common case: no gather copies of D, μ, mask
-            sel = None if whole else torch.tensor(idx, device=D.device)
-            init = self._load([entries[i] for i in idx], valid, sel, D) if idx is warm else None
+            sel = None if whole else torch.tensor(idx, device=mu.device)
+            init = self._load([entries[i] for i in idx], valid, sel, mu) if idx is warm else None
             sol = self._solve(
                 D0,
-                D if whole else D[sel],
+                D if whole else _take(D, sel),
                 mu0,
                 mu if whole else mu[sel],
                 mask if (mask is None or whole) else mask[sel],
                 n_iter,
-                n_grad,
                 init,
             )
             self.last_solutions.append(sol)
@@ -279,9 +275,9 @@ class MetricAlignment(nn.Module):
                     "%.0e, Sinkhorn iterations %s, cap %d)",
                     name,
                     float(sol.marginal_error[j]),
-                    self.sinkhorn_tol,
+                    self.settings.sinkhorn_tol,
                     max(sol.inner_iters),
-                    self.sinkhorn_max_iter,
+                    self.settings.sinkhorn_max_iter,
                 )
         if fps is None:
             return
@@ -291,25 +287,26 @@ class MetricAlignment(nn.Module):
                 cols = valid[i]
                 T = sol.plan[j][:, cols]  # (M,n)
                 gamma = T / (a[j][:, None] * sol.col_marginal[j][cols][None, :])
-                self.store.put(shape_ids[i], fps[i], gamma, sol.G[j][cols])
+                self.store.put(shape_ids[i], fps[i], gamma, sol.potentials[j][cols])
 
-    def _load(self, entries, valid, sel, D) -> WarmStart:
+    def _load(self, entries, valid, sel, like: Tensor) -> WarmStart:
         M, N = self.n_cells, valid.shape[1]
+        dtype, device = like.dtype, like.device
         rows = range(valid.shape[0]) if sel is None else sel.tolist()
-        gamma = torch.zeros(len(entries), M, N, dtype=D.dtype, device=D.device)
-        G = torch.zeros(len(entries), N, dtype=D.dtype, device=D.device)
+        gamma = torch.zeros(len(entries), M, N, dtype=dtype, device=device)
+        G = torch.zeros(len(entries), N, dtype=dtype, device=device)
         for j, (e, i) in enumerate(zip(entries, rows, strict=True)):
             cols = valid[i]
-            g = e.gamma.to(device=D.device, dtype=D.dtype)
-            if self.eta != 1.0:
-                g = g.clamp_min(torch.finfo(D.dtype).tiny)  # log Γ enters K when η < 1
+            g = e.gamma.to(device=device, dtype=dtype)
+            if self.settings.eta != 1.0:
+                g = g.clamp_min(torch.finfo(dtype).tiny)  # log Γ enters K when η < 1
             gamma[j][:, cols] = g
-            G[j][cols] = e.G.to(device=D.device, dtype=D.dtype)
-        return WarmStart(gamma=gamma, G=G)
+            G[j][cols] = e.potentials.to(device=device, dtype=dtype)
+        return WarmStart(gamma=gamma, potentials=G)
 
     def solve(
         self,
-        D: Tensor,
+        D: Metric,
         mu: Tensor,
         shape_ids: Sequence[Hashable] | None = None,
         mask: Tensor | None = None,
@@ -317,11 +314,11 @@ class MetricAlignment(nn.Module):
     ) -> Tensor:
         """Γ (B,M,N) for a batch, using and updating the per-shape warm starts."""
         groups = self.solve_plans(D, mu, shape_ids, mask, fingerprints)
-        return _scatter(groups, lambda idx, sol: sol.gamma, D.shape[0])
+        return _scatter(groups, lambda idx, sol: sol.gamma, mu.shape[0])
 
     def forward(
         self,
-        D: Tensor,
+        D: Metric,
         mu: Tensor,
         f: Tensor,
         shape_ids: Sequence[Hashable] | None = None,
@@ -333,6 +330,9 @@ class MetricAlignment(nn.Module):
 
         Args:
             D, mu, f: the batch, padded to N points; μ sums to 1 over each shape's valid points.
+                D may come factored, a :class:`LowRankMetric` with U (B,N,r) and s (B,r) (zero
+                rows on padding): the GW products then cost O(M·N·r), and dense D is never
+                needed when ``fingerprints`` are given (without them, the factors are hashed).
             shape_ids: B ids; with them, warm starts are used and updated.
             mask: (B,N) bool, False on padding.
             fingerprints: B strings that identify each shape's problem exactly, e.g. the
@@ -354,7 +354,7 @@ class MetricAlignment(nn.Module):
             fi = f if len(idx) == f.shape[0] else f[torch.tensor(idx, device=f.device)]
             return torch.bmm(sol.plan, fi) / sol.row_marginal[:, :, None]  # (b,M,K)
 
-        out = _scatter(groups, cells, D.shape[0])
+        out = _scatter(groups, cells, mu.shape[0])
         return images_from_cells(out, self.grid_size)
 
 
@@ -368,3 +368,34 @@ def _scatter(groups, fn, B: int) -> Tensor:
     inverse = torch.empty(B, dtype=torch.long, device=stacked.device)
     inverse[torch.tensor(order, device=stacked.device)] = torch.arange(B, device=stacked.device)
     return stacked[inverse]
+
+
+def problem_tag(
+    settings: GWSettings, grid_size: int, grid: str, distortion: tuple[float, float]
+) -> str:
+    """16 hex digits naming everything besides the shape that defines Γ: the solver's
+    :meth:`GWSettings.key` and the grid (size, kind, distortion; a regular grid has none)."""
+    sx, sy = (1.0, 1.0) if grid == "regular" else (float(distortion[0]), float(distortion[1]))
+    text = json.dumps(
+        {"solver": settings.key(), "grid_size": int(grid_size), "grid": grid,
+         "distortion": [sx, sy]},
+        sort_keys=True,
+    )
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _take(D: Metric, sel: Tensor) -> Metric:
+    """The shapes ``sel`` of a batch of metrics, dense or factored."""
+    return D.select(sel) if isinstance(D, LowRankMetric) else D[sel]
+
+
+def _shape_fingerprint(D: Metric, mu: Tensor, valid: Tensor, i: int) -> str:
+    """Hash of shape i's problem: its valid block of D (or its factors, without the columns
+    a mixed-rank batch pads with s = 0) and μ."""
+    cols = valid[i]
+    if not isinstance(D, LowRankMetric):
+        return tensor_fingerprint(D[i][cols][:, cols], mu[i][cols])
+    s = D.s[i]
+    nz = torch.nonzero(s).flatten()
+    r = int(nz[-1]) + 1 if len(nz) else 0
+    return "lowrank:" + tensor_fingerprint(D.U[i][cols][:, :r], s[:r], mu[i][cols])

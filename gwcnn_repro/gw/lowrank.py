@@ -64,6 +64,15 @@ class LowRankMetric:
     def to(self, *args, **kwargs) -> LowRankMetric:
         return LowRankMetric(self.U.to(*args, **kwargs), self.s.to(*args, **kwargs))
 
+    def select(self, index: Tensor | list[int]) -> LowRankMetric:
+        """The shapes ``index`` of a batched (B,N,r) metric, as a batch."""
+        if self.U.ndim != 3:
+            raise GWInputError("LowRankMetric.select needs batched factors U (B,N,r)")
+        return LowRankMetric(self.U[index], self.s[index])
+
+    def detach(self) -> LowRankMetric:
+        return LowRankMetric(self.U.detach(), self.s.detach())
+
 
 def eigen_factors(D: np.ndarray, max_rank: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The eigenpairs of a symmetric D, ordered by decreasing |eigenvalue|.
@@ -104,3 +113,88 @@ def rank_for_tolerance(s: np.ndarray, tol: float, max_rank: int | None = None) -
     ok = np.flatnonzero(err <= tol)
     r = max(int(ok[0]) if len(ok) else len(s), 1)
     return r if max_rank is None else min(r, int(max_rank))
+
+
+def factor_metric(
+    D: Tensor,
+    rank: int | str = "auto",
+    tol: float = 5e-3,
+    mask: Tensor | None = None,
+    max_rank: int | None = None,
+) -> LowRankMetric:
+    """Truncated eigendecomposition of dense metrics, D ≈ U·diag(s)·Uᵀ (Eckart–Young).
+
+    Each shape's valid block is decomposed in float64 (so that float32 factors carry only their
+    own rounding) and the factors are returned in D's dtype and device.
+
+    Args:
+        D: (N,N) or (B,N,N) symmetric metric(s).
+        rank: an int (that rank, at most the shape's point count) or "auto" (per shape, the
+            smallest rank whose relative Frobenius error ``‖D − D_r‖_F / ‖D‖_F`` is <= ``tol``).
+        tol: the error ``rank="auto"`` allows.
+        mask: (N,) or (B,N) bool, False on padding: padded rows of U are 0.
+        max_rank: cap on the rank (either mode).
+
+    Returns:
+        A :class:`LowRankMetric`, U (N,r) / (B,N,r) and s (r,) / (B,r). In a batch whose shapes
+        get different ranks, r is the largest, and the others' extra columns are 0 with s = 0.
+    """
+    if not isinstance(D, Tensor) or D.ndim not in (2, 3) or D.shape[-1] != D.shape[-2]:
+        got = tuple(D.shape) if isinstance(D, Tensor) else type(D).__name__
+        raise GWInputError(f"factor_metric: D must be (N,N) or (B,N,N), got {got}")
+    if not (rank == "auto" or (isinstance(rank, int) and not isinstance(rank, bool)
+                               and rank >= 1)):
+        raise GWInputError(f"factor_metric: rank must be 'auto' or an int >= 1, got {rank!r}")
+    if rank == "auto" and not 0 < tol < 1:
+        raise GWInputError(f"factor_metric: tol must be in (0, 1), got {tol!r}")
+    batched = D.ndim == 3
+    Db = D if batched else D[None]
+    B, N = Db.shape[0], Db.shape[-1]
+    if mask is not None:
+        mask = mask if batched else mask[None]
+        if mask.dtype != torch.bool or tuple(mask.shape) != (B, N):
+            raise GWInputError(f"factor_metric: mask must be bool {(B, N)}, got "
+                               f"{mask.dtype} {tuple(mask.shape)}")
+    pairs = [_factor_one(Db[i], rank, tol, None if mask is None else mask[i], max_rank)
+             for i in range(B)]
+    r = max(len(sv) for _, sv in pairs)
+    U = torch.zeros(B, N, r, dtype=torch.float64)
+    s = torch.zeros(B, r, dtype=torch.float64)
+    for i, (Ui, si) in enumerate(pairs):
+        rows = slice(None) if mask is None else mask[i].cpu()
+        U[i, rows, : len(si)] = Ui
+        s[i, : len(si)] = si
+    out = LowRankMetric(U, s).to(dtype=D.dtype, device=D.device)
+    return out if batched else LowRankMetric(out.U[0], out.s[0])
+
+
+def _factor_one(
+    D: Tensor, rank: int | str, tol: float, valid: Tensor | None, max_rank: int | None
+) -> tuple[Tensor, Tensor]:
+    """(U (n,r), s (r,)) float64 CPU factors of one shape's valid block."""
+    X = D.detach().to("cpu", torch.float64)
+    if valid is not None:
+        keep = valid.cpu()
+        X = X[keep][:, keep]
+    s, U = torch.linalg.eigh(0.5 * (X + X.T))
+    order = torch.argsort(-s.abs(), stable=True)
+    s, U = s[order], U[:, order]
+    if rank == "auto":
+        r = rank_for_tolerance(s.numpy(), tol, max_rank)
+    else:
+        r = min(int(rank), len(s), max_rank or len(s))
+    return U[:, :r], s[:r]
+
+
+def factor_grid_metric(
+    D0: Tensor, rank: int | str = "auto", tol: float = 5e-3
+) -> LowRankMetric:
+    """Factors of a *fixed* grid metric D0 (M,M) for the GW products (cold maps at a fixed D0).
+
+    The distorted 32×32 grid's Euclidean D0 has relative error 2.9 % at rank 8, 1.3 % at 16,
+    0.6 % at 32 and 0.3 % at 64; ``rank="auto"`` at the default ``tol`` picks about 40. A learned
+    D0 stays dense (its gradient needs every entry).
+    """
+    if not isinstance(D0, Tensor) or D0.ndim != 2:
+        raise GWInputError("factor_grid_metric: D0 must be one (M,M) tensor")
+    return factor_metric(D0, rank, tol)

@@ -2,9 +2,10 @@
 
 Shape legend: M grid cells, n one shape's points (unpadded).
 
-An entry is (fingerprint, Γ (M,n), G (n,)). A warm start is used only when the shape id *and* the
-fingerprint match: the fingerprint names the exact problem (the shape's cache key, or a hash of
-its D and μ) together with the layer settings that define Γ (grid, α, η). Anything else (another
+An entry is (fingerprint, Γ (M,n), potentials (n,)). A warm start is used only when the shape
+id *and* the fingerprint match: the fingerprint names the exact problem (the shape's cache key,
+or a hash of its D and μ) together with the layer settings that define Γ (the grid and
+``GWSettings.key()``: α, η, iterations, ranks). Anything else (another
 shape under the same id, the same mesh resampled, Euclidean instead of geodesic D) starts cold.
 Measured before fingerprints: such stale starts were accepted silently and left Γ 0.42–0.77 away
 (total variation) from a cold solve.
@@ -35,12 +36,12 @@ class WarmEntry:
     Attributes:
         fingerprint: identifies the problem (shape and layer settings) that Γ solves.
         gamma: (M,n) Γ in the store's dtype, on the store's device.
-        G: (n,) float32 column potentials of the last projection.
+        potentials: (n,) float32 column potentials of the last projection.
     """
 
     fingerprint: str
     gamma: Tensor
-    G: Tensor
+    potentials: Tensor
 
 
 def tensor_fingerprint(*tensors: Tensor) -> str:
@@ -109,12 +110,14 @@ class WarmStartStore:
         e = self._entries.get(shape_id)
         return e is not None and e.fingerprint != fingerprint
 
-    def put(self, shape_id: Hashable, fingerprint: str, gamma: Tensor, G: Tensor) -> None:
-        """Store detached copies of Γ (M,n) and G (n,)."""
+    def put(
+        self, shape_id: Hashable, fingerprint: str, gamma: Tensor, potentials: Tensor
+    ) -> None:
+        """Store detached copies of Γ (M,n) and the potentials (n,)."""
         self._entries[shape_id] = WarmEntry(
             fingerprint,
             gamma.detach().to(self.device, self.dtype),
-            G.detach().to(self.device, torch.float32),
+            potentials.detach().to(self.device, torch.float32),
         )
 
     def apply(self, fn: Callable[[Tensor], Tensor]) -> None:
@@ -122,7 +125,7 @@ class WarmStartStore:
         moved_device = None
         for e in self._entries.values():
             e.gamma = fn(e.gamma).to(self.dtype)
-            e.G = fn(e.G).to(torch.float32)
+            e.potentials = fn(e.potentials).to(torch.float32)
             moved_device = e.gamma.device
         if moved_device is None:
             moved_device = fn(torch.empty(0, device=self.device)).device
@@ -135,7 +138,7 @@ class WarmStartStore:
             "ids": list(self._entries),
             "fingerprints": [e.fingerprint for e in self._entries.values()],
             "gammas": [e.gamma for e in self._entries.values()],
-            "potentials": [e.G for e in self._entries.values()],
+            "potentials": [e.potentials for e in self._entries.values()],
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -155,7 +158,8 @@ class WarmStartStore:
     def nbytes(self) -> int:
         """Bytes held by the entries' tensors."""
         return sum(
-            e.gamma.numel() * e.gamma.element_size() + e.G.numel() * e.G.element_size()
+            e.gamma.numel() * e.gamma.element_size()
+            + e.potentials.numel() * e.potentials.element_size()
             for e in self._entries.values()
         )
 
@@ -171,7 +175,7 @@ class DiskWarmStartStore(WarmStartStore):
     process should hold O(batch) maps (issue 7's ≤ 2.5 GB and issue 10's ≤ 4 GB peak RSS).
     Each entry is one raw file ``<slot>.bin`` of Γ's bytes in the store's dtype, written at
     :meth:`put` and read back at :meth:`lookup`; reads come from the OS page cache, which is not
-    part of the process's RSS. The column potentials G (n float32, 4 kB a shape) and the
+    part of the process's RSS. The column potentials (n float32, 4 kB a shape) and the
     fingerprints stay in memory. The values are bit-identical to the in-memory store's (the same
     cast to ``dtype``; tested), so switching the backing never changes a result.
 
@@ -213,9 +217,11 @@ class DiskWarmStartStore(WarmStartStore):
 
     def lookup(self, shape_id: Hashable, fingerprint: str, n_points: int) -> WarmEntry | None:
         e = super().lookup(shape_id, fingerprint, n_points)
-        return None if e is None else WarmEntry(e.fingerprint, self._read(shape_id), e.G)
+        return None if e is None else WarmEntry(e.fingerprint, self._read(shape_id), e.potentials)
 
-    def put(self, shape_id: Hashable, fingerprint: str, gamma: Tensor, G: Tensor) -> None:
+    def put(
+        self, shape_id: Hashable, fingerprint: str, gamma: Tensor, potentials: Tensor
+    ) -> None:
         g = gamma.detach().to("cpu", self.dtype).contiguous()
         if shape_id not in self._slots:
             self._slots[shape_id] = len(self._slots)
@@ -225,12 +231,12 @@ class DiskWarmStartStore(WarmStartStore):
         # point-count check; the bytes are on disk.
         placeholder = torch.empty(0, g.shape[1], dtype=self.dtype)
         self._entries[shape_id] = WarmEntry(
-            fingerprint, placeholder, G.detach().to(self.device, torch.float32)
+            fingerprint, placeholder, potentials.detach().to(self.device, torch.float32)
         )
 
     def apply(self, fn: Callable[[Tensor], Tensor]) -> None:
         for e in self._entries.values():
-            e.G = fn(e.G).to(torch.float32)
+            e.potentials = fn(e.potentials).to(torch.float32)
         self.device = fn(torch.empty(0, device=self.device)).device
 
     def state_dict(self) -> dict:
@@ -244,17 +250,136 @@ class DiskWarmStartStore(WarmStartStore):
         plain.load_state_dict(state)  # validates
         self.clear()
         for sid, e in plain._entries.items():
-            self.put(sid, e.fingerprint, e.gamma, e.G)
+            self.put(sid, e.fingerprint, e.gamma, e.potentials)
 
     def nbytes(self) -> int:
         """Bytes held in memory (the potentials); :meth:`disk_bytes` counts the files."""
-        return sum(e.G.numel() * e.G.element_size() for e in self._entries.values())
+        return sum(
+            e.potentials.numel() * e.potentials.element_size() for e in self._entries.values()
+        )
 
     def disk_bytes(self) -> int:
         return sum(
             int(np.prod(s)) * torch.empty(0, dtype=self.dtype).element_size()
             for s in self._shapes.values()
         )
+
+
+class PersistentDiskStore(DiskWarmStartStore):
+    """A :class:`DiskWarmStartStore` in a folder of the caller's that outlives the process, with
+    snapshots a checkpoint can hold (issue 17: ``train/checkpoint.py``).
+
+    Each :meth:`put` writes a new file ``<slot>_<version>.bin`` (never rewrites one), so the
+    files a :meth:`snapshot` names stay as they were while later epochs replace the entries: once
+    the checkpoint holding the snapshot is on disk, :meth:`pin` keeps exactly its files (and the
+    current ones) and removes the files of the previous snapshot. :meth:`restore` brings the store
+    back to a snapshot (bit-identical warm starts) and removes the files a killed process wrote
+    after it. The folder is never removed by the store (the checkpoint owner does that). Γ files
+    are not fsynced: they survive a killed process (the page cache), not a crashed machine; a
+    missing or short file at :meth:`restore` drops that entry (a cold start) with a warning.
+    """
+
+    def __init__(
+        self,
+        directory: str | os.PathLike,
+        dtype: torch.dtype = torch.float16,
+        device: torch.device | str = "cpu",
+    ):
+        WarmStartStore.__init__(self, dtype, device)
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self._slots: dict[Hashable, int] = {}
+        self._shapes: dict[Hashable, tuple[int, int]] = {}
+        self._files: dict[Hashable, str] = {}
+        self._pinned: set[str] = set()
+        self._version = self._next_version()
+
+    def _next_version(self) -> int:
+        versions = [int(p.stem.rsplit("_", 1)[-1]) for p in self.directory.glob("*_*.bin")
+                    if p.stem.rsplit("_", 1)[-1].isdigit()]
+        return max(versions, default=-1) + 1
+
+    def _path(self, shape_id: Hashable) -> Path:
+        return self.directory / self._files[shape_id]
+
+    def _drop_file(self, name: str | None) -> None:
+        if name and name not in self._pinned:
+            (self.directory / name).unlink(missing_ok=True)
+
+    def clear(self) -> None:
+        for name in self._files.values():
+            self._drop_file(name)
+        self._entries.clear()
+        self._slots.clear()
+        self._shapes.clear()
+        self._files.clear()
+
+    def put(
+        self, shape_id: Hashable, fingerprint: str, gamma: Tensor, potentials: Tensor
+    ) -> None:
+        g = gamma.detach().to("cpu", self.dtype).contiguous()
+        if shape_id not in self._slots:
+            self._slots[shape_id] = len(self._slots)
+        name = f"{self._slots[shape_id]}_{self._version}.bin"
+        self._version += 1
+        g.view(torch.uint8).numpy().tofile(self.directory / name)
+        old, self._files[shape_id] = self._files.get(shape_id), name
+        self._drop_file(old)
+        self._shapes[shape_id] = tuple(g.shape)
+        placeholder = torch.empty(0, g.shape[1], dtype=self.dtype)
+        self._entries[shape_id] = WarmEntry(
+            fingerprint, placeholder, potentials.detach().to(self.device, torch.float32)
+        )
+
+    def snapshot(self) -> dict:
+        """The index as plain data (``torch.load(weights_only=True)``-safe): ids, fingerprints,
+        potentials, file names, shapes; the Γ bytes stay in the files it names."""
+        ids = list(self._entries)
+        return {
+            "dtype": str(self.dtype).removeprefix("torch."),
+            "ids": ids,
+            "fingerprints": [self._entries[i].fingerprint for i in ids],
+            "potentials": [self._entries[i].potentials.cpu() for i in ids],
+            "files": [self._files[i] for i in ids],
+            "shapes": [list(self._shapes[i]) for i in ids],
+            "slots": [self._slots[i] for i in ids],
+            "version": self._version,
+        }
+
+    def pin(self, snap: dict) -> None:
+        """``snap`` is now held by a checkpoint on disk: keep its files until the next pin."""
+        keep = set(snap["files"])
+        current = set(self._files.values())
+        for name in self._pinned - keep - current:
+            (self.directory / name).unlink(missing_ok=True)
+        self._pinned = keep
+
+    def restore(self, snap: dict) -> None:
+        """Back to ``snap`` (and pinned to it); files not named by it are removed."""
+        import logging
+
+        self._entries.clear()
+        self._slots.clear()
+        self._shapes.clear()
+        self._files.clear()
+        size = torch.empty(0, dtype=self.dtype).element_size()
+        rows = zip(snap["ids"], snap["fingerprints"], snap["potentials"], snap["files"],
+                   snap["shapes"], snap["slots"], strict=True)
+        for sid, fp, pot, name, shape, slot in rows:
+            p = self.directory / name
+            if not p.is_file() or p.stat().st_size != int(np.prod(shape)) * size:
+                logging.getLogger(__name__).warning(
+                    "warm start of shape %r: %s is missing or short; it starts cold", sid, p)
+                continue
+            self._slots[sid], self._files[sid], self._shapes[sid] = slot, name, tuple(shape)
+            self._entries[sid] = WarmEntry(
+                fp, torch.empty(0, shape[1], dtype=self.dtype), pot.to(self.device, torch.float32)
+            )
+        self._pinned = set(self._files.values())
+        self._version = max(int(snap["version"]), self._next_version())
+        for p in self.directory.glob("*.bin"):
+            if p.name not in self._pinned:
+                p.unlink(missing_ok=True)
 
 
 def make_store(

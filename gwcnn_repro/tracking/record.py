@@ -1,4 +1,25 @@
-"""What a cell's child run holds: params, metrics, timings, per-epoch curves, artifacts."""
+"""What a cell's child run holds: params, metrics, timings, per-epoch curves, artifacts.
+
+Metric names: the final figures keep their names (``test_accuracy``, ``test_map``,
+``siamese_best_epoch``, ``siamese_val_cold_best``, ... and the timings ``*_s``: the reports read
+them, at step 0). The per-epoch curves are ``train/...``, ``val/...`` and ``time/...`` with the
+epoch as step, logged live by the stages as each epoch ends
+(:class:`~gwcnn_repro.train.checkpoint.CellHooks`) and again, deduplicated, at the end:
+
+    train/siamese_loss_warm     the Siamese epoch's mean Eq. (3) loss on its warm-chain maps
+    val/siamese_loss_cold       the fixed validation pairs on fresh cold maps (step 0: the
+    val/siamese_loss_warm       initial D0) / on warm maps from the store
+    time/siamese_epoch_s, time/siamese_epoch_gw_s
+    train/classifier_loss       mean training loss (cross-entropy + penalties), 1-based epochs
+    train/classifier_accuracy   accuracy on the training batches (dropout on)
+    val/classifier_accuracy     the held-out fold's accuracy (ModelNet folds only)
+    time/classifier_epoch_s
+    train/finetune_loss         end-to-end fine-tuning (at the end only)
+    checkpoint/<stage>_s, checkpoint/<stage>_bytes   each checkpoint's write time and size
+
+:class:`MetricLogger` logs every (key, step) at most once, also across the attempts of a
+resumed run (it reads the steps the run already has), so no step appears twice.
+"""
 
 from __future__ import annotations
 
@@ -49,6 +70,17 @@ def _is_number(v) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(float(v))
 
 
+#: The per-epoch curves of CellResult.history: history key -> metric name (1-based steps).
+CURVES = {"classifier_loss": "train/classifier_loss",
+          "classifier_train_accuracy": "train/classifier_accuracy",
+          "classifier_val_accuracy": "val/classifier_accuracy",
+          "finetune_loss": "train/finetune_loss"}
+SIAMESE_CURVES = {"train_loss_warm": "train/siamese_loss_warm",
+                  "val_loss_cold": "val/siamese_loss_cold",
+                  "val_loss_warm": "val/siamese_loss_warm",
+                  "seconds": "time/siamese_epoch_s", "gw_seconds": "time/siamese_epoch_gw_s"}
+
+
 def cell_metrics(res) -> list[tuple[str, float, int]]:
     """(key, value, step) of a CellResult: its scalar metrics and timings at step 0, the
     Siamese epochs (epoch 0 = the initial D0) and the classifier epochs (1-based) by step."""
@@ -56,28 +88,53 @@ def cell_metrics(res) -> list[tuple[str, float, int]]:
     rows += [(k, float(v), 0) for k, v in res.timings.items() if _is_number(v)]
     for h in res.history.get("siamese", []):
         e = int(h["epoch"])
-        for key in ("train_loss_warm", "val_loss_cold", "val_loss_warm"):
-            if _is_number(h.get(key)):
-                rows.append((f"siamese_{key}", float(h[key]), e))
-        rows.append(("siamese_epoch_time_s", float(h["seconds"]), e))
-        rows.append(("siamese_epoch_gw_s", float(h["gw_seconds"]), e))
-    for name in ("classifier_loss", "classifier_train_accuracy", "finetune_loss"):
-        for e, v in enumerate(res.history.get(name, []), start=1):
+        rows += [(name, float(h[key]), e) for key, name in SIAMESE_CURVES.items()
+                 if _is_number(h.get(key))]
+    for key, name in CURVES.items():
+        for e, v in enumerate(res.history.get(key, []), start=1):
             if _is_number(v):
                 rows.append((name, float(v), e))
     return rows
 
 
-def log_cell_result(client, run_id: str, res, out_dir: str | Path | None) -> None:
-    """Metrics (``test_accuracy``, ``test_map``, ...), timings (``gw_initial_s``,
-    ``gw_step_s``, ``gw_grad_s``, ``preprocess_s``, epoch times), per-epoch losses, and the
-    artifacts (tSNE, mapped images, confusion matrix, learned D0, metrics.json)."""
-    from mlflow.entities import Metric
+class MetricLogger:
+    """Logs (key, value, step) rows to a run, each (key, step) once.
 
-    now = int(time.time() * 1000)
-    metrics = [Metric(k, v, now, s) for k, v, s in cell_metrics(res)]
-    for chunk in _chunks(metrics, 1000):
-        client.log_batch(run_id, metrics=chunk)
+    Args:
+        existing: the run's (key, step) pairs already in the store (:meth:`of_run`).
+    """
+
+    def __init__(self, client, run_id: str, existing: set[tuple[str, int]] | None = None):
+        self.client, self.run_id = client, run_id
+        self.logged: set[tuple[str, int]] = set(existing or ())
+
+    @classmethod
+    def of_run(cls, client, run_id: str) -> MetricLogger:
+        """A logger that knows every step the run has (a resumed run's earlier attempts)."""
+        keys = client.get_run(run_id).data.metrics
+        existing = {(k, m.step) for k in keys for m in client.get_metric_history(run_id, k)}
+        return cls(client, run_id, existing)
+
+    def __call__(self, rows: list[tuple[str, float, int]]) -> None:
+        from mlflow.entities import Metric
+
+        now = int(time.time() * 1000)
+        new = []
+        for k, v, step in rows:
+            if (k, int(step)) not in self.logged and _is_number(v):
+                self.logged.add((k, int(step)))
+                new.append(Metric(k, float(v), now, int(step)))
+        for chunk in _chunks(new, 1000):
+            self.client.log_batch(self.run_id, metrics=chunk)
+
+
+def log_cell_result(client, run_id: str, res, out_dir: str | Path | None,
+                    logger: MetricLogger | None = None) -> None:
+    """Metrics (``test_accuracy``, ``test_map``, ...), timings (``gw_initial_s``,
+    ``gw_step_s``, ``gw_grad_s``, ``preprocess_s``, epoch times), per-epoch curves (those the
+    live ``logger`` logged already are not logged twice), and the artifacts (tSNE, mapped
+    images, confusion matrix, learned D0, metrics.json)."""
+    (logger or MetricLogger(client, run_id))(cell_metrics(res))
     if res.confusion is not None:
         client.log_dict(run_id, {"class_names": list(res.class_names),
                                  "rows_true_cols_predicted": res.confusion.tolist()},

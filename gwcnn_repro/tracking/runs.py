@@ -10,23 +10,42 @@ Tags:
         ``mlflow.parentRunId``. A figure's child has ``kind=figure`` and ``figure`` (its name)
         instead, and ``fig.*`` tags (what it drew).
 
+        A running child also has ``heartbeat`` (unix seconds, renewed every HEARTBEAT_S by its
+        process) and ``claim``; a resumed one ``resume_count`` and ``resumed_from``.
+
 Resume: a hash with a FINISHED child is skipped. A RUNNING child of that hash whose process is
-gone (same host, that pid no longer alive with the same start time) is marked KILLED and the
-cell is redone; one whose process is alive is being run right now, and is left alone. FAILED
-and KILLED runs are redone. So a rerun after a crash redoes exactly the unfinished cells.
+gone (same host, that pid no longer alive with the same start time; another host's: no
+heartbeat for STALE_S) is marked KILLED; one whose process is alive is being run right now, and
+is left alone. A KILLED child with a checkpoint is reopened and goes on from it; other FAILED
+and KILLED runs are redone as new runs. So a rerun after a crash redoes exactly the unfinished
+cells, from their last checkpoints. The claim of a cell x seed is atomic:
+:mod:`~gwcnn_repro.tracking.claim`.
 """
 
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
+import shutil
 import socket
+import tempfile
+import threading
+import time
+import traceback
 from collections.abc import Iterable, Iterator, Sequence
+from pathlib import Path
+
+log = logging.getLogger(__name__)
 
 KIND_PARENT = "parent"
 KIND_CELL = "cell"
 #: A figure cell of ``experiment=figures``: a child like a cell's, which the table reports skip.
 KIND_FIGURE = "figure"
+#: Seconds between two ``heartbeat`` tags of a running child; after STALE_S without one, a
+#: RUNNING child of another host counts as dead.
+HEARTBEAT_S = 60.0
+STALE_S = 300.0
 
 
 def search_all(client, experiment_id: str, filter_string: str) -> list:
@@ -73,6 +92,21 @@ def process_alive(tag: str | None) -> bool | None:
     if host != socket.gethostname() or not pid.isdigit():
         return None
     return _proc_start(int(pid)) == start
+
+
+def run_alive(run, now: float | None = None) -> bool:
+    """Whether a RUNNING run's process still runs: this host's by its pid and start time,
+    another host's by a ``heartbeat`` tag newer than STALE_S (without one: dead, as a rerun was
+    asked for)."""
+    tags = run.data.tags
+    alive = process_alive(tags.get("process"))
+    if alive is not None:
+        return alive
+    try:
+        beat = float(tags["heartbeat"])
+    except (KeyError, ValueError):
+        return False
+    return (time.time() if now is None else now) - beat < STALE_S
 
 
 # --- parents ------------------------------------------------------------------------------------
@@ -171,8 +205,7 @@ def resume_state(client, experiment_id: str, config_hash: str) -> tuple[str, str
                          f"tags.config_hash = '{_q(config_hash)}' "
                          f"and attributes.status = 'RUNNING'")
     for run in running:
-        alive = process_alive(run.data.tags.get("process"))
-        if alive:
+        if run_alive(run):
             return "running", run.info.run_id
         # Dead here, or another host's: a rerun was asked for, so it is redone.
         client.set_tag(run.info.run_id, "killed_by", process_tag())
@@ -186,28 +219,91 @@ def resume_state(client, experiment_id: str, config_hash: str) -> tuple[str, str
 ERROR_TAG = "error"
 
 
+def job_log_file() -> Path | None:
+    """The file the root logger writes to (Hydra's ``<job>.log``), if any."""
+    for h in logging.getLogger().handlers:
+        if isinstance(h, logging.FileHandler) and Path(h.baseFilename).is_file():
+            return Path(h.baseFilename)
+    return None
+
+
+def _upload_log(client, run_id: str, suffix: str, error: str | None) -> None:
+    """The job's log (and the traceback of a failure) under ``logs/``."""
+    try:
+        if error is not None:
+            client.log_text(run_id, error, f"logs/traceback{suffix}.txt")
+        path = job_log_file()
+        if path is None:
+            return
+        for h in logging.getLogger().handlers:
+            h.flush()
+        with tempfile.TemporaryDirectory() as tmp:
+            named = Path(tmp) / f"{path.stem}{suffix}{path.suffix}"
+            shutil.copyfile(path, named)
+            client.log_artifact(run_id, str(named), "logs")
+    except Exception as e:  # the run's status matters more than its log
+        log.warning("could not upload the job log to run %s: %s", run_id, e)
+
+
+class _Heartbeat(threading.Thread):
+    """Renews the run's ``heartbeat`` tag every HEARTBEAT_S until stopped."""
+
+    def __init__(self, client, run_id: str):
+        super().__init__(name=f"heartbeat-{run_id[:8]}", daemon=True)
+        self.client, self.run_id, self.done = client, run_id, threading.Event()
+
+    def run(self) -> None:
+        while not self.done.wait(HEARTBEAT_S):
+            try:
+                self.client.set_tag(self.run_id, "heartbeat", f"{time.time():.0f}")
+            except Exception as e:  # a store hiccup: the next beat may get through
+                log.debug("heartbeat of %s: %s", self.run_id, e)
+
+
+def _killed(e: BaseException) -> bool:
+    """A stop from outside (Ctrl-C, a signal, submitit's requeue), not an error of the run."""
+    from gwcnn_repro.train.checkpoint import Preempted
+
+    return isinstance(e, KeyboardInterrupt | SystemExit | Preempted)
+
+
 @contextlib.contextmanager
-def child_run(client, experiment_id: str, tags: dict[str, str],
-              close_parent: str | None = None) -> Iterator[str]:
-    """Open a child run with ``tags``; yield its id; end it FINISHED when the block returns,
-    KILLED on Ctrl-C or SIGTERM (``KeyboardInterrupt``/``SystemExit``), FAILED on any other
-    error, whose one-line message is then tagged ``error``. ``close_parent``: a parent run id to
-    end with the same status (a single run that created its own parent).
-    """
-    run = client.create_run(experiment_id, tags={**tags, "process": process_tag()})
-    run_id = run.info.run_id
-    status = "FAILED"
+def tracked_run(client, run_id: str, close_parent: str | None = None,
+                attempt: int = 0) -> Iterator[str]:
+    """Run a claimed child ``run_id``: yield it; end it FINISHED when the block returns, KILLED
+    on a stop from outside (Ctrl-C, SIGTERM: ``KeyboardInterrupt``, ``SystemExit``,
+    :class:`~gwcnn_repro.train.checkpoint.Preempted`), FAILED on any other error, whose one-line
+    message is then tagged ``error`` and whose traceback goes up as ``logs/traceback.txt``. The
+    job's log goes up under ``logs/`` in every case (``.resume<n>`` for attempt n). While it
+    runs, a thread renews its ``heartbeat`` tag. ``close_parent``: a parent run id to end with
+    the same status (a single run that created its own parent)."""
+    status, error = "FAILED", None
+    beat = _Heartbeat(client, run_id)
+    beat.start()
     try:
         yield run_id
         status = "FINISHED"
-    except (KeyboardInterrupt, SystemExit):
-        status = "KILLED"
-        raise
     except BaseException as e:
-        first = (str(e).strip().splitlines() or [""])[0]
-        client.set_tag(run_id, ERROR_TAG, f"{type(e).__name__}: {first}"[:5000])
+        if _killed(e):
+            status = "KILLED"
+        else:
+            first = (str(e).strip().splitlines() or [""])[0]
+            client.set_tag(run_id, ERROR_TAG, f"{type(e).__name__}: {first}"[:5000])
+            error = traceback.format_exc()
         raise
     finally:
+        beat.done.set()
+        _upload_log(client, run_id, f".resume{attempt}" if attempt else "", error)
         client.set_terminated(run_id, status=status)
         if close_parent:
             client.set_terminated(close_parent, status=status)
+
+
+@contextlib.contextmanager
+def child_run(client, experiment_id: str, tags: dict[str, str],
+              close_parent: str | None = None) -> Iterator[str]:
+    """Create a child run with ``tags`` (and ``process``) and run it as :func:`tracked_run`."""
+    run = client.create_run(experiment_id, tags={**tags, "process": process_tag(),
+                                                 "heartbeat": f"{time.time():.0f}"})
+    with tracked_run(client, run.info.run_id, close_parent=close_parent) as rid:
+        yield rid

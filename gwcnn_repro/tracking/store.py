@@ -3,15 +3,17 @@
 A fresh SQLite store is created by the first client that opens it (alembic migrations). Eight
 processes doing that at once all crashed here (MLflow 3.18, docs/facts.md#mlflow), so
 creation, and every
-other search-then-create (the experiment, the parent runs), runs under an exclusive ``fcntl``
-lock on ``<db>.lock`` beside the database. Server stores (``http://``, ``postgresql://``)
-serialise creation themselves; their lock is a no-op.
+other search-then-create (the experiment, the parent runs, the claim of a cell x seed:
+:mod:`~gwcnn_repro.tracking.claim`), runs under an exclusive ``fcntl`` lock on ``<db>.lock``
+beside the database. Server stores (``http://``, ``postgresql://``) serialise creation
+themselves; their lock is a no-op (a claim there is read back instead).
 """
 
 from __future__ import annotations
 
 import fcntl
 import os
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -25,16 +27,38 @@ def sqlite_path(uri: str) -> Path | None:
     return Path(uri[len("sqlite:///"):]).absolute()
 
 
+#: Locks held here: (path, thread) -> depth (a nested ``file_lock`` of the same path in the same
+#: thread, as a claim that creates its parent runs, must not wait for itself).
+_HELD: dict[tuple[str, int], int] = {}
+_HELD_LOCK = threading.Lock()
+
+
 @contextmanager
 def file_lock(path: Path) -> Iterator[None]:
     """Hold an exclusive ``fcntl`` lock on ``path`` (created if needed; released on exit, and by
-    the kernel if the process dies)."""
+    the kernel if the process dies). Reentrant within a process."""
+    key = (str(Path(path).absolute()), threading.get_ident())
+    with _HELD_LOCK:
+        nested = _HELD.get(key, 0) > 0
+        if nested:
+            _HELD[key] += 1
+    if nested:
+        try:
+            yield
+        finally:
+            with _HELD_LOCK:
+                _HELD[key] -= 1
+        return
     path.parent.mkdir(parents=True, exist_ok=True)
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
+        with _HELD_LOCK:
+            _HELD[key] = 1
         yield
     finally:
+        with _HELD_LOCK:
+            _HELD.pop(key, None)
         fcntl.flock(fd, fcntl.LOCK_UN)
         os.close(fd)
 

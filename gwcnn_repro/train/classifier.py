@@ -12,6 +12,7 @@ group D4 of every training image to the CNN (the training set becomes 8S images)
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -61,6 +62,7 @@ def train_classifier(
     device: str = "cpu",
     progress: bool = False,
     val: tuple[Tensor, np.ndarray | Tensor] | None = None,
+    hooks=None,
 ) -> ClassifierResult:
     """Train :class:`GWCNNClassifier` on fixed images (S,K,k,k) with labels (S,).
 
@@ -75,22 +77,42 @@ def train_classifier(
             the model returned is the one of the first epoch with the best validation accuracy
             (model selection; the test split is never seen). Without them: the last epoch, as
             on SHREC'11 ("no validation set", §5).
+        hooks: a :class:`~gwcnn_repro.train.checkpoint.CellHooks`: every epoch's metrics, the
+            checkpoints (resumed from when one is saved), stops at epoch ends. None: none.
 
     Raises:
         SettingError: a bad setting, or images and labels that do not match.
+        Preempted: a signal stopped it (its state is checkpointed).
     """
-    run = ClassifierRun(images, labels, n_classes, cfg, model_cfg, seed=seed, device=device,
-                        val=val)
-    bar = tqdm(range(cfg.epochs), desc="classifier", unit="epoch", disable=not progress)
-    for epoch in bar:
-        bar.set_postfix(**run.epoch(epoch))
+    from gwcnn_repro.train.checkpoint import or_default
+
+    hooks = or_default(hooks)
+    state = hooks.load("classifier")
+    with hooks.guarded("classifier"):
+        run = ClassifierRun(images, labels, n_classes, cfg, model_cfg, seed=seed, device=device,
+                            val=val)
+        if state is not None:
+            run.load_state_dict(state)
+        bar = tqdm(range(run.epochs_done, cfg.epochs), desc="classifier", unit="epoch",
+                   disable=not progress)
+        for epoch in bar:
+            post = run.epoch(epoch, between_batches=lambda k, e=epoch + 1: hooks.point(
+                "classifier", e, f"batch{k}"))
+            hooks.on_epoch_end("classifier", epoch + 1, cfg.epochs, run.epoch_metrics(), run)
+            bar.set_postfix(**post)
     return run.result()
+
+
+#: Bump when :meth:`ClassifierRun.state_dict` changes meaning (older checkpoints are refused).
+STATE_VERSION = 1
 
 
 class ClassifierRun:
     """The state of one classifier training: data on the device, the model, the optimiser and
     its cosine schedule, the batch-order generator, the curves and the selection. :meth:`epoch`
-    trains one epoch; :meth:`result` restores the selected epoch's weights."""
+    trains one epoch; :meth:`result` restores the selected epoch's weights;
+    :meth:`state_dict` / :meth:`load_state_dict` checkpoint it at an epoch boundary (a resumed
+    run continues bit-identically)."""
 
     def __init__(self, images: Tensor, labels: np.ndarray | Tensor, n_classes: int,
                  cfg: TrainerConfig, model_cfg: ModelConfig | None = None, *, seed: int = 0,
@@ -131,15 +153,23 @@ class ClassifierRun:
                                f"do not match the training images {tuple(self.x.shape[1:])}")
         return xv, yv
 
-    def epoch(self, epoch: int) -> dict[str, str]:
-        """Train epoch ``epoch`` (0-based), then score the validation images; the bar's text."""
+    @property
+    def epochs_done(self) -> int:
+        return len(self.res.losses)
+
+    def epoch(self, epoch: int,
+              between_batches: Callable[[int], None] | None = None) -> dict[str, str]:
+        """Train epoch ``epoch`` (0-based), then score the validation images; the bar's text.
+        ``between_batches(k)`` is called before batch k."""
         t0 = time.perf_counter()
         model, x, y, cfg = self.model, self.x, self.y, self.cfg
         model.train()
         S = x.shape[0]
         perm = torch.randperm(S, generator=self.gen).to(self.device)
         total, correct = 0.0, 0
-        for s in range(0, S, cfg.batch_size):
+        for k, s in enumerate(range(0, S, cfg.batch_size)):
+            if between_batches is not None:
+                between_batches(k)
             idx = perm[s : s + cfg.batch_size]
             if idx.numel() < 2:
                 continue  # batch-norm needs two samples; the lone image waits a turn
@@ -172,6 +202,53 @@ class ClassifierRun:
             self.best_acc, self.res.best_epoch = acc, epoch + 1
             self.best_state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
         return acc
+
+    def epoch_metrics(self) -> dict[str, float]:
+        """The live metrics of the last epoch (logged with the 1-based epoch as step)."""
+        r = self.res
+        m = {"train/classifier_loss": r.losses[-1], "train/classifier_accuracy":
+             r.train_accuracy[-1], "time/classifier_epoch_s": r.epoch_seconds[-1]}
+        if r.val_accuracy:
+            m["val/classifier_accuracy"] = r.val_accuracy[-1]
+        return m
+
+    def state_dict(self) -> dict:
+        """Model, optimiser, schedule, curves, selection and RNG states (the batch order's
+        generator, torch's global one for dropout), ``torch.load(weights_only=True)``-safe."""
+        r = self.res
+        rng = {"gen": self.gen.get_state(), "torch": torch.get_rng_state()}
+        if self.device.type == "cuda":
+            rng["cuda"] = torch.cuda.get_rng_state_all()
+        return {
+            "version": STATE_VERSION, "epochs_done": self.epochs_done,
+            "model": self.model.state_dict(), "opt": self.opt.state_dict(),
+            "sched": self.sched.state_dict(), "rng": rng,
+            "curves": {"losses": list(r.losses), "train_accuracy": list(r.train_accuracy),
+                       "epoch_seconds": list(r.epoch_seconds),
+                       "val_accuracy": list(r.val_accuracy)},
+            "best_epoch": r.best_epoch, "best_acc": self.best_acc, "best_state": self.best_state,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continue from a :meth:`state_dict` of a run of the same settings, data and seed."""
+        if state.get("version") != STATE_VERSION:
+            raise SettingError(f"classifier checkpoint version {state.get('version')!r}, this "
+                               f"code reads {STATE_VERSION}")
+        self.model.load_state_dict(state["model"])
+        self.opt.load_state_dict(state["opt"])
+        self.sched.load_state_dict(state["sched"])
+        self.gen.set_state(state["rng"]["gen"])
+        torch.set_rng_state(state["rng"]["torch"])
+        if "cuda" in state["rng"] and self.device.type == "cuda":
+            torch.cuda.set_rng_state_all(state["rng"]["cuda"])
+        c = state["curves"]
+        self.res.losses, self.res.train_accuracy = list(c["losses"]), list(c["train_accuracy"])
+        self.res.epoch_seconds, self.res.val_accuracy = (list(c["epoch_seconds"]),
+                                                         list(c["val_accuracy"]))
+        self.res.best_epoch, self.best_acc = int(state["best_epoch"]), float(state["best_acc"])
+        best = state["best_state"]
+        self.best_state = None if best is None else {k: v.to(self.device)
+                                                     for k, v in best.items()}
 
     def result(self) -> ClassifierResult:
         if self.best_state is not None:

@@ -331,15 +331,24 @@ class ResourcesConfig:
         torch_threads: torch threads of the job (None: torch's default).
         device: "cpu" or "cuda" for the GW solves and the networks.
         progress: tqdm bars.
+        checkpoint_every_s: gwcnn-run saves the Siamese stage's and the classifier's state at
+            an epoch end once this many seconds passed since the last save (0: every epoch; a
+            stage's last epoch after 10 s of unsaved work, a stop always); see
+            ``gwcnn_repro/train/checkpoint.py``.
+        keep_checkpoints: keep a run's checkpoints when it FINISHES (default: removed).
     """
 
     n_jobs: int = 1
     torch_threads: int | None = 1
     device: str = "cpu"
     progress: bool = False
+    checkpoint_every_s: float = 60.0
+    keep_checkpoints: bool = False
 
     def validate(self, prefix: str = "resources") -> None:
         _check_ints(self, prefix, ("n_jobs",), 1)
+        if not _real(self.checkpoint_every_s) or self.checkpoint_every_s < 0:
+            raise _fail(f"{prefix}.checkpoint_every_s", self.checkpoint_every_s, "a number >= 0")
         if self.torch_threads is not None and not _int_at_least(self.torch_threads, 1):
             raise _fail(f"{prefix}.torch_threads", self.torch_threads, "null or an integer >= 1")
         if self.device.split(":")[0] not in DEVICES:

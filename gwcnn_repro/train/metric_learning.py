@@ -22,10 +22,13 @@ optionally drops the warm store every k epochs, so the chain restarts cold.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
+import random
 import time
-from collections.abc import Sequence
+from collections import Counter
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -38,10 +41,15 @@ from gwcnn_repro.data.dataset import ShapeBatch, ShapeDataset, collate_shapes
 from gwcnn_repro.errors import SettingError
 from gwcnn_repro.gw import LearnableMetric, MetricAlignment
 from gwcnn_repro.gw.settings import GWSettings
+from gwcnn_repro.gw.warm_store import PersistentDiskStore
 from gwcnn_repro.memory import release_memory
 from gwcnn_repro.train.config import MetricLearningConfig
 
 log = logging.getLogger(__name__)
+
+#: Bump when :meth:`SiameseRun.state_dict` changes meaning (older checkpoints are refused).
+STATE_VERSION = 1
+
 
 @dataclass
 class EpochRecord:
@@ -226,6 +234,7 @@ def learn_metric(
     device: str = "cpu",
     progress: bool = False,
     store_dir: str | None = None,
+    hooks=None,
 ) -> MetricLearningResult:
     """Learn D0 on the training split with the Siamese loss; return the cold-selected D0.
 
@@ -237,30 +246,99 @@ def learn_metric(
         seed: seeds the pairings, the validation subset and the initialisation.
         device: "cpu" or "cuda".
         progress: show tqdm bars.
-        store_dir: parent folder of the disk warm-start store (default ``$TMPDIR``).
+        store_dir: parent folder of the disk warm-start store (default ``$TMPDIR``); with a
+            checkpointing ``hooks``, the store lives in the checkpoint folder instead.
+        hooks: a :class:`~gwcnn_repro.train.checkpoint.CellHooks`: every epoch's metrics, the
+            checkpoints (resumed from when one is saved), stops between steps. None: none.
 
     Raises:
         SettingError: a bad setting, or fewer than two training shapes.
+        Preempted: a signal stopped it (its state is checkpointed).
     """
-    run = SiameseRun(train, cfg, settings, D0_init, seed=seed, device=device,
-                     store_dir=store_dir)
-    bar = tqdm(range(1, cfg.epochs + 1), desc="metric learning", unit="epoch",
-               disable=not progress)
-    for epoch in bar:
-        rec = run.epoch(epoch)
-        bar.set_postfix(warm=f"{rec.train_loss_warm:.2f}", cold_val=f"{rec.val_loss_cold:.2f}",
-                        best=run.best_epoch)
+    from gwcnn_repro.train.checkpoint import or_default
+
+    hooks = or_default(hooks)
+    state = hooks.load("siamese")
+    warm_dir = hooks.scratch_dir("warm") if cfg.store_backing == "disk" else None
+    with hooks.guarded("siamese"):
+        run = SiameseRun(train, cfg, settings, D0_init, seed=seed, device=device,
+                         store_dir=store_dir, warm_dir=warm_dir, start=state is None)
+        if state is not None:
+            run.load_state_dict(state)
+        else:
+            hooks.on_epoch_end("siamese", 0, cfg.epochs, epoch_metrics(run.history[0]), run)
+        bar = tqdm(range(run.epochs_done + 1, cfg.epochs + 1), desc="metric learning",
+                   unit="epoch", disable=not progress)
+        for epoch in bar:
+            rec = run.epoch(epoch, between_steps=lambda k, e=epoch: hooks.safe_point(
+                "siamese", e, f"step{k}", run))
+            hooks.on_epoch_end("siamese", epoch, cfg.epochs, epoch_metrics(rec), run)
+            bar.set_postfix(warm=f"{rec.train_loss_warm:.2f}",
+                            cold_val=f"{rec.val_loss_cold:.2f}", best=run.best_epoch)
+    hooks.stage_done("siamese", "warm" if warm_dir is not None else None)
     return run.result()
+
+
+def epoch_metrics(rec: EpochRecord) -> dict[str, float]:
+    """The live metrics of one Siamese epoch (logged with the epoch as step; epoch 0 is the
+    initial D0, which has no training loss)."""
+    return {"train/siamese_loss_warm": rec.train_loss_warm,
+            "val/siamese_loss_cold": rec.val_loss_cold,
+            "val/siamese_loss_warm": rec.val_loss_warm,
+            "time/siamese_epoch_s": rec.seconds, "time/siamese_epoch_gw_s": rec.gw_seconds}
+
+
+def rng_state(rng: np.random.Generator) -> dict:
+    """The RNG states a resumed run restores: numpy's Generator (its bit_generator.state),
+    torch's (CPU, and every CUDA device's when CUDA is up) and python's."""
+    out = {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(),
+           "python": random.getstate()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        out["cuda"] = torch.cuda.get_rng_state_all()
+    return out
+
+
+def set_rng_state(rng: np.random.Generator, state: dict) -> None:
+    rng.bit_generator.state = state["numpy"]
+    torch.set_rng_state(state["torch"])
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+@dataclass
+class _OpenEpoch:
+    """An epoch under way: its pairs, the steps done, their summed losses and GW seconds, the
+    seconds spent in it before (by an earlier attempt)."""
+
+    epoch: int
+    pairs: np.ndarray
+    done_steps: int = 0
+    losses: list[float] = field(default_factory=list)
+    gw_s: float = 0.0
+    elapsed_s: float = 0.0
+    resumed_at: float = 0.0
 
 
 class SiameseRun:
     """The state of one Siamese stage: the two branches sharing D0 and the warm store, the
     optimiser, the pairing RNG, the fixed cold validation pairs, the history and the best D0.
-    :meth:`epoch` runs one epoch (§4) and scores it; :meth:`result` is the selection."""
+    :meth:`epoch` runs one epoch (§4) and scores it; :meth:`result` is the selection;
+    :meth:`state_dict` / :meth:`load_state_dict` checkpoint it at an epoch or step boundary
+    (a resumed run continues bit-identically).
+
+    Args:
+        warm_dir: keep the disk warm-start store in this folder (a checkpoint's), whose files
+            a :meth:`state_dict` refers to, instead of a private temporary one.
+        start: score the initial D0 (the margin, epoch 0); False when :meth:`load_state_dict`
+            follows.
+    """
 
     def __init__(self, train: ShapeDataset, cfg: MetricLearningConfig, settings: GWSettings,
                  D0_init: Tensor, *, seed: int = 0, device: str = "cpu",
-                 store_dir: str | None = None):
+                 store_dir: str | None = None, warm_dir: str | Path | None = None,
+                 start: bool = True):
         cfg.validate()
         if len(train) < 2:
             raise SettingError(f"metric learning needs >= 2 training shapes, got {len(train)}")
@@ -269,25 +347,44 @@ class SiameseRun:
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self.labels = train.labels
-        self.layer = _layer(cfg, settings, D0_init, self.dev, store_dir)
+        if warm_dir is not None and cfg.store_backing == "disk":
+            self.layer = _layer(dataclasses.replace(cfg, store_backing="memory"), settings,
+                                D0_init, self.dev, None)
+            self.layer.store = PersistentDiskStore(warm_dir, self.layer.store.dtype, self.dev)
+        else:
+            self.layer = _layer(cfg, settings, D0_init, self.dev, store_dir)
         self.branch_b = self.layer.twin()  # second Siamese copy: same D0, same warm store
         self.opt = torch.optim.Adam(self.layer.metric.parameters(), lr=cfg.lr)
         val = validation_pairs(self.labels, cfg.val_pairs, self.rng)
         self.val_idx = np.unique(val)
         val_pos = {int(s): p for p, s in enumerate(self.val_idx)}
         self.val_local = np.vectorize(val_pos.__getitem__)(val) if len(val) else val
+        self._open: _OpenEpoch | None = None
+        if start:
+            self._start(D0_init)
+
+    def _start(self, D0_init: Tensor) -> None:
         self.margin = self._margin()
         t_start = time.perf_counter()
         self.layer.reset_stats()
         self.history = [self._evaluate(0, math.nan, t_start, 0.0)]
         log.info("metric learning: %d training shapes, margin %.2f, validation cold loss %.3f "
-                 "at the initial D0", len(train), self.margin, self.history[0].val_loss_cold)
+                 "at the initial D0", len(self.train), self.margin,
+                 self.history[0].val_loss_cold)
         # Epoch 0 is the initial grid itself, exactly (the layer's softplus parametrisation
         # gives it back only to rounding): a run that keeps it maps its shapes at the same D0
         # as the fixed-grid cells, so they share the Γ cache (measured before: every ModelNet
         # fold that kept the grid re-solved its 450 cold maps, 8 min, instead of reading them).
         self.best = (self.history[0].val_loss_cold, 0,
                      D0_init.detach().clone().float().to(self.dev))
+
+    @property
+    def epochs_done(self) -> int:
+        return len(self.history) - 1
+
+    @property
+    def complete(self) -> bool:
+        return self.epochs_done >= self.cfg.epochs and self._open is None
 
     @property
     def best_epoch(self) -> int:
@@ -338,22 +435,37 @@ class SiameseRun:
         release_memory()  # the step's freed temporaries back to the OS (gwcnn_repro.memory)
         return total, seconds
 
-    def epoch(self, epoch: int) -> EpochRecord:
-        """Epoch ``epoch`` (1-based): pairs of a fresh permutation, steps, then the scores."""
+    def _begin(self, epoch: int) -> _OpenEpoch:
         cfg = self.cfg
-        t0 = time.perf_counter()
         if cfg.cold_refresh_every and epoch > 1 and (epoch - 1) % cfg.cold_refresh_every == 0:
             self.layer.reset_warm_starts()
         self.layer.reset_stats()
         pairs = (balanced_epoch_pairs(self.labels, self.rng) if cfg.pairs == "balanced"
                  else epoch_pairs(len(self.train), self.rng))
-        losses, gw_s = [], 0.0
-        for s in range(0, len(pairs), cfg.pairs_per_step):
-            loss, seconds = self._step(pairs[s : s + cfg.pairs_per_step])
-            losses.append(loss)
-            gw_s += seconds
-        rec = self._evaluate(epoch, sum(losses) / len(pairs), t0, gw_s)
+        return _OpenEpoch(epoch, pairs)
+
+    def epoch(self, epoch: int,
+              between_steps: Callable[[int], None] | None = None) -> EpochRecord:
+        """Epoch ``epoch`` (1-based): pairs of a fresh permutation, steps, then the scores.
+        ``between_steps(k)`` is called before step k (a safe point: the state is consistent
+        there). An epoch that a checkpoint left open goes on from its next step."""
+        cfg = self.cfg
+        p = self._open if self._open is not None and self._open.epoch == epoch else None
+        p = p or self._begin(epoch)
+        self._open = p
+        p.resumed_at = time.perf_counter()
+        pps = cfg.pairs_per_step
+        for k in range(p.done_steps, -(-len(p.pairs) // pps)):
+            if between_steps is not None:
+                between_steps(k)
+            loss, seconds = self._step(p.pairs[k * pps : (k + 1) * pps])
+            p.losses.append(loss)
+            p.gw_s += seconds
+            p.done_steps = k + 1
+        t0 = p.resumed_at - p.elapsed_s
+        rec = self._evaluate(epoch, sum(p.losses) / len(p.pairs), t0, p.gw_s)
         self.history.append(rec)
+        self._open = None
         if rec.val_loss_cold < self.best[0]:
             self.best = (rec.val_loss_cold, epoch, self.layer.metric().detach().clone())
         log.info("metric learning epoch %d/%d: train loss %.3f, validation cold %.3f / warm "
@@ -361,6 +473,69 @@ class SiameseRun:
                  rec.train_loss_warm, rec.val_loss_cold, rec.val_loss_warm, self.best[1],
                  rec.seconds, rec.n_cold, rec.n_warm)
         return rec
+
+    # -- checkpoints ------------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        """Everything a resumed run needs to go on bit-identically, as plain data
+        (``torch.load(weights_only=True)``-safe): the metric and Adam's state, the history,
+        the best D0, the margin, the validation pairs, the RNG states, the epoch under way
+        (between steps) and the warm-start store (the index of a checkpoint-folder store, whose
+        files it pins; the whole store otherwise; nothing once the stage is complete)."""
+        p = self._open
+        open_epoch = None if p is None else {
+            "epoch": p.epoch, "pairs": torch.as_tensor(p.pairs), "done_steps": p.done_steps,
+            "losses": list(p.losses), "gw_s": p.gw_s, "stats": dict(self.layer.stats),
+            "elapsed_s": p.elapsed_s + time.perf_counter() - p.resumed_at}
+        store = self.layer.store
+        if self.complete:
+            warm = None
+        elif isinstance(store, PersistentDiskStore):
+            warm = {"kind": "snapshot", **store.snapshot()}
+        else:
+            warm = {"kind": "full", **store.state_dict()}
+        return {
+            "version": STATE_VERSION, "epochs_done": self.epochs_done,
+            "metric": self.layer.metric.state_dict(), "opt": self.opt.state_dict(),
+            "history": [asdict(h) for h in self.history], "margin": self.margin,
+            "best": {"loss": self.best[0], "epoch": self.best[1], "D0": self.best[2].cpu()},
+            "val_idx": torch.as_tensor(self.val_idx), "val_local": torch.as_tensor(self.val_local),
+            "rng": rng_state(self.rng), "open": open_epoch, "warm": warm,
+        }
+
+    def on_checkpoint(self, state: dict) -> None:
+        """``state`` is on disk: the store keeps the files it names (and drops older ones)."""
+        warm = state.get("warm")
+        if warm is not None and warm["kind"] == "snapshot":
+            self.layer.store.pin(warm)
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continue from a :meth:`state_dict` of a run of the same settings and seed."""
+        if state.get("version") != STATE_VERSION:
+            raise SettingError(f"Siamese checkpoint version {state.get('version')!r}, this "
+                               f"code reads {STATE_VERSION}")
+        self.layer.metric.load_state_dict(state["metric"])
+        self.opt.load_state_dict(state["opt"])
+        self.history = [EpochRecord(**h) for h in state["history"]]
+        self.margin = float(state["margin"])
+        b = state["best"]
+        self.best = (float(b["loss"]), int(b["epoch"]), b["D0"].float().to(self.dev))
+        self.val_idx = state["val_idx"].numpy()
+        self.val_local = state["val_local"].numpy()
+        set_rng_state(self.rng, state["rng"])
+        o = state["open"]
+        self._open = None if o is None else _OpenEpoch(
+            int(o["epoch"]), o["pairs"].numpy(), int(o["done_steps"]), list(o["losses"]),
+            float(o["gw_s"]), float(o["elapsed_s"]))
+        self.layer.stats = Counter(o["stats"]) if o is not None else Counter()
+        self.branch_b.stats = self.layer.stats
+        warm = state["warm"]
+        if warm is None:
+            self.layer.store.clear()
+        elif warm["kind"] == "snapshot" and isinstance(self.layer.store, PersistentDiskStore):
+            self.layer.store.restore(warm)
+        else:
+            self.layer.store.load_state_dict(warm)
 
     def result(self) -> MetricLearningResult:
         val = self.val_local

@@ -12,6 +12,14 @@ defaults:
   - submitit_slurm
 
 timeout_min: 720
+# Requeue: SLURM sends USR2 signal_delay_s (120 s) before the time limit; gwcnn-run checkpoints
+# at the next safe point (a Siamese step, a classifier epoch), then submitit calls the
+# launcher's checkpoint() and requeues the job, which resumes from the checkpoint in the same
+# MLflow run (gwcnn_repro/train/checkpoint.py; tests/test_checkpoint_resume.py runs this path
+# with submitit_local). At most this many timeouts per job (a USR2 well before the limit counts
+# as a preemption, not a timeout). A plain SIGTERM (scancel, preemption without USR2) also
+# checkpoints and ends the run KILLED; a rerun of the sweep resumes it.
+max_num_timeout: 3
 cpus_per_task: 2
 tasks_per_node: 1
 mem_gb: 16
