@@ -11,6 +11,9 @@
 # given after it, as above.) The cell's data.split does not apply here.
 # The run hash covers data.name, not data.root: the default name includes the root, so two
 # folders are two runs; set data.name=NAME to keep the runs when the folder moves.
+defaults:
+  - _schema   # every key of the group's dataclass (gwcnn_repro/cli/schema.py)
+  - _self_
 name: folder:${data.root}
 dataset: folder
 root: ???

@@ -2,6 +2,9 @@
 # (meshes decimated to <= 1000 triangles; see ../shared/data/README.md).
 # fold: null trains on the whole official train split; k in [0, n_folds) holds out the k-th
 # fold of it for model selection. Either way the cell reports on the official test split.
+defaults:
+  - _schema   # every key of the group's dataclass (gwcnn_repro/cli/schema.py)
+  - _self_
 name: modelnet10
 dataset: modelnet
 root: ${paths.data_dir}/modelnet10

@@ -1,5 +1,8 @@
 # SHREC'11 (simplified, 600 meshes, 30 classes), MeshCNN layout under $GWCNN_DATA/shrec_16.
 # split "16": the folders' 16 train / 4 test per class; "10": a seeded 10 / 10 draw per class.
+defaults:
+  - _schema   # every key of the group's dataclass (gwcnn_repro/cli/schema.py)
+  - _self_
 name: shrec
 dataset: shrec
 root: ${paths.data_dir}/shrec_16

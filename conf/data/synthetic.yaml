@@ -5,6 +5,9 @@
 # index_modelnet, with data.fold / data.n_folds).
 #   gwcnn-run data=synthetic cell=split10_distorted profile=smoke
 #   gwcnn-run data=synthetic data.synthetic.layout=modelnet cell=split10_distorted profile=smoke
+defaults:
+  - _schema   # every key of the group's dataclass (gwcnn_repro/cli/schema.py)
+  - _self_
 name: synthetic
 dataset: synthetic
 root: null

@@ -10,6 +10,9 @@
 #   height (1 channel): the coordinate on HEIGHT_AXIS = 2 (z: ModelNet is z-up), rescaled to
 #     [0, 1] over the shape's samples.
 # `prepare` is what every shape's preprocessing computes; `use` is this cell's channels.
+defaults:
+  - _schema   # every key of the group's dataclass (gwcnn_repro/cli/schema.py)
+  - _self_
 prepare: [dhist, pca, height]
 use: [dhist, pca, height]
 # FeatureNormalizer clip mode, fitted on the training split: quantile | rank | none.

@@ -6,6 +6,9 @@
 #   abscurv (1 channel): log1p of |k1| + |k2| (Meyer et al. 2003 operators) x the bounding-box
 #     diagonal; the log keeps the few crease vertices from dominating the z-scoring.
 # `prepare` is what every shape's preprocessing computes; `use` is this cell's channels.
+defaults:
+  - _schema   # every key of the group's dataclass (gwcnn_repro/cli/schema.py)
+  - _self_
 prepare: [dhist, pca, height, sdf, abscurv]
 use: [dhist, pca, height, sdf, abscurv]
 # FeatureNormalizer clip mode, fitted on the training split: quantile | rank | none.

@@ -1,4 +1,7 @@
 # Siamese metric learning of D0, Eq. (3) (MetricLearningConfig). Used when grid.kind is learned.
+defaults:
+  - _schema   # every key of the group's dataclass (gwcnn_repro/cli/schema.py)
+  - _self_
 epochs: ${profile.siamese_epochs}
 # m of Eq. (3): a number or "auto" (mean distance between different-class images at the initial
 # D0; the paper's 50 on SHREC'11 and 120 on ModelNet are "about the average" such distance).

@@ -1,4 +1,7 @@
 # Where data is read and caches and artifacts are written (not part of the config hash).
+defaults:
+  - _schema   # every key of the group's dataclass (gwcnn_repro/cli/schema.py)
+  - _self_
 data_dir: ${oc.env:GWCNN_DATA,data}
 cache_dir: ${oc.env:GWCNN_CACHE,.cache/gwcnn}
 # this job's artifacts (PNGs, learned D0, metrics.json) before they are logged to MLflow

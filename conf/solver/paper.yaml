@@ -4,6 +4,9 @@
 # ones not written here take GWSettings' defaults (the only place a solver default is written):
 # n_iter_grad, eta, sinkhorn_tol, sinkhorn_max_iter, store_dtype, d_rank, d_rank_tol, d0_rank.
 #   gwcnn-run solver.alpha=0.01 ...   solver.d_rank=auto ...   solver.sinkhorn_tol=1e-7 ...
+defaults:
+  - _schema   # every key of the group's dataclass (gwcnn_repro/cli/schema.py)
+  - _self_
 alpha: ${profile.alpha}
 n_iter_cold: ${profile.n_iter_cold}
 n_iter_warm: ${profile.n_iter_warm}
