@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing
 import os
+import pickle
 import signal
 import subprocess
 import sys
@@ -125,6 +126,9 @@ def test_kill_points_parse():
     assert KillPoint.from_env("") is None
     with pytest.raises(ValueError, match="GWCNN_TEST_KILL_AT"):
         KillPoint.from_env("siamese")
+    e = pickle.loads(pickle.dumps(Preempted(signal.SIGTERM, "siamese:2:step1")))  # joblib's
+    assert (e.signum, e.where, str(e)) == (signal.SIGTERM, "siamese:2:step1",
+                                           "stopped by SIGTERM at siamese:2:step1")
 
 
 # --- the warm-start store -----------------------------------------------------------------------
@@ -285,6 +289,20 @@ def test_hooks_save_when_due_log_every_epoch_and_show_progress(tmp_path, caplog,
     epochs(hooks, 3)
     assert [label for label, _, _ in hooks.saves["classifier"]] == [
         "classifier:1", "classifier:2", "classifier:3"]
+
+
+def test_live_metrics_survive_a_store_hiccup():
+    sent, fail = [], [True]
+
+    def log_metrics(rows):
+        if fail.pop() if fail else False:
+            raise ConnectionError("store away")
+        sent.extend(rows)
+
+    hooks = CellHooks(log_metrics=log_metrics)
+    hooks.on_epoch_end("classifier", 1, 2, {"train/x": 1.0})  # the store fails: kept
+    hooks.on_epoch_end("classifier", 2, 2, {"train/x": 2.0})
+    assert [(k, s) for k, _, s in sent] == [("train/x", 1), ("train/x", 2)]
 
 
 def test_a_signal_stops_at_the_next_safe_point_or_at_once_outside_a_stage(tmp_path):

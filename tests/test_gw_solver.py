@@ -296,3 +296,17 @@ def test_defaults_come_from_the_settings():
     assert torch.equal(default.plan, explicit.plan)
     short = gw_solve(D0, D, mu0, mu, GWSettings(n_iter_cold=7))
     assert short.n_outer == 7
+
+
+def test_float64_solve_of_float32_rounded_measures_converges():
+    """μ rounded to float32 sums to 1 only to ~1e-8; the solver equalises the masses, so a
+    float64 projection can still meet a 1e-12 tolerance (before: every projection ran to its
+    cap, the row error stuck at the mass mismatch)."""
+    D0, D = rand_metric(30, 2, 0), rand_metric(25, 3, 1)
+    mu0 = uniform(30)
+    mu = rand_measure(25, 2) * (1.0 + 3e-8)  # what float32 rounding leaves (~1e-8 off)
+    assert abs(float(mu.sum()) - 1.0) > 1e-8
+    settings = GWSettings(alpha=0.02, sinkhorn_tol=1e-12, sinkhorn_max_iter=5000)
+    sol = gw_solve(D0, D, mu0, mu, settings, n_iter=5)
+    assert sol.converged and max(sol.inner_iters) < 5000
+    assert abs(float(sol.plan.sum()) - 1.0) < 1e-12

@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import sys
 import time
 import warnings
 from collections.abc import Callable
@@ -64,15 +65,20 @@ def _sync(device: torch.device) -> None:
 
 def best_time(fn: Callable[[], object], repeats: int, device: torch.device) -> float:
     """Best wall time of ``repeats`` calls after one untimed warm-up call."""
-    fn()
+    return timed(fn, repeats, device)[0]
+
+
+def timed(fn: Callable[[], object], repeats: int, device: torch.device) -> tuple[float, object]:
+    """(best wall time of ``repeats`` calls after one untimed warm-up call, the last result)."""
+    out = fn()
     _sync(device)
     best = float("inf")
     for _ in range(repeats):
         t0 = time.perf_counter()
-        fn()
+        out = fn()
         _sync(device)
         best = min(best, time.perf_counter() - t0)
-    return best
+    return best, out
 
 
 def load_average() -> str:
@@ -102,6 +108,10 @@ def _shape_problem(args) -> tuple[np.ndarray, np.ndarray, str]:
     return D / D.max(), np.full(args.n, 1.0 / args.n), f"random ellipsoid cloud, n={args.n}"
 
 
+def _progress(msg: str) -> None:
+    print(f"[gwcnn-bench gw] {msg}", file=sys.stderr, flush=True)
+
+
 def _rank(value: str) -> int | str:
     return value if value == "auto" else int(value)
 
@@ -115,17 +125,16 @@ def _rel_error(x: torch.Tensor, ref: torch.Tensor) -> float:
 
 def _time_form(name, D0x, Dx, mu0, mu, args, settings, device, W, exact) -> FormRow:
     """Cold, warm and warm-step times of one form; Γ's error against ``exact``."""
+    _progress(f"timing {name}")
     r, ci, wi = args.repeats, args.cold_iters, args.warm_iters
     row = FormRow(name)
     T = (mu0[:, None] * mu[None, :])[None]  # (1,M,N) the product coupling
     row.product = _product_time(D0x, Dx, T, settings, r, device)
-    row.cold = best_time(lambda: gw_solve(D0x, Dx, mu0, mu, settings, n_iter=ci), r, device)
-    cold = gw_solve(D0x, Dx, mu0, mu, settings, n_iter=ci)
+    row.cold, cold = timed(lambda: gw_solve(D0x, Dx, mu0, mu, settings, n_iter=ci), r, device)
     init = cold.warm_start()
-    row.warm = best_time(
+    row.warm, warm = timed(
         lambda: gw_solve(D0x, Dx, mu0, mu, settings, n_iter=wi, init=init), r, device
     )
-    warm = gw_solve(D0x, Dx, mu0, mu, settings, n_iter=wi, init=init)
     row.inner = f"{sum(cold.inner_iters)} / {sum(warm.inner_iters)}"
     row.gamma_error = f"{_rel_error(cold.gamma, exact):.1e}"
     if not isinstance(D0x, LowRankMetric):  # a factored D0 is a fixed grid: no gradient
@@ -168,6 +177,7 @@ def _pot_rows(D0, D, mu0, mu, args) -> list[FormRow]:
         C1, C2, p, q = map(conv, (D0, D, mu0, mu))
         for stop in (1e-9, 1e-6):  # POT's default inner tolerance, and one as loose as ours
             row = FormRow(f"POT {name}, stopThr {stop:g}")
+            _progress(f"timing {row.form}")
 
             def run(iters, C1=C1, C2=C2, p=p, q=q, stop=stop):
                 with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
@@ -178,9 +188,8 @@ def _pot_rows(D0, D, mu0, mu, args) -> list[FormRow]:
                     )
 
             cpu = torch.device("cpu")
-            row.cold = best_time(lambda r=run: r(args.cold_iters), args.pot_repeats, cpu)
+            row.cold, T = timed(lambda r=run: r(args.cold_iters), args.pot_repeats, cpu)
             row.warm = best_time(lambda r=run: r(args.warm_iters), args.pot_repeats, cpu)
-            T = run(args.cold_iters)
             row.extra["plan"] = np.asarray(T.cpu() if torch.is_tensor(T) else T, np.float64)
             rows.append(row)
     return rows
@@ -239,6 +248,7 @@ def bench_gw(args) -> str:
 
 
 def _exact_gamma(D0, D, mu0, mu, args) -> torch.Tensor:
+    _progress("the exact solve (dense, float64)")
     exact = GWSettings(alpha=args.alpha, sinkhorn_tol=EXACT_SINKHORN_TOL, sinkhorn_max_iter=50_000)
     with torch.no_grad():
         sol = gw_solve(D0.double(), D.double(), mu0.double(), mu.double(), exact,
@@ -247,7 +257,9 @@ def _exact_gamma(D0, D, mu0, mu, args) -> torch.Tensor:
 
 
 def _fmt(x: float | None) -> str:
-    return "—" if x is None else f"{x:.4f}"
+    if x is None:
+        return "—"
+    return f"{x:.4f}" if x >= 1e-3 else f"{x:.1e}"
 
 
 def _table(rows: list[FormRow], args) -> list[str]:
@@ -321,7 +333,8 @@ def bench_accuracy(args) -> str:
                                                                    ACCURACY_RANKS}
     t0 = time.perf_counter()
     load_before = load_average()
-    for path in paths:
+    for k, path in enumerate(paths):
+        _progress(f"shape {k + 1}/{len(paths)}: {path.name}")
         s = prepare_shape(path, n_points=args.n, distance="geodesic", features=("gc",))
         D = torch.as_tensor(s.D, dtype=torch.float64)
         mu = torch.as_tensor(s.mu, dtype=torch.float64)

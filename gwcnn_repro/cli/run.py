@@ -111,7 +111,8 @@ def run(cfg: DictConfig) -> dict:
     client = MlflowClient(tracking_uri=uri)
     ckpt = Checkpointer(checkpoint_dir(cell_cfg.paths.cache_dir, h))
     claim = claim_run(client, uri, exp_id, h, resumable=ckpt.resume_label,
-                      new_run=lambda: _run_tags(conf, cell_cfg, job, h, uri, exp_id))
+                      new_run=lambda: _run_tags(conf, cell_cfg, job, h, uri, exp_id),
+                      reopen_parent=job.sweep == "single")
     if claim.state in ("done", "running"):
         if claim.state == "done" and ckpt.manifest().get("run_id") == claim.run_id:
             ckpt.clear()  # left by a run killed between FINISHED and its clean-up

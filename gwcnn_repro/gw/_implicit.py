@@ -123,6 +123,60 @@ def _pcg(matvec: Callable[[Tensor], Tensor], r: Tensor, L: Tensor, rtol: float,
     return None
 
 
+Schur = tuple[Tensor, Callable[[Tensor], Tensor], Callable[[], tuple[Tensor, Tensor | None]]]
+
+
+# The diagonal scalings diag(1/a), diag(1/b) are applied to vectors; only the direct solve forms
+# a scaled copy of P (a (B,M,N) pass the CG systems do not need).
+
+
+def _schur_in_y(P, a, b, b_safe, valid, mask, s1, s2) -> Schur:
+    """(r, S·v, the direct solve) of (diag(b) − Pᵀ diag(1/a) P) y = s2 − Pᵀ (s1 / a), the
+    system in y (B,N), with the rank-one ridge along the null direction and identity rows on
+    padded columns."""
+    N = P.shape[2]
+    n_valid = valid.sum(dim=1)  # (B,)
+    r = (s2 - batched_vm(s1 / a, P)) * valid
+
+    def matvec(v: Tensor) -> Tensor:
+        Pv = batched_mv(P, v)  # (B,M)
+        out = (b + (1.0 - valid)) * v - batched_vm(Pv / a, P)
+        if mask is None:
+            return out + v.sum(dim=1, keepdim=True) / N
+        return out + valid * ((valid * v).sum(dim=1) / n_valid)[:, None]
+
+    def direct() -> tuple[Tensor, Tensor | None]:
+        Q = P / a[:, :, None]
+        S = torch.bmm(Q.transpose(1, 2), P).neg_()  # (B,N,N), negated in place
+        S.diagonal(dim1=1, dim2=2).add_(b + (1.0 - valid))  # padded rows: identity
+        if mask is None:
+            S.add_(1.0 / N)  # the ridge c·11ᵀ, in place
+        else:
+            S.add_((1.0 / n_valid)[:, None, None] * valid[:, :, None] * valid[:, None, :])
+        return _chol_solve(S, r)
+
+    return r, matvec, direct
+
+
+def _schur_in_x(P, a, b, b_safe, valid, mask, s1, s2) -> Schur:
+    """The same for (diag(a) − P diag(1/b) Pᵀ) x = s1 − P (s2 / b), the system in x (B,M)."""
+    M = P.shape[1]
+    r = s1 - batched_mv(P, s2 / b_safe)
+
+    def matvec(v: Tensor) -> Tensor:
+        Ptv = batched_vm(v, P) / b_safe  # (B,N)
+        return a * v - batched_mv(P, Ptv) + v.sum(dim=1, keepdim=True) / M
+
+    def direct() -> tuple[Tensor, Tensor | None]:
+        Q = P / b_safe[:, None, :]
+        S = torch.bmm(Q, P.transpose(1, 2)).neg_()  # (B,M,M), negated in place
+        S.diagonal(dim1=1, dim2=2).add_(a)
+        S.add_(1.0 / M)  # the ridge c·11ᵀ, in place
+        return _chol_solve(S, r)
+
+    return r, matvec, direct
+
+
 def sinkhorn_implicit_vjp(
     P: Tensor,
     a: Tensor,
@@ -182,43 +236,8 @@ def sinkhorn_implicit_vjp(
                                 or precond.L.shape[0] != B):
         precond = None
     factor = precond
-    # The diagonal scalings diag(1/a), diag(1/b) are applied to vectors; only the direct
-    # solve forms a scaled copy of P (a (B,M,N) pass the CG systems do not need).
-    if side == "N":
-        # Eliminate x: (diag(b) − Pᵀ diag(1/a) P) y = s2 − Pᵀ (s1 / a).
-        n_valid = valid.sum(dim=1)  # (B,)
-        r = (s2 - batched_vm(s1 / a64, P64)) * valid
-
-        def matvec(v: Tensor) -> Tensor:
-            Pv = batched_mv(P64, v)  # (B,M)
-            out = (b64 + (1.0 - valid)) * v - batched_vm(Pv / a64, P64)
-            if mask is None:
-                return out + v.sum(dim=1, keepdim=True) / N
-            return out + valid * ((valid * v).sum(dim=1) / n_valid)[:, None]
-
-        def direct() -> tuple[Tensor, Tensor | None]:
-            Q = P64 / a64[:, :, None]
-            S = torch.bmm(Q.transpose(1, 2), P64).neg_()  # (B,N,N), negated in place
-            S.diagonal(dim1=1, dim2=2).add_(b64 + (1.0 - valid))  # padded rows: identity
-            if mask is None:
-                S.add_(1.0 / N)  # the ridge c·11ᵀ, in place
-            else:
-                S.add_((1.0 / n_valid)[:, None, None] * valid[:, :, None] * valid[:, None, :])
-            return _chol_solve(S, r)
-    else:
-        # Eliminate y: (diag(a) − P diag(1/b) Pᵀ) x = s1 − P (s2 / b).
-        r = s1 - batched_mv(P64, s2 / b_safe)
-
-        def matvec(v: Tensor) -> Tensor:
-            Ptv = batched_vm(v, P64) / b_safe  # (B,N)
-            return a64 * v - batched_mv(P64, Ptv) + v.sum(dim=1, keepdim=True) / M
-
-        def direct() -> tuple[Tensor, Tensor | None]:
-            Q = P64 / b_safe[:, None, :]
-            S = torch.bmm(Q, P64.transpose(1, 2)).neg_()  # (B,M,M), negated in place
-            S.diagonal(dim1=1, dim2=2).add_(a64)
-            S.add_(1.0 / M)  # the ridge c·11ᵀ, in place
-            return _chol_solve(S, r)
+    schur = _schur_in_y if side == "N" else _schur_in_x
+    r, matvec, direct = schur(P64, a64, b64, b_safe, valid, mask, s1, s2)
 
     z = None
     if precond is not None and PCG_ENABLED:

@@ -281,7 +281,7 @@ class _Scalings:
         """A torch tensor in the loop's backend (a numpy view shares its memory)."""
         if not self.np:
             return t
-        x = t.numpy()
+        x = t.detach().numpy()
         return x[0] if self.squeeze and x.ndim > 1 and x.shape[0] == 1 else x
 
     def _torch(self, x) -> Tensor:
@@ -345,7 +345,10 @@ def _torch_step(K, u, a, b, inv_mass, tiny, w):
     """One scaling iteration on torch tensors: K (B,M,N), u, a (B,M), b (B,N), inv_mass (B,).
 
     Returns v, the row error (B,), the next u, and (worst error, max u, max v, min u) as
-    floats: one host sync per iteration for the convergence and absorption tests."""
+    floats: one host sync per iteration for the convergence and absorption tests. On the CPU
+    that costs about 10 µs of a 0.2-0.4 ms iteration, while checking only every k-th iteration
+    would run (k − 1)/2 extra iterations per projection on average, a net loss; on a GPU,
+    where a sync stalls the queue, checking less often may pay (not measured: no GPU here)."""
     c = batched_vm(u, K)  # (B,N) column sums of diag(u)·K
     v = b / c.clamp_min_(tiny)
     r = batched_mv(K, v)  # (B,M) row sums of K·diag(v)

@@ -472,6 +472,10 @@ def gw_solve(
     dtype, device = mu.dtype, mu.device
     a = mu0.expand(B, M) if mu0.ndim == 1 else mu0
     b = mu if mask is None else torch.where(mask, mu, torch.zeros_like(mu))
+    # Both marginals must carry the same mass, exactly: a mismatch (allowed up to MASS_TOL, e.g.
+    # a float32-rounded μ used in float64) bounds the row error from below, and a projection
+    # asked for less ran to its iteration cap (3000 of 3000 at tolerance 1e-10, measured).
+    b = b * (a.sum(dim=-1, keepdim=True) / b.sum(dim=-1, keepdim=True))
     T0, G0 = _initial_coupling(init, a, b, dtype, device)
 
     cfg = _Run(settings, n_iter, solve_dtype or dtype)

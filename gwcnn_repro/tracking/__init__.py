@@ -4,9 +4,13 @@
   under a file lock (8 processes creating a fresh SQLite store at once all crash:
   docs/facts.md#mlflow).
 - :mod:`~gwcnn_repro.tracking.hashing`: the hash of the settings that change a result.
-- :mod:`~gwcnn_repro.tracking.runs`: parent runs per table, child runs per cell x seed, and
-  resume (skip a FINISHED hash, mark a dead RUNNING one KILLED and redo it).
-- :mod:`~gwcnn_repro.tracking.record`: params, metrics, timings and artifacts of a cell.
+- :mod:`~gwcnn_repro.tracking.runs`: parent runs per table, child runs per cell x seed (their
+  status, heartbeat and job log), liveness of a RUNNING run.
+- :mod:`~gwcnn_repro.tracking.claim`: the atomic claim of a cell x seed (skip a FINISHED hash
+  or one running elsewhere, resume a KILLED one from its checkpoint into the same run, else a
+  new run), under the store lock on SQLite and by a claim read back on a server store.
+- :mod:`~gwcnn_repro.tracking.record`: params, metrics (live per-epoch curves ``train/...``,
+  ``val/...``, each step once), timings and artifacts of a cell.
 - :mod:`~gwcnn_repro.tracking.callback`: the Hydra callback that opens and closes a sweep.
 
 mlflow is imported inside the functions, so importing this package stays cheap (a Hydra job

@@ -105,8 +105,10 @@ def _resumable(runs: list, resumable: Callable[[str], str | None], killed: set[s
     return None, None
 
 
-def _reopen(client, run, label: str, claim: str) -> Claim:
-    """RUNNING again, the same id, this process's claim; ``resume_count`` + 1."""
+def _reopen(client, run, label: str, claim: str, reopen_parent: bool = True) -> Claim:
+    """RUNNING again, the same id, this process's claim; ``resume_count`` + 1. With
+    ``reopen_parent``, a parent that is not RUNNING (a single run's own) is reopened and ends
+    with the child."""
     rid = run.info.run_id
     count = int(run.data.tags.get("resume_count", "0")) + 1
     tags = {**_live_tags(), "claim": claim, "resume_count": str(count), "resumed_from": label}
@@ -117,7 +119,7 @@ def _reopen(client, run, label: str, claim: str) -> Claim:
         client.delete_tag(rid, "killed_by")
     except Exception:
         pass
-    parent = run.data.tags.get("mlflow.parentRunId")
+    parent = run.data.tags.get("mlflow.parentRunId") if reopen_parent else None
     close_parent = None
     if parent:  # a parent no sweep holds open (a single run's own) ends with the child again
         try:
@@ -133,7 +135,8 @@ def _reopen(client, run, label: str, claim: str) -> Claim:
 def claim_run(client, uri: str, experiment_id: str, config_hash: str,
               new_run: Callable[[], tuple[dict, str | None]],
               resumable: Callable[[str], str | None] = lambda run_id: None,
-              server: bool | None = None, settle_s: float = SETTLE_S) -> Claim:
+              server: bool | None = None, settle_s: float = SETTLE_S,
+              reopen_parent: bool = True) -> Claim:
     """Claim the cell x seed of ``config_hash`` (module docstring).
 
     Args:
@@ -141,11 +144,14 @@ def claim_run(client, uri: str, experiment_id: str, config_hash: str,
         resumable: run id -> the label of its checkpoint on disk, or None.
         server: force the server protocol (True) or the lock (False); default by the URI.
         settle_s: the server protocol's wait before reading the claims back.
+        reopen_parent: a resumed run outside a sweep reopens its own ended parent (a sweep's
+            parents are the sweep callback's).
     """
     if server is None:
         server = sqlite_path(uri) is None
     if server:
-        return _claim_server(client, experiment_id, config_hash, new_run, resumable, settle_s)
+        return _claim_server(client, experiment_id, config_hash, new_run, resumable, settle_s,
+                             reopen_parent)
     with store_lock(uri):
         runs = _runs_of(client, experiment_id, config_hash)
         done = [r for r in runs if r.info.status == "FINISHED"]
@@ -156,7 +162,7 @@ def claim_run(client, uri: str, experiment_id: str, config_hash: str,
             return Claim("running", live[0].info.run_id, tags=live[0].data.tags)
         old, label = _resumable(runs, resumable, _mark_dead(client, runs))
         if old is not None:
-            return _reopen(client, old, label, claim_tag())
+            return _reopen(client, old, label, claim_tag(), reopen_parent)
         tags, close_parent = new_run()
         tags = {**tags, **_live_tags()}
         run = client.create_run(experiment_id, tags=tags)
@@ -164,7 +170,7 @@ def claim_run(client, uri: str, experiment_id: str, config_hash: str,
 
 
 def _claim_server(client, experiment_id: str, config_hash: str, new_run, resumable,
-                  settle_s: float) -> Claim:
+                  settle_s: float, reopen_parent: bool) -> Claim:
     runs = _runs_of(client, experiment_id, config_hash)
     done = [r for r in runs if r.info.status == "FINISHED"]
     if done:
@@ -188,7 +194,7 @@ def _claim_server(client, experiment_id: str, config_hash: str, new_run, resumab
     others = [r for r in runs if r.info.run_id != mine]
     old, label = _resumable(others, resumable, _mark_dead(client, others))
     if old is not None:
-        claim = _reopen(client, old, label, tags["claim"])
+        claim = _reopen(client, old, label, tags["claim"], reopen_parent)
         _withdraw(client, mine, close_parent)
         return claim
     return Claim("run", mine, tags=tags, close_parent=close_parent)

@@ -119,13 +119,14 @@ class MetricLogger:
         from mlflow.entities import Metric
 
         now = int(time.time() * 1000)
-        new = []
+        new: dict[tuple[str, int], Metric] = {}
         for k, v, step in rows:
             if (k, int(step)) not in self.logged and _is_number(v):
-                self.logged.add((k, int(step)))
-                new.append(Metric(k, float(v), now, int(step)))
-        for chunk in _chunks(new, 1000):
-            self.client.log_batch(self.run_id, metrics=chunk)
+                new.setdefault((k, int(step)), Metric(k, float(v), now, int(step)))
+        items = list(new.items())
+        for chunk in _chunks(items, 1000):
+            self.client.log_batch(self.run_id, metrics=[m for _, m in chunk])
+            self.logged.update(key for key, _ in chunk)  # only once the store has them
 
 
 def log_cell_result(client, run_id: str, res, out_dir: str | Path | None,

@@ -83,6 +83,9 @@ class Preempted(Exception):  # noqa: N818 (what happened to the run, not an erro
         self.signum, self.where = signum, where
         super().__init__(f"stopped by {_signame(signum)}" + (f" at {where}" if where else ""))
 
+    def __reduce__(self):  # a sweep's job sends it back to the launching process pickled
+        return (Preempted, (self.signum, self.where))
+
 
 def _signame(signum: int) -> str:
     try:
@@ -402,7 +405,12 @@ class CellHooks:
         if force or now - self._flushed >= FLUSH_EVERY_S:
             rows, self._buffer = self._buffer, []
             self._flushed = now
-            self.log_metrics(rows)
+            try:
+                self.log_metrics(rows)
+            except Exception as e:  # a store hiccup must not end hours of training
+                log.warning("live metrics not logged (%s: %s); retrying later",
+                            type(e).__name__, e)
+                self._buffer = rows + self._buffer
 
     def flush(self) -> None:
         self._log([], force=True)

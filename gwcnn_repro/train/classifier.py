@@ -326,7 +326,7 @@ def finetune_end_to_end(
                 continue
             b = collate_shapes([train[int(i)] for i in idx]).to(device)
             tg = time.perf_counter()
-            imgs = layer(b.D, b.mu, b.features, shape_ids=b.shape_ids, mask=b.mask,
+            imgs = layer(b.metric, b.mu, b.features, shape_ids=b.shape_ids, mask=b.mask,
                          fingerprints=b.keys)
             gw_s += time.perf_counter() - tg
             logits = model(imgs)

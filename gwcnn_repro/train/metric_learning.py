@@ -186,7 +186,7 @@ def cold_images(
     out = []
     for s in range(0, len(idx), chunk):
         b = _batch(ds, idx[s : s + chunk], device)
-        out.append(layer(b.D, b.mu, b.features, mask=b.mask))
+        out.append(layer(b.metric, b.mu, b.features, mask=b.mask))
         del b
         release_memory()
     return torch.cat(out)
@@ -198,7 +198,7 @@ def _warm_images(layer, ds, idx, device, chunk=16) -> Tensor:
     for s in range(0, len(idx), chunk):
         b = _batch(ds, idx[s : s + chunk], device)
         out.append(
-            layer(b.D, b.mu, b.features, shape_ids=b.shape_ids, mask=b.mask,
+            layer(b.metric, b.mu, b.features, shape_ids=b.shape_ids, mask=b.mask,
                   fingerprints=b.keys, update_store=False)
         )
         del b
@@ -421,9 +421,9 @@ class SiameseRun:
         ba = _batch(self.train, step[:, 0], self.dev)
         bb = _batch(self.train, step[:, 1], self.dev)
         tg = time.perf_counter()
-        f0 = self.layer(ba.D, ba.mu, ba.features, shape_ids=ba.shape_ids, mask=ba.mask,
+        f0 = self.layer(ba.metric, ba.mu, ba.features, shape_ids=ba.shape_ids, mask=ba.mask,
                         fingerprints=ba.keys)
-        g0 = self.branch_b(bb.D, bb.mu, bb.features, shape_ids=bb.shape_ids, mask=bb.mask,
+        g0 = self.branch_b(bb.metric, bb.mu, bb.features, shape_ids=bb.shape_ids, mask=bb.mask,
                            fingerprints=bb.keys)
         loss = contrastive_loss(f0, g0, ba.labels == bb.labels, self.margin).mean()
         self.opt.zero_grad()
