@@ -303,7 +303,10 @@ def index_records(cfg: CellConfig) -> list[ShapeRecord]:
 
 
 def synthetic_root(cfg: CellConfig) -> Path:
-    """Where the synthetic set of ``data.synthetic`` is written (once) under the cache."""
+    """Where the synthetic set of ``data.synthetic`` is written (once) under the cache, or
+    ``data.root`` when given (an existing synthetic set elsewhere)."""
+    if cfg.data.root:
+        return Path(cfg.data.root)
     s = cfg.data.synthetic
     return Path(cfg.paths.cache_dir) / "synthetic" / (
         f"{s.layout}_c{s.classes}_n{s.per_class}_t{s.train}")
