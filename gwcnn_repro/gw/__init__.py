@@ -14,39 +14,20 @@ Public API:
 - :func:`gw_alg1_reference`: a slow numpy transcription of Alg. 1, the test oracle for η < 1.
 """
 
-from gwcnn_repro.gw._solver import GWSolution, WarmStart, entropic_gw, gw_solve
-from gwcnn_repro.gw.grid import (
-    LearnableMetric,
-    apply_d4,
-    d4_orbit,
-    grid_metric,
-    grid_points,
-    make_grid_metric,
-)
-from gwcnn_repro.gw.layer import MetricAlignment
-from gwcnn_repro.gw.lowrank import LowRankMetric, factor_grid_metric, factor_metric
-from gwcnn_repro.gw.reference import gw_alg1_reference
-from gwcnn_repro.gw.settings import GWSettings
-from gwcnn_repro.gw.warm_store import DiskWarmStartStore, WarmStartStore, tensor_fingerprint
+from gwcnn_repro._lazy import lazy_exports
 
-__all__ = [
-    "DiskWarmStartStore",
-    "GWSettings",
-    "GWSolution",
-    "LearnableMetric",
-    "LowRankMetric",
-    "MetricAlignment",
-    "WarmStart",
-    "WarmStartStore",
-    "apply_d4",
-    "d4_orbit",
-    "entropic_gw",
-    "factor_grid_metric",
-    "factor_metric",
-    "grid_metric",
-    "grid_points",
-    "gw_alg1_reference",
-    "gw_solve",
-    "make_grid_metric",
-    "tensor_fingerprint",
-]
+# Imported on first use (gwcnn_repro._lazy): reading GWSettings costs no torch import.
+_EXPORTS = {
+    "GWSolution": "_solver", "WarmStart": "_solver", "entropic_gw": "_solver",
+    "gw_solve": "_solver",
+    "LearnableMetric": "grid", "apply_d4": "grid", "d4_orbit": "grid", "grid_metric": "grid",
+    "grid_points": "grid", "make_grid_metric": "grid",
+    "MetricAlignment": "layer",
+    "LowRankMetric": "lowrank", "factor_grid_metric": "lowrank", "factor_metric": "lowrank",
+    "gw_alg1_reference": "reference",
+    "GWSettings": "settings",
+    "DiskWarmStartStore": "warm_store", "WarmStartStore": "warm_store",
+    "tensor_fingerprint": "warm_store",
+}
+__all__ = sorted(_EXPORTS)
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
