@@ -193,7 +193,9 @@ def test_rerun_skips_every_finished_run(smoke, cache):
                    f"hydra.sweep.dir={smoke['work'] / 'sweep'}")
     print(f"smoke rerun: {time.perf_counter() - t0:.1f} s")
     assert p.returncode == 0, p.stdout[-3000:]
-    assert p.stdout.count("done as run") == N_CELLS * N_SEEDS
+    # the resume sweeper drops every FINISHED job before launching (none is started)
+    n = N_CELLS * N_SEEDS
+    assert f"resume: {n} of {n} jobs already FINISHED" in p.stdout and "0 to launch" in p.stdout
     after = _children(smoke["uri"])
     assert {r.info.run_id for r in after} == before  # nothing redone, nothing added
     assert len(_parents(smoke["uri"])) == 4  # the same parents, reopened and closed
