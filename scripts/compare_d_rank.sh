@@ -11,5 +11,5 @@ gwcnn-run -m cell=split10_distorted profile=fast seed=0,1,2 'solver.d_rank=null,
 gwcnn-run -m cell=split10_distorted profile=fast seed=0,1,2 solver.d_rank=auto solver.d0_rank=auto \
   hydra.sweep.dir=outputs/d_rank/sweep_dd0
 echo "compare done rc=$?"
-gwcnn-report --tracking-uri "$MLFLOW_TRACKING_URI" --compare solver.d_rank --cell split10_distorted \
+gwcnn-report --tracking-uri "$MLFLOW_TRACKING_URI" --compare solver.d_rank,solver.d0_rank --cell split10_distorted \
   --profile fast --out reports/d_rank_comparison.md

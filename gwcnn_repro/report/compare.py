@@ -59,9 +59,11 @@ def collect_groups(uri: str, cell: str, key: str, experiment: str = "gwcnn",
     if profile:
         flt += f" and tags.profile = '{profile}'"
     groups: dict[str, Group] = {}
-    default = _default(key)
+    keys = key.split(",")  # several settings: one group per combination of their values
+    defaults = {k: _default(k) for k in keys}
+    default = ", ".join(defaults.values())
     for run in sorted(search_all(client, exp.experiment_id, flt), key=lambda r: r.info.end_time):
-        value = run.data.params.get(key, default)
+        value = ", ".join(run.data.params.get(k, defaults[k]) for k in keys)
         g = groups.setdefault(value, Group(value))
         seed = int(run.data.tags["seed"])
         g.accuracy[seed] = run.data.metrics["test_accuracy"]
