@@ -136,8 +136,6 @@ def test_cells_set_what_their_tables_compare(tmp_path):
 
 
 def test_folder_data_reads_root_and_train_fraction(tmp_path):
-    from omegaconf.errors import OmegaConfBaseException
-
     root = str(tmp_path / "mine")
     for cell in ("split10_learned", "split10_distorted"):  # data=folder beats the cell's data
         cc = build_cell_config(_conf(["data=folder", f"data.root={root}", f"cell={cell}",
@@ -156,8 +154,9 @@ def test_folder_data_reads_root_and_train_fraction(tmp_path):
     named = ["data=folder", "data.name=mine"]
     assert _hash([*named, "data.root=/a"], tmp_path) == _hash([*named, "data.root=/b"], tmp_path)
     assert _hash(["data=folder", f"data.root={root}"], tmp_path) != h
-    with pytest.raises(OmegaConfBaseException, match="Missing mandatory value: data.root"):
-        _conf(["data=folder"], tmp_path)
+    # the schema's root (null) stands under folder.yaml's ???: the typed config names the key
+    with pytest.raises(SettingError, match=r"data\.root=None is not allowed"):
+        build_cell_config(_conf(["data=folder"], tmp_path))
     with pytest.raises(SettingError, match="train_fraction"):
         build_cell_config(_conf(["data=folder", f"data.root={root}", "data.train_fraction=1"],
                                 tmp_path))
