@@ -50,6 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gwcnn_repro.atomic import atomic_write, fsync_dir
 from gwcnn_repro.geometry.types import PreparedShape
 from gwcnn_repro.settings import cache_root
 
@@ -245,7 +246,7 @@ class ShapeCache:
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise
-        _fsync_dir(p.parent)
+        fsync_dir(p.parent)
         self.failure_path(key).unlink(missing_ok=True)
         return p
 
@@ -321,19 +322,10 @@ class ShapeCache:
 
     def put_failure(self, key: str, reason: str) -> Path:
         """Record that preparing ``key`` failed with ``reason`` (atomically, like ``put``)."""
-        p = self.failure_path(key)
-        p.parent.mkdir(parents=True, exist_ok=True)
         rec = {"key": key, "reason": str(reason), "time": time.time(),
                "host": socket.gethostname(), "pid": os.getpid()}
-        fd, tmp = tempfile.mkstemp(prefix=f".{key[:12]}.", suffix=".tmp", dir=p.parent)
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(rec, f, sort_keys=True)
-            os.replace(tmp, p)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return p
+        return atomic_write(self.failure_path(key), lambda f: json.dump(rec, f, sort_keys=True),
+                            text=True, prefix=f".{key[:12]}.")
 
 
 class EntryLock:
@@ -397,19 +389,6 @@ def with_eigen_factors(shape: PreparedShape, max_rank: int = EIG_MAX_RANK) -> Pr
 
 def _with_meta(shape: PreparedShape, meta: dict) -> PreparedShape:
     return dataclasses.replace(shape, meta=meta)
-
-
-def _fsync_dir(d: Path) -> None:
-    try:
-        fd = os.open(d, os.O_RDONLY)
-    except OSError:
-        return  # not supported on this platform / file system
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def _fast_checksum(a: np.ndarray) -> str:

@@ -55,6 +55,8 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from pathlib import Path
 
+from gwcnn_repro.atomic import fsync_dir
+
 log = logging.getLogger(__name__)
 
 #: Stages that write checkpoints, in the order a cell runs them.
@@ -99,19 +101,6 @@ def checkpoint_dir(cache_dir: str | os.PathLike, run_hash: str) -> Path:
     return Path(cache_dir) / "checkpoints" / run_hash
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 class Checkpointer:
     """Named states in one folder, each saved atomically.
 
@@ -153,7 +142,7 @@ class Checkpointer:
         except BaseException:
             tmp.unlink(missing_ok=True)
             raise
-        _fsync_dir(self.dir)
+        fsync_dir(self.dir)
         return size
 
     def load(self, name: str) -> dict | None:

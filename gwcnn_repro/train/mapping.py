@@ -17,8 +17,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -27,6 +25,7 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from gwcnn_repro.atomic import atomic_write
 from gwcnn_repro.data.dataset import ShapeDataset, collate_shapes
 from gwcnn_repro.gw import MetricAlignment
 from gwcnn_repro.gw.grid import LearnableMetric, images_from_cells
@@ -79,16 +78,8 @@ class GammaCache:
         return a
 
     def put(self, key: str, gamma: np.ndarray) -> None:
-        p = self.path(key)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{key[:12]}.", suffix=".tmp", dir=p.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.save(f, gamma, allow_pickle=False)
-            os.replace(tmp, p)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomic_write(self.path(key), lambda f: np.save(f, gamma, allow_pickle=False),
+                     prefix=f".{key[:12]}.")
 
 
 def map_images(
