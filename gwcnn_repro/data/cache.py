@@ -50,14 +50,9 @@ from pathlib import Path
 
 import numpy as np
 
-from gwcnn_repro.atomic import atomic_write, fsync_dir
+from gwcnn_repro.atomic import EntryLock, atomic_write, entry_lock, fsync_dir
 from gwcnn_repro.geometry.types import PreparedShape
 from gwcnn_repro.settings import cache_root
-
-try:
-    import fcntl
-except ImportError:  # not POSIX (Windows): entries are not locked, parallel jobs may duplicate work
-    fcntl = None  # type: ignore[assignment]
 
 log = logging.getLogger(__name__)
 
@@ -293,19 +288,7 @@ class ShapeCache:
             POSIX, or a file system that refuses it) the lock is a no-op that always succeeds:
             parallel jobs then may prepare a shape twice, as before locking existed.
         """
-        p = self.lock_path(key)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(p, os.O_RDWR | os.O_CREAT, 0o666)
-        if fcntl is None:
-            return EntryLock(p, fd)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
-        except BlockingIOError:
-            os.close(fd)
-            return None
-        except OSError as e:  # ENOLCK / EOPNOTSUPP: no locking here; degrade, do not fail
-            log.warning("cannot flock %s (%s); parallel jobs may prepare this shape twice", p, e)
-        return EntryLock(p, fd)
+        return entry_lock(self.lock_path(key), wait)
 
     def get_failure(self, key: str) -> dict | None:
         """The failure recorded for ``key`` (``reason``, ``time``, ``host``, ``pid``), or None.
@@ -326,35 +309,6 @@ class ShapeCache:
                "host": socket.gethostname(), "pid": os.getpid()}
         return atomic_write(self.failure_path(key), lambda f: json.dump(rec, f, sort_keys=True),
                             text=True, prefix=f".{key[:12]}.")
-
-
-class EntryLock:
-    """An exclusive ``flock`` on ``<key>.lock``, held until :meth:`release` or the process ends.
-
-    Closing the descriptor drops the lock, and so does the OS when the holder dies: a crashed job
-    never leaves a shape locked. The lock file itself stays (see the module doc).
-    """
-
-    def __init__(self, path: Path, fd: int):
-        self.path = path
-        self._fd: int | None = fd
-
-    def release(self) -> None:
-        if self._fd is not None:
-            os.close(self._fd)
-            self._fd = None
-
-    def __enter__(self) -> EntryLock:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.release()
-
-    def __del__(self) -> None:  # a lock dropped without release must not stay held
-        try:
-            self.release()
-        except Exception:  # noqa: BLE001 - at interpreter exit os may be gone; the OS frees it
-            pass
 
 
 def with_eigen_factors(shape: PreparedShape, max_rank: int = EIG_MAX_RANK) -> PreparedShape:

@@ -192,27 +192,6 @@ def finished_runs(client, experiment_id: str, config_hash: str) -> list:
                       f"tags.config_hash = '{_q(config_hash)}' and attributes.status = 'FINISHED'")
 
 
-def resume_state(client, experiment_id: str, config_hash: str) -> tuple[str, str | None]:
-    """What to do with a cell x seed: ("done", run id), ("running", run id) or ("run", None).
-
-    A RUNNING child whose process is gone is marked KILLED on the way (tag ``killed_by``:
-    the process that found it dead).
-    """
-    done = finished_runs(client, experiment_id, config_hash)
-    if done:
-        return "done", done[0].info.run_id
-    running = search_all(client, experiment_id,
-                         f"tags.config_hash = '{_q(config_hash)}' "
-                         f"and attributes.status = 'RUNNING'")
-    for run in running:
-        if run_alive(run):
-            return "running", run.info.run_id
-        # Dead here, or another host's: a rerun was asked for, so it is redone.
-        client.set_tag(run.info.run_id, "killed_by", process_tag())
-        client.set_terminated(run.info.run_id, status="KILLED")
-    return "run", None
-
-
 # --- a child run as a context ----------------------------------------------------------------
 
 #: The tag a FAILED run carries: the error's one-line message.

@@ -10,6 +10,11 @@ solver settings, so it is stored on disk under a key of exactly those (the shape
 hash of D0's bytes, the settings) and every variant and rerun that shares them reads it back.
 Features are applied after loading (images = Γ·diag(μ)·f), so feature normalisation or channel
 subsets never invalidate the maps.
+
+Parallel jobs of a sweep that share a D0 (every fixed-grid cell, every seed of one) fill each
+missing Γ once: a job solves only the entries whose lock (:func:`gwcnn_repro.atomic.entry_lock`,
+``<key>.lock`` beside the entry) it takes without waiting, leaves the others to their holders,
+and at the end waits for those, reads them, and solves any whose holder died before storing.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from gwcnn_repro.atomic import atomic_write
+from gwcnn_repro.atomic import EntryLock, atomic_write, entry_lock
 from gwcnn_repro.data.dataset import ShapeDataset, collate_shapes
 from gwcnn_repro.gw import MetricAlignment
 from gwcnn_repro.gw.grid import LearnableMetric, images_from_cells
@@ -77,6 +82,10 @@ class GammaCache:
             return None
         return a
 
+    def lock(self, key: str, wait: bool = False) -> EntryLock | None:
+        """The entry's fill lock (``<key>.lock`` beside it); None if taken and not ``wait``."""
+        return entry_lock(self.root / key[:2] / f"{key}.lock", wait)
+
     def put(self, key: str, gamma: np.ndarray) -> None:
         atomic_write(self.path(key), lambda f: np.save(f, gamma, allow_pickle=False),
                      prefix=f".{key[:12]}.")
@@ -108,56 +117,104 @@ def map_images(
         "solved": s, "seconds_per_solve": t}``.
     """
     M = D0.shape[0]
-    k = int(round(M**0.5))
-    cache = GammaCache(cache_dir)
-    # numpy has no bfloat16: such a Γ is stored as float32
-    dtype = np.float32 if settings.store_dtype == "bfloat16" else getattr(np, settings.store_dtype)
     D0_hash = tensor_fingerprint(D0.detach().float().cpu())
     layer = MetricAlignment(
         settings, warm_start=False,
         metric=LearnableMetric(D0.detach().float().cpu(), learnable=False),
     ).to(device)
-    images: list[Tensor | None] = [None] * len(ds)
-    todo: list[int] = []
-    hits = 0
+    fill = _Filler(ds, layer, GammaCache(cache_dir), settings, D0_hash, M, device, batch_size)
     bar = tqdm(total=len(ds), desc="fixed-D0 maps", unit="shape", disable=not progress)
-    for i in range(len(ds)):
-        item = ds[i]
-        n = item.mu.shape[0]
-        g = cache.get(map_key(item.key, D0_hash, settings), (M, n))
-        if g is None:
-            todo.append(i)
-            continue
-        images[i] = _image(g, item, k)
-        hits += 1
-        bar.update()
-    t_solve = 0.0
+    todo = fill.read_hits(bar)
     with torch.no_grad():
-        for s in range(0, len(todo), batch_size):
-            idx = todo[s : s + batch_size]
-            items = [ds[i] for i in idx]
-            b = collate_shapes(items).to(device)
-            t0 = time.perf_counter()
-            groups = layer.solve_plans(b.metric, b.mu, mask=b.mask)
-            t_solve += time.perf_counter() - t0
-            (_, sol), = groups
-            gamma = sol.gamma
-            for j, (i, item) in enumerate(zip(idx, items, strict=True)):
-                n = item.mu.shape[0]
-                g = gamma[j, :, :n].cpu().numpy().astype(dtype)
-                cache.put(map_key(item.key, D0_hash, settings), g)
-                # Images from the stored (rounded) Γ, so a rerun's cache hit gives these exactly.
-                images[i] = _image(g, item, k)
-            bar.update(len(idx))
-            del b, groups, sol, gamma, items
-            release_memory()  # the batch's solver temporaries back to the OS
+        busy = fill.solve(todo, bar, wait=False)  # the entries no other job is solving
+        fill.solve(busy, bar, wait=True)  # then wait for those others, solve what they left
     bar.close()
     info = {
-        "hits": hits,
-        "solved": len(todo),
-        "seconds_per_solve": t_solve / len(todo) if todo else 0.0,
+        "hits": fill.hits,
+        "solved": fill.solved,
+        "filled_elsewhere": fill.filled,
+        "seconds_per_solve": fill.t_solve / fill.solved if fill.solved else 0.0,
     }
-    return torch.stack(images), info  # type: ignore[arg-type]
+    return torch.stack(fill.images), info  # type: ignore[arg-type]
+
+
+class _Filler:
+    """The cold maps of one dataset at one D0: cache reads, then locked solves (module doc)."""
+
+    def __init__(self, ds, layer, cache: GammaCache, settings: GWSettings, D0_hash: str,
+                 M: int, device: str, batch_size: int) -> None:
+        self.ds, self.layer, self.cache, self.device = ds, layer, cache, device
+        self.M, self.k, self.batch_size = M, int(round(M**0.5)), batch_size
+        self.key = lambda item: map_key(item.key, D0_hash, settings)
+        # numpy has no bfloat16: such a Γ is stored as float32
+        self.dtype = (np.float32 if settings.store_dtype == "bfloat16"
+                      else getattr(np, settings.store_dtype))
+        self.images: list[Tensor | None] = [None] * len(ds)
+        self.hits = self.solved = self.filled = 0
+        self.t_solve = 0.0
+
+    def _lookup(self, i: int, item) -> bool:
+        g = self.cache.get(self.key(item), (self.M, item.mu.shape[0]))
+        if g is not None:
+            self.images[i] = _image(g, item, self.k)
+        return g is not None
+
+    def read_hits(self, bar) -> list[int]:
+        """Read every cached Γ; return the indices of the missing ones."""
+        todo = []
+        for i in range(len(self.ds)):
+            if self._lookup(i, self.ds[i]):
+                self.hits += 1
+                bar.update()
+            else:
+                todo.append(i)
+        return todo
+
+    def solve(self, todo: list[int], bar, wait: bool) -> list[int]:
+        """Solve and store the entries of ``todo`` whose lock this job gets (waiting for it if
+        ``wait``), in batches; an entry found stored under its lock is read instead. Returns
+        the entries left because another job held them."""
+        busy, held = [], []  # held: (index, item, lock) taken, not yet solved
+        for i in todo:
+            item = self.ds[i]
+            lock = self.cache.lock(self.key(item))
+            if lock is None and not wait:
+                busy.append(i)
+                continue
+            if lock is None:  # never block while holding locks: two waiting jobs could deadlock
+                if held:
+                    self._solve_batch(held, bar)
+                    held = []
+                lock = self.cache.lock(self.key(item), wait=True)
+            if self._lookup(i, item):  # the holder stored it while we looked
+                lock.release()
+                self.filled += 1
+                bar.update()
+                continue
+            held.append((i, item, lock))
+            if len(held) == self.batch_size:
+                self._solve_batch(held, bar)
+                held = []
+        if held:
+            self._solve_batch(held, bar)
+        return busy
+
+    def _solve_batch(self, held: list, bar) -> None:
+        items = [item for _, item, _ in held]
+        b = collate_shapes(items).to(self.device)
+        t0 = time.perf_counter()
+        (_, sol), = self.layer.solve_plans(b.metric, b.mu, mask=b.mask)
+        self.t_solve += time.perf_counter() - t0
+        for j, (i, item, lock) in enumerate(held):
+            g = sol.gamma[j, :, : item.mu.shape[0]].cpu().numpy().astype(self.dtype)
+            self.cache.put(self.key(item), g)
+            lock.release()
+            # Images from the stored (rounded) Γ, so a rerun's cache hit gives these exactly.
+            self.images[i] = _image(g, item, self.k)
+        self.solved += len(held)
+        bar.update(len(held))
+        del b, sol
+        release_memory()  # the batch's solver temporaries back to the OS
 
 
 def _image(gamma: np.ndarray, item, k: int) -> Tensor:
