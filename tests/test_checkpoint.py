@@ -99,10 +99,12 @@ def test_a_kill_while_a_checkpoint_is_written_leaves_the_previous_one(tmp_path):
     ck = Checkpointer(tmp_path / "ck")
     size = ck.save("siamese", {"label": "siamese:1", "x": torch.ones(3)})
     assert size == ck.path("siamese").stat().st_size > 0
-    p = multiprocessing.get_context("fork").Process(target=_write_and_die,
-                                                    args=(str(ck.dir),))
+    # spawn, not fork: a child forked from a process whose earlier tests ran torch / OpenBLAS
+    # thread pools can hang in its first torch call (seen after the GW tests: exit code None)
+    p = multiprocessing.get_context("spawn").Process(target=_write_and_die,
+                                                     args=(str(ck.dir),))
     p.start()
-    p.join(60)
+    p.join(120)
     assert p.exitcode == -signal.SIGKILL
     leftovers = list(ck.dir.glob(".siamese.pt.*.tmp"))
     assert len(leftovers) == 1 and leftovers[0].stat().st_size > 100_000  # died half-way

@@ -21,7 +21,7 @@ from gwcnn_repro.gw import (
     gw_solve,
     make_grid_metric,
 )
-from gwcnn_repro.gw.lowrank import truncation_error
+from gwcnn_repro.gw.lowrank import randomized_factor, truncation_error
 
 # float64, projections converged to 1e-14: the factored and the dense products of the same
 # matrix differ only in the order of the sums, and the plans by that rounding amplified by
@@ -220,6 +220,66 @@ def test_layer_factors_dense_d_when_the_settings_ask():
     ref = MetricAlignment(GWSettings(**s), grid_size=3).double()
     F = factor_metric(D, rank=5)
     assert torch.allclose(layer(D, mu, f), ref(F.dense(), mu, f), atol=SAME_MATRIX_ATOL)
+
+
+# -- a learned D0's cold start: undifferentiated iterations on randomized factors ------------
+
+
+@pytest.mark.parametrize("tol", [1e-2, 5e-3, 1e-3])
+def test_randomized_factor_meets_its_tolerance_exactly(tol):
+    """The error the rank is chosen by is the returned factors' true error (Q orthonormal), so
+    it is <= tol; the rank is near the optimal (eigh) one; the factors are deterministic."""
+    D0 = make_grid_metric(12, "distorted").double()
+    F = randomized_factor(D0, tol)
+    err = float((D0 - F.dense()).norm() / D0.norm())
+    assert err <= tol
+    s_all = torch.linalg.eigvalsh(D0)
+    r_opt = int((truncation_error(s_all[torch.argsort(-s_all.abs())].numpy()) <= tol).argmax())
+    assert r_opt <= F.rank <= r_opt + 8
+    again = randomized_factor(D0, tol)
+    assert torch.equal(again.U, F.U) and torch.equal(again.s, F.s)
+
+
+def test_randomized_factor_gives_none_when_no_rank_meets_the_tolerance():
+    X = torch.randn(40, 40, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    assert randomized_factor(X + X.T, 1e-3, max_rank=16) is None
+
+
+def _cold_learned(d0_rank, N=14, seed=80):
+    D = rand_metric(N, 3, seed)[None]
+    mu = rand_measure(N, seed + 1)[None]
+    f = torch.randn(1, N, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(seed))
+    s = GWSettings(alpha=0.05, n_iter_cold=12, n_iter_warm=3, sinkhorn_tol=1e-13,
+                   sinkhorn_max_iter=100_000, store_dtype="float64", d0_rank=d0_rank,
+                   d_rank_tol=1e-3)
+    layer = MetricAlignment(s, grid_size=4, grid="distorted").double()
+    img = layer(D, mu, f)
+    (g,) = torch.autograd.grad((img * torch.cos(img)).sum(), layer.metric.W)
+    return layer, img.detach(), g
+
+
+def test_cold_start_of_a_learned_d0_runs_its_prefix_on_factors():
+    """d0_rank on a learned D0: the first n_iter_cold − n_iter_warm iterations of a cold solve
+    run on D0's randomized factors (counted), the differentiated ones on D0; images and
+    gradient stay within the factors' error (1e-3 here) of the all-dense solve."""
+    fact, img_f, g_f = _cold_learned("auto")
+    dense, img_d, g_d = _cold_learned(None)
+    assert fact.stats["factored_prefix"] == 1 and dense.stats["factored_prefix"] == 0
+    assert float((img_f - img_d).norm() / img_d.norm()) < 1e-3
+    assert float((g_f - g_d).norm() / g_d.norm()) < 1e-2
+    assert not torch.equal(img_f, img_d)  # the prefix did run on the factors
+
+
+def test_no_prefix_without_a_gradient_or_on_a_warm_solve():
+    layer, _, _ = _cold_learned("auto")
+    D = rand_metric(14, 3, 80)[None]
+    mu = rand_measure(14, 81)[None]
+    f = torch.ones(1, 14, 2, dtype=torch.float64)
+    with torch.no_grad():  # a fixed D0's cold maps are factored by _grid_metric instead
+        layer(D, mu, f)
+    layer(D, mu, f, shape_ids=["a"])  # cold: a prefix
+    layer(D, mu, f, shape_ids=["a"])  # warm from the store: none
+    assert layer.stats["factored_prefix"] == 2
 
 
 # -- real shapes: the factored map is within the rank's error of the exact one ---------------

@@ -58,8 +58,9 @@ def test_the_layout_has_one_group_per_concern():
     assert groups <= {p.name for p in CONF_DIR.iterdir() if p.is_dir()}
     assert (CONF_DIR / "hydra" / "launcher").is_dir()
     assert set(EXPERIMENTS) == {*TABLES, "figures", "paper", "shrec"}  # shrec: Tables 1-3
-    # T1 x2 (split 10 shared with T2, T3) + 2 no-map baselines, T2 +2, T3 +3, T4 x2
-    assert len(CELLS) == 11
+    # T1 x2 (split 10 shared with T2) + 2 no-map baselines, T2 +3 (the learned row under our
+    # protocol, shared with T3), T3 +3, T4 x2 + 2 no-map baselines
+    assert len(CELLS) == 14
 
 
 @pytest.mark.parametrize("experiment", EXPERIMENTS)
@@ -77,8 +78,9 @@ def test_paper_runs_every_table_cell_once():
     cells, _ = _sweep("paper")
     union = [c for t in TABLES for c in _sweep(t)[0]]
     assert sorted(cells) == sorted(set(union)) == CELLS
-    # The shared cell is listed by three tables and swept once.
-    assert union.count("split10_learned") == 3 and cells.count("split10_learned") == 1
+    # The shared cells are listed by two tables each and swept once.
+    for shared in ("split10_learned", "split10_learned_paper"):
+        assert union.count(shared) == 2 and cells.count(shared) == 1
 
 
 @pytest.mark.parametrize("cell", CELLS)
@@ -92,12 +94,15 @@ def test_every_cell_builds_a_valid_cell_config(cell, profile, tmp_path):
         assert cc.data.dataset == "synthetic" and cc.data.n_points <= 64 and cc.grid.size == 8
         # the stand-in of the cell's real data: ModelNet's layout for the ModelNet cells, as
         # point clouds for ModelNet40
-        want = {"modelnet10": "modelnet", "modelnet40": "modelnet_points"}.get(cell, "shrec")
+        want = {"modelnet10": "modelnet", "modelnet40": "modelnet_points"}.get(
+            cell.removesuffix("_baseline"), "shrec")
         assert cc.data.synthetic.layout == want
     else:
         assert cc.data.dataset == ("modelnet" if cell.startswith("modelnet") else "shrec")
     if cell.startswith("modelnet"):  # §5's ModelNet settings, the rigid features
-        assert cc.features.use == ("dhist", "pca", "height") and cc.metric_learning.margin == "auto"
+        assert cc.features.use == ("dhist", "pca", "height")
+    if cell in ("modelnet10", "modelnet40"):
+        assert cc.metric_learning.margin == "auto"
         assert (cc.trainer.l2, cc.trainer.weight_decay) == (1e-3, 1e-4)
     text = (CONF_DIR / "cell" / f"{cell}.yaml").read_text()
     assert text.startswith("# @package _global_") and "gwcnn-run" in text

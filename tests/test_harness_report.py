@@ -23,11 +23,12 @@ def test_mean_and_sample_std():
 
 
 def test_table1_rows_carry_the_paper_and_ours():
-    cells = {"split10_learned": _runs("split10_learned", [0.88, 0.90, 0.92], [0.80, 0.82, 0.84])}
+    cells = {"split10_learned_paper": _runs("split10_learned_paper", [0.88, 0.90, 0.92],
+                                            [0.80, 0.82, 0.84])}
     rows = table_rows(1, cells)
     assert [(r["row"], r["method"]) for r in rows][:4] == [
         ("16 train / 4 test", m) for m in ("SG", "SN", "GI", "GWCNN")]
-    ours10 = next(r for r in rows if r["cell"] == "split10_learned")
+    ours10 = next(r for r in rows if r["cell"] == "split10_learned_paper")
     assert ours10["ours_accuracy_mean"] == pytest.approx(90.0)
     assert ours10["ours_accuracy_std"] == pytest.approx(2.0)
     assert ours10["diff_accuracy"] == pytest.approx(90.0 - 90.3)
@@ -66,7 +67,8 @@ def test_one_seed_has_no_spread_and_smoke_is_flagged():
 
 def test_every_cell_of_the_paper_is_in_a_table():
     assert {r.table for r in ROWS} == set(TITLES)
-    assert tables_of_cell("split10_learned") == [1, 2, 3]
+    assert tables_of_cell("split10_learned") == [2, 3]  # Table 2 under our protocol, Table 3
+    assert tables_of_cell("split10_learned_paper") == [1, 2]  # the paper's protocol
     assert tables_of_cell("modelnet40") == [4]
 
 

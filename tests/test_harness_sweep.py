@@ -18,7 +18,8 @@ from gwcnn_repro.report.paper import ROWS
 pytestmark = pytest.mark.slow
 
 BIN = Path(sys.executable).parent
-N_CELLS, N_SEEDS = 11, 2  # experiment=paper (9 paper cells, 2 no-map baselines), smoke
+N_CELLS, N_SEEDS = 14, 2  # experiment=paper (9 paper cells, T2's learned row under our
+#                            protocol too, 4 no-map baselines), smoke
 CREATED = "Creating initial MLflow database tables"
 
 
@@ -83,7 +84,7 @@ def test_smoke_sweep_logs_every_cell_and_seed_once(smoke):
     assert {r.info.status for r in runs} == {"FINISHED"}
     assert len({r.data.tags["config_hash"] for r in runs}) == N_CELLS * N_SEEDS
     shared = [r for r in runs if r.data.tags["cell"] == "split10_learned"]
-    assert len(shared) == N_SEEDS and {r.data.tags["tables"] for r in shared} == {"1,2,3"}
+    assert len(shared) == N_SEEDS and {r.data.tags["tables"] for r in shared} == {"2,3"}
     parents = _parents(smoke["uri"])
     assert sorted(r.data.tags["table"] for r in parents) == ["1", "2", "3", "4"]
     assert {r.info.status for r in parents} == {"FINISHED"}
@@ -114,7 +115,8 @@ def test_modelnet_cells_read_the_synthetic_modelnet_layout(smoke, cache):
     want = {"modelnet10": "modelnet", "modelnet40": "modelnet_points"}
     for r in _children(smoke["uri"]):
         layout = r.data.params.get("data.synthetic.layout", "shrec")
-        assert layout == want.get(r.data.tags["cell"], "shrec"), r.data.tags["cell"]
+        cell = r.data.tags["cell"]
+        assert layout == want.get(cell.removesuffix("_baseline"), "shrec"), cell
         assert r.data.params["data.dataset"] == "synthetic"
 
 
@@ -127,7 +129,7 @@ def test_a_learned_cell_logs_params_metrics_curves_and_artifacts(smoke):
     assert p["cell.name"] == "split16_learned" and p["profile.name"] == "smoke"
     assert p["grid.kind"] == "learned" and p["data.n_points"] == "50" and p["seed"] == "0"
     for key in ("test_accuracy", "test_map", "gw_step_s", "gw_grad_s", "preprocess_s",
-                "siamese_epoch_s", "classifier_epoch_s", "maps_s"):
+                "siamese_epoch_s", "classifier_epoch_s", "maps_s", "cpu_s", "peak_rss_mb"):
         assert key in m, key
     assert m["gw_grad_s"] > 0 and m["preprocess_s"] > 0
     # run_cell times a cold solve only when some map was not in the Γ cache yet.
@@ -135,14 +137,20 @@ def test_a_learned_cell_logs_params_metrics_curves_and_artifacts(smoke):
     assert "gw_initial_s" in m or m["maps_cached"] == m["n_train"] + m["n_test"]
     assert any("gw_initial_s" in r.data.metrics for r in _children(smoke["uri"]))
     client = MlflowClient(smoke["uri"])
-    steps = [h.step for h in client.get_metric_history(run.info.run_id, "val/siamese_loss_cold")]
+    # split16_learned runs the paper's protocol: training losses of the 2 smoke epochs, and no
+    # validation pairs (split10_learned, our protocol, scores them from the initial D0 on)
+    steps = [h.step for h in client.get_metric_history(run.info.run_id, "train/siamese_loss_warm")]
+    assert sorted(steps) == [1, 2]
+    assert not client.get_metric_history(run.info.run_id, "val/siamese_loss_cold")
+    ours = next(r for r in _children(smoke["uri"])
+                if r.data.tags["cell"] == "split10_learned" and r.data.tags["seed"] == "0")
+    steps = [h.step for h in client.get_metric_history(ours.info.run_id, "val/siamese_loss_cold")]
     assert sorted(steps) == [0, 1, 2]  # the initial D0, then 2 smoke epochs
-    assert len(client.get_metric_history(run.info.run_id, "train/siamese_loss_warm")) == 2
     for key in ("train/classifier_loss", "train/classifier_accuracy"):
         assert sorted(m.step for m in client.get_metric_history(run.info.run_id, key)) == \
             list(range(1, 21))
     # logged live, as each epoch ended: the first Siamese epoch well before the last classifier
-    first = client.get_metric_history(run.info.run_id, "val/siamese_loss_cold")
+    first = client.get_metric_history(run.info.run_id, "train/siamese_loss_warm")
     last = client.get_metric_history(run.info.run_id, "train/classifier_loss")
     assert min(m.timestamp for m in first) < max(m.timestamp for m in last)
     root = Path(client.download_artifacts(run.info.run_id, "", str(smoke["work"] / "dl")))
@@ -179,9 +187,12 @@ def test_report_has_the_papers_values_and_ours(smoke):
             assert 0 <= acc <= 100
             assert float(r["diff_accuracy"]) == pytest.approx(acc - float(r["paper_accuracy"]),
                                                               abs=1e-3)
-    t2 = (out / "table2.md").read_text()  # the shared cell reported by Tables 1, 2 and 3
-    assert all("`split10_learned`" in (out / f"table{t}.md").read_text() for t in (1, 3))
-    assert "| learned metric | **GWCNN** (`split10_learned`) | 90.3 | 0.87 |" in t2
+    t2 = (out / "table2.md").read_text()  # the shared cells reported by two tables each
+    t3 = (out / "table3.md").read_text()
+    assert "`split10_learned_paper`" in t1 and "`split10_learned`" in t3
+    assert ("| learned metric, the paper's protocol | **GWCNN** (`split10_learned_paper`) | 90.3 "
+            "| 0.87 |") in t2
+    assert "| learned metric, our protocol | **GWCNN** (`split10_learned`) | 90.3 | 0.87 |" in t2
     assert "4 / 4" in (out / "README.md").read_text()  # Table 1: 2 GWCNN + 2 no-map rows
     assert "**no map: histograms + logistic regression (ours)** (`split10_baseline`)" in t1
 
@@ -196,6 +207,8 @@ def test_rerun_skips_every_finished_run(smoke, cache):
     # the resume sweeper drops every FINISHED job before launching (none is started)
     n = N_CELLS * N_SEEDS
     assert f"resume: {n} of {n} jobs already FINISHED" in p.stdout and "0 to launch" in p.stdout
+    # every job recorded its own hash as it ran: the first rerun composes none of their configs
+    assert f"{n} hashes memoised" in p.stdout
     after = _children(smoke["uri"])
     assert {r.info.run_id for r in after} == before  # nothing redone, nothing added
     assert len(_parents(smoke["uri"])) == 4  # the same parents, reopened and closed
@@ -262,9 +275,9 @@ def test_resume_after_sigkill_redoes_only_the_killed_job(tmp_path, cache):
             assert after[i].info.status == "KILLED" and tags.get("killed_by")
     done = [r for r in after.values() if r.info.status == "FINISHED"]
     hashes = [r.data.tags["config_hash"] for r in done]
-    assert len(hashes) == len(set(hashes)) == 3  # table2's 3 cells x 1 seed, no duplicate
+    assert len(hashes) == len(set(hashes)) == 4  # table2's 4 cells x 1 seed, no duplicate
     new = [r for r in done if r.info.run_id not in before]
     assert all(r.info.start_time >= killed_at - 1000 for r in new)
-    assert len(new) == 3 - len(finished) - len(resumed)
+    assert len(new) == 4 - len(finished) - len(resumed)
     print(f"killed: {len(running)}, resumed from a checkpoint: {len(resumed)}")
     assert len(_parents(uri)) == 1  # the table 2 parent, reused by the rerun

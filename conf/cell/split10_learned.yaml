@@ -1,8 +1,10 @@
 # @package _global_
-# SHREC'11 split 10 / 10, GC + CF + WKS, geodesic distances, learned D0: GWCNN itself.
-# ONE cell in THREE tables, run once and reported by all three:
-#   Table 1 (GWCNN, split 10): 90.3 % / 0.87
-#   Table 2 (learned metric):  90.3 % / 0.87
+# SHREC'11 split 10 / 10, GC + CF + WKS, geodesic distances, learned D0 under our protocol
+# (metric_learning.protocol=cold: the D0 kept has the smallest loss of fixed training pairs on
+# cold maps, the initial grid competing; the profile's cold_refresh_every). Its twin under the
+# paper's protocol is split10_learned_paper (Table 1's split-10 row).
+# ONE cell in TWO tables, run once and reported by both:
+#   Table 2 (learned metric, our protocol): 90.3 % / 0.87
 #   Table 3 (GC, CF, WKS / geodesic): 90.3 % / 0.87
 #   gwcnn-run cell=split10_learned profile=fast
 defaults:
@@ -12,6 +14,6 @@ defaults:
   - override /grid: learned
 cell:
   name: split10_learned
-  tables: [1, 2, 3]
+  tables: [2, 3]
 data:
   split: "10"

@@ -1,6 +1,7 @@
 # @package _global_
 # Table 3: SHREC'11 split 10, input features and distances: GC+CF+WKS geodesic (the shared
-# cell split10_learned), GC+CF+WKS Euclidean, GC+CF geodesic, GC geodesic. All learn D0.
+# cell split10_learned), GC+CF+WKS Euclidean, GC+CF geodesic, GC geodesic. All learn D0, under
+# our protocol (metric_learning.protocol=cold), so the rows differ only in features and distance.
 #   gwcnn-run -m experiment=table3 profile=fast
 #   gwcnn-run -m experiment=table3 profile=smoke
 sweep:

@@ -13,6 +13,6 @@ sweep:
 hydra:
   sweeper:
     params:
-      cell: modelnet10,modelnet40
+      cell: modelnet10,modelnet10_baseline,modelnet40,modelnet40_baseline
       data.fold: range(${profile.n_folds_modelnet})
       seed: range(1)

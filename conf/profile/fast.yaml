@@ -14,7 +14,7 @@
 #   kept the initial grid (reports/shrec_tables.md). Refreshed epochs train the maps that are
 #   evaluated; an epoch costs ~2.4x a warm one, hence 4 epochs instead of 8.
 #
-# Measured (reports/table1-3.md, 2026-12-15; one torch thread per job, two jobs at a time, the
+# Measured (reports/fast/table1-3.md, 2026-12-15; one torch thread per job, two jobs at a time, the
 # first 45 min shared with other work): the whole of Tables 1-3 took 1 h 46 min of wall time:
 #   split16_learned 98 min (4 epochs of 480 shapes ~17 min each, then 600 cold maps at the
 #   kept D0, 16 min); split10_learned 55 min (4 epochs of 300 ~12 min each; kept the initial
@@ -31,6 +31,13 @@ profile:
   alpha: 0.005
   n_iter_cold: 50
   n_iter_warm: 5
+  # GW products with D (and a fixed D0) factored at rank auto (relative Frobenius error
+  # <= solver.d_rank_tol = 0.5 %): within the seeds' spread of the exact solve on
+  # split10_distorted at profile=fast, 3 seeds (reports/d_rank_comparison.md: accuracy
+  # 94.4 +- 1.4 exact, 94.3 +- 1.2 factored D, 94.7 +- 1.5 D and D0). Exact solve:
+  # profile.d_rank=null profile.d0_rank=null (or solver.d_rank=null solver.d0_rank=null).
+  d_rank: auto
+  d0_rank: auto
   siamese_epochs: 4
   # Table 4 on 2 cores: n = 256 (paper ~1000), 5 folds as in the paper, and per-class subsets
   # of the official splits (0: all of them): ModelNet10 30 train / 15 test of each class (300 /
@@ -50,5 +57,6 @@ profile:
   classifier_epochs: 100
   margin_shapes: 64
   val_pairs: 16
-metric_learning:
+  # metric_learning.cold_refresh_every of the cold-protocol cells (the paper-protocol cells,
+  # split16_learned and split10_learned_paper, set 0: they warm-start every epoch, §3.2)
   cold_refresh_every: 1

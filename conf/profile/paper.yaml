@@ -11,6 +11,13 @@ profile:
   alpha: 0.005
   n_iter_cold: 50
   n_iter_warm: 5
+  # GW products with D (and a fixed D0) factored at rank auto (relative Frobenius error
+  # <= solver.d_rank_tol = 0.5 %): within the seeds' spread of the exact solve on
+  # split10_distorted at profile=fast, 3 seeds (reports/d_rank_comparison.md: accuracy
+  # 94.4 +- 1.4 exact, 94.3 +- 1.2 factored D, 94.7 +- 1.5 D and D0). Exact solve:
+  # profile.d_rank=null profile.d0_rank=null (or solver.d_rank=null solver.d0_rank=null).
+  d_rank: auto
+  d0_rank: auto
   siamese_epochs: 100
   n_points_modelnet: 1000
   n_folds_modelnet: 5
@@ -23,3 +30,5 @@ profile:
   classifier_epochs: 200
   margin_shapes: 64
   val_pairs: 32
+  # metric_learning.cold_refresh_every of the cold-protocol cells (0: never)
+  cold_refresh_every: 0

@@ -15,6 +15,9 @@ profile:
   alpha: 0.01
   n_iter_cold: 20
   n_iter_warm: 3
+  # GW products with the metrics dense (exact); fast and paper factor them (solver.d_rank)
+  d_rank: null
+  d0_rank: null
   siamese_epochs: 2
   n_points_modelnet: ${profile.n_points}
   n_folds_modelnet: 2
@@ -27,6 +30,8 @@ profile:
   classifier_epochs: 20
   margin_shapes: 6
   val_pairs: 6
+  # metric_learning.cold_refresh_every of the cold-protocol cells (0: never)
+  cold_refresh_every: 0
 data:
   dataset: synthetic
   root: null

@@ -10,3 +10,6 @@ defaults:
 alpha: ${profile.alpha}
 n_iter_cold: ${profile.n_iter_cold}
 n_iter_warm: ${profile.n_iter_warm}
+# dense (null) or factored (auto / a rank) metrics in the GW products: the profile's choice
+d_rank: ${profile.d_rank}
+d0_rank: ${profile.d0_rank}

@@ -1,7 +1,11 @@
 """``gwcnn-report --tracking-uri URI --out DIR``: table1.md … table4.md, .csv and README.md.
 
 ``gwcnn-report --compare solver.d_rank --cell split10_distorted --out FILE.md``: one cell under
-each value of one setting, side by side (gwcnn_repro/report/compare.py)."""
+each value of one setting, side by side (gwcnn_repro/report/compare.py).
+
+``gwcnn-report --profile paper --claims reports/claims.md``: the paper's claims, one per row, with
+their 95 % intervals and verdicts, and the compute per table, from the runs of one profile
+(gwcnn_repro/report/claims.py); with ``--out DIR`` too, the tables and the claims at once."""
 
 from __future__ import annotations
 
@@ -23,8 +27,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI",
                                                             "sqlite:///mlflow.db"),
                    help="MLflow store (default: $MLFLOW_TRACKING_URI or sqlite:///mlflow.db)")
-    p.add_argument("--out", required=True,
-                   help="output folder (with --compare: the markdown file)")
+    p.add_argument("--out", default=None,
+                   help="output folder of the tables (with --compare: the markdown file)")
+    p.add_argument("--claims", default=None, metavar="FILE",
+                   help="write the claims report here (the runs of --profile, default: of the "
+                        "profile of the cell run that ended last)")
     p.add_argument("--compare", default=None, metavar="KEY",
                    help="compare the runs of --cell by this setting (e.g. solver.d_rank)")
     p.add_argument("--cell", default=None, help="the cell of --compare")
@@ -32,14 +39,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--profile", default=None,
                    help="only runs of this profile (default: each cell's latest settings)")
     args = p.parse_args(argv)
+    if not (args.out or args.claims):
+        p.error("give --out DIR (the tables), --claims FILE, or both")
     code_dir = Path(__file__).resolve().parents[2]
     prov = (f"- report made by: `{command_line()}` at commit `{git_commit(cwd=code_dir)}`\n"
             f"- machine: {machine_summary()}\n")
     if args.compare:
         from gwcnn_repro.report.compare import collect_groups, render_comparison
 
-        if not args.cell:
-            p.error("--compare needs --cell")
+        if not args.cell or not args.out:
+            p.error("--compare needs --cell and --out FILE")
         groups = collect_groups(args.tracking_uri, args.cell, args.compare, args.experiment,
                                 args.profile)
         if not groups:
@@ -49,9 +58,15 @@ def main(argv: list[str] | None = None) -> int:
         out.write_text(render_comparison(args.cell, args.compare, groups, prov))
         print(out)
         return 0
-    for path in write_reports(args.tracking_uri, args.out, args.experiment, args.profile,
-                              provenance=prov):
-        print(path)
+    if args.out:
+        for path in write_reports(args.tracking_uri, args.out, args.experiment, args.profile,
+                                  provenance=prov):
+            print(path)
+    if args.claims:
+        from gwcnn_repro.report.claims import write_claims
+
+        print(write_claims(args.tracking_uri, args.claims, args.experiment, args.profile,
+                           provenance=prov))
     return 0
 
 

@@ -192,12 +192,15 @@ def _execute(client, run_id: str, conf: dict, cell_cfg, job: Job, claim, hooks) 
             "command": command if "GWCNN_DATA=" in command else data_env + command,
             "git_commit": claim.tags["git_commit"], "profile": job.profile,
             "machine": machine_summary(cell_cfg.resources.device)})
+    from gwcnn_repro.tracking.usage import UsageMeter
     from gwcnn_repro.train.experiment import run_cell
 
     t0 = time.perf_counter()
+    usage = UsageMeter.start()
     res = run_cell(cell_cfg, hooks=hooks)
     hooks.flush()
     log_cell_result(client, run_id, res, cell_cfg.paths.output_dir, logger=hooks.log_metrics)
+    hooks.log_metrics([(k, v, 0) for k, v in usage.metrics().items()])  # cpu_s, peak_rss_mb
     log.info("%s seed %d: accuracy %.3f, mAP %.3f in %.1f s (run %s%s)", job.what, job.seed,
              res.metrics["test_accuracy"], res.metrics["test_map"], time.perf_counter() - t0,
              run_id, f", resumed from {claim.resumed_from}" if claim.resumed_from else "")
@@ -247,7 +250,13 @@ def main(cfg: DictConfig) -> dict:
         if not cfg.tracking.command:
             cfg.tracking.command = " ".join(["gwcnn-run", *hc.overrides.task])
     try:
-        return run(cfg)
+        out = run(cfg)
+        if multirun:  # the next rerun's resume sweeper reads this job's hash without composing
+            from gwcnn_repro.cli.resume import remember_job_hash
+
+            remember_job_hash(cfg.paths.cache_dir, hc.runtime.config_sources, hc.overrides.task,
+                              out["config_hash"])
+        return out
     except SettingError as e:
         # SystemExit passes through Hydra's error report: one line, no traceback.
         print(setting_error_line(e, cfg), file=sys.stderr)

@@ -17,7 +17,12 @@ from torch import Tensor, nn
 from gwcnn_repro.errors import GWInputError
 from gwcnn_repro.gw._solver import Backward, GWSolution, Metric, WarmStart, gw_solve
 from gwcnn_repro.gw.grid import LearnableMetric, images_from_cells, make_grid_metric
-from gwcnn_repro.gw.lowrank import LowRankMetric, factor_grid_metric, factor_metric
+from gwcnn_repro.gw.lowrank import (
+    LowRankMetric,
+    factor_grid_metric,
+    factor_metric,
+    randomized_factor,
+)
 from gwcnn_repro.gw.settings import GWSettings
 from gwcnn_repro.gw.warm_store import make_store, tensor_fingerprint
 
@@ -60,7 +65,8 @@ class MetricAlignment(nn.Module):
         stats: counts since construction (or :meth:`reset_stats`): ``solves`` (shapes solved),
             ``cold``, ``warm``, ``stale`` (cold because the stored fingerprint differed) and
             ``not_converged`` (shapes whose Sinkhorn projections missed the tolerance; each is
-            also logged as a warning with its shape id).
+            also logged as a warning with its shape id) and ``factored_prefix`` (cold solves of
+            a learned D0 whose undifferentiated iterations ran on its factors).
     """
 
     def __init__(
@@ -103,6 +109,7 @@ class MetricAlignment(nn.Module):
         )
         self._owns_store = True
         self._d0_factors: tuple | None = None  # (key of the metric's state, factors)
+        self._prefix_factors: tuple | None = None  # the same, for cold solves of a learned D0
         self.stats: Counter[str] = Counter()
         self.last_solutions: list[GWSolution] = []
 
@@ -159,6 +166,18 @@ class MetricAlignment(nn.Module):
     # -- solving -----------------------------------------------------------------------------
 
     def _solve(self, D0, D, mu0, mu, mask, n_iter, init) -> GWSolution:
+        n_grad = self.settings.grad_iters_for(n_iter)
+        if init is None and n_iter > n_grad:
+            prefix_D0 = self._prefix_grid_metric(D0)
+            if prefix_D0 is not None:
+                # A cold solve of a learned D0: the first n_iter − n_grad iterations are not
+                # differentiated (the truncated backward starts from their coupling either
+                # way), so they run on D0's factors; the last n_grad on D0 itself.
+                with torch.no_grad():
+                    pre = gw_solve(prefix_D0, D, mu0, mu, self.settings, n_iter=n_iter - n_grad,
+                                   n_iter_grad=1, init=None, mask=mask)
+                self.stats["factored_prefix"] += mu.shape[0]
+                init, n_iter = pre.warm_start(), n_grad
         return gw_solve(
             D0,
             D,
@@ -166,11 +185,29 @@ class MetricAlignment(nn.Module):
             mu,
             self.settings,
             n_iter=n_iter,
-            n_iter_grad=self.settings.grad_iters_for(n_iter),
+            n_iter_grad=n_grad,
             init=init,
             mask=mask,
             backward=self.backward_mode,
         )
+
+    def _prefix_grid_metric(self, D0) -> LowRankMetric | None:
+        """Factors of a learned (dense, differentiated) D0 for a cold solve's undifferentiated
+        iterations: ``settings.d0_rank`` set, D0 requiring grad and no gradient mode off. The
+        factors are made by :func:`randomized_factor` (D0 changes every optimiser step, and a
+        full eigendecomposition of a 1024×1024 D0 costs more than it saves) at the error
+        ``settings.d_rank_tol``, once per D0 version; None (dense) when no rank meets it."""
+        if (self.settings.d0_rank is None or isinstance(D0, LowRankMetric)
+                or not D0.requires_grad or not torch.is_grad_enabled()):
+            return None
+        W = self.metric.W
+        key = (W.data_ptr(), W._version, D0.dtype, D0.device)
+        if self._prefix_factors is None or self._prefix_factors[0] != key:
+            F0 = randomized_factor(D0.detach(), self.settings.d_rank_tol)
+            if F0 is not None and isinstance(self.settings.d0_rank, int):
+                F0 = None if F0.rank > self.settings.d0_rank else F0
+            self._prefix_factors = (key, F0)
+        return self._prefix_factors[1]
 
     def _fingerprints(self, D: Metric, mu: Tensor, valid: Tensor, fingerprints) -> list[str]:
         B = mu.shape[0]

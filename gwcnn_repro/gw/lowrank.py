@@ -186,6 +186,60 @@ def _factor_one(
     return U[:, :r], s[:r]
 
 
+#: Randomized factoring (:func:`randomized_factor`): first subspace size, its growth factor,
+#: subspace (power) iterations, and the fixed seed of the test matrix (deterministic factors).
+RANDOMIZED_START = 64
+RANDOMIZED_GROWTH = 2
+RANDOMIZED_POWER_ITERS = 2
+RANDOMIZED_SEED = 0
+
+
+def randomized_factor(D: Tensor, tol: float = 5e-3, max_rank: int = 256) -> LowRankMetric | None:
+    """Factors of one symmetric (M,M) metric at relative Frobenius error <= ``tol``, without a
+    full eigendecomposition: for a D0 that changes every Siamese step.
+
+    A randomized range finder with subspace iterations (Halko, Martinsson, Tropp 2011, Alg.
+    4.4) gives an orthonormal Q (M,k); B = Qᵀ·D·Q (k,k) is decomposed exactly. For orthonormal Q,
+    D − Q·B·Qᵀ is Frobenius-orthogonal to Q·B·Qᵀ, so truncating B's eigenpairs to the first r
+    leaves the *exact* error ‖D − U_r·diag(s_r)·U_rᵀ‖²_F = ‖D‖²_F − Σ_{i<=r} s_i² of the
+    factors returned: the tolerance is met by construction, not estimated. When even all k
+    pairs miss it, k grows (×``RANDOMIZED_GROWTH``, up to ``max_rank``). Cost: about
+    2·M²·k·(2·``RANDOMIZED_POWER_ITERS`` + 2) flops (k = 64 at M = 1024: 0.8 GFLOP) against a
+    dense eigh's ~10·M³ = 11 GFLOP.
+
+    Returns:
+        U (M,r), s (r,) in D's dtype and device, |s| decreasing (the rank r may exceed the
+        truncated eigendecomposition's by a few, since Q only approximates its subspace); or
+        None when no rank <= ``max_rank`` meets ``tol`` (the metric is then best used dense).
+    """
+    if not isinstance(D, Tensor) or D.ndim != 2 or D.shape[0] != D.shape[1]:
+        raise GWInputError("randomized_factor: D must be one (M,M) tensor")
+    if not 0 < tol < 1:
+        raise GWInputError(f"randomized_factor: tol must be in (0, 1), got {tol!r}")
+    X = D.detach().to(torch.float64)
+    X = 0.5 * (X + X.T)
+    M = X.shape[0]
+    total = float((X * X).sum())
+    gen = torch.Generator(device=X.device).manual_seed(RANDOMIZED_SEED)
+    k = min(RANDOMIZED_START, M, max_rank)
+    while True:
+        Q = torch.linalg.qr(X @ torch.randn(M, k, dtype=X.dtype, device=X.device,
+                                            generator=gen))[0]
+        for _ in range(RANDOMIZED_POWER_ITERS):
+            Q = torch.linalg.qr(X @ Q)[0]
+        w, V = torch.linalg.eigh(Q.T @ X @ Q)
+        order = torch.argsort(-w.abs(), stable=True)
+        w, V = w[order], V[:, order]
+        err = torch.sqrt(torch.clamp(total - torch.cumsum(w * w, 0), min=0.0) / total)
+        ok = torch.nonzero(err <= tol)
+        if len(ok):
+            r = int(ok[0]) + 1
+            return LowRankMetric((Q @ V[:, :r]).to(D.dtype), w[:r].to(D.dtype))
+        if k >= min(M, max_rank):
+            return None
+        k = min(k * RANDOMIZED_GROWTH, M, max_rank)
+
+
 def factor_grid_metric(
     D0: Tensor, rank: int | str = "auto", tol: float = 5e-3
 ) -> LowRankMetric:

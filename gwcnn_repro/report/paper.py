@@ -51,10 +51,13 @@ ROWS: tuple[PaperRow, ...] = (
     # Extra rows (ours, not in the paper), below each split's GWCNN row: what the descriptors'
     # distributions alone achieve without any map, so readers see what the GW map adds.
     PaperRow(1, "16 train / 4 test", "split16_baseline", (None, None), method=NO_MAP),
-    PaperRow(1, "10 train / 10 test", "split10_learned", (90.3, 0.87),
+    PaperRow(1, "10 train / 10 test", "split10_learned_paper", (90.3, 0.87),
              {"SG": (62.6, None), "SN": (52.7, None), "GI": (88.6, None)}),
     PaperRow(1, "10 train / 10 test", "split10_baseline", (None, None), method=NO_MAP),
-    PaperRow(2, "learned metric", "split10_learned", (90.3, 0.87)),
+    # The learned row under both protocols (metric_learning.protocol): the paper's (warm starts,
+    # the smallest training loss; Table 1's) and ours (cold validation maps select D0).
+    PaperRow(2, "learned metric, the paper's protocol", "split10_learned_paper", (90.3, 0.87)),
+    PaperRow(2, "learned metric, our protocol", "split10_learned", (90.3, 0.87)),
     PaperRow(2, "distorted grid, no learning", "split10_distorted", (88.66, 0.85)),
     PaperRow(2, "plain grid + D4 augmentation, no learning", "split10_augmented", (86.66, 0.87)),
     PaperRow(3, "GC, CF, WKS / geodesic", "split10_learned", (90.3, 0.87)),
@@ -63,8 +66,10 @@ ROWS: tuple[PaperRow, ...] = (
     PaperRow(3, "GC / geodesic", "split10_gc", (89.0, 0.84)),
     PaperRow(4, "ModelNet10", "modelnet10", (85.8, 0.74),
              {"SN": (83.5, 0.68), "GI": (88.4, 0.75)}),
+    PaperRow(4, "ModelNet10", "modelnet10_baseline", (None, None), method=NO_MAP),
     PaperRow(4, "ModelNet40", "modelnet40", (74.6, 0.59),
              {"SN": (77.0, 0.49), "GI": (83.9, 0.51)}),
+    PaperRow(4, "ModelNet40", "modelnet40_baseline", (None, None), method=NO_MAP),
 )
 
 

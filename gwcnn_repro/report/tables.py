@@ -247,6 +247,10 @@ def _how_it_ran(c: CellRuns) -> str:
     parts = []
     for ep, kept, (v0, vk) in zip(c.siamese_epochs, c.kept_epoch, c.val_cold, strict=False):
         what = "the initial grid" if kept == 0 else "a learned D0"
+        if math.isnan(v0) and math.isnan(vk):  # protocol paper: no cold validation pairs
+            parts.append(f"{ep} Siamese epochs, kept epoch {kept} ({what}; the smallest "
+                         "training loss, the paper's protocol)")
+            continue
         parts.append(f"{ep} Siamese epochs, kept epoch {kept} ({what}; cold validation loss "
                      f"{v0:.2f} at the initial D0, {vk:.2f} at the kept one)")
     if c.wall_s:

@@ -41,6 +41,9 @@ GRID_INITS = ("distorted", "regular")
 METHODS = ("gwcnn", "histogram")
 #: How each Siamese epoch pairs the training shapes (MetricLearningConfig.pairs).
 PAIRINGS = ("permutation", "balanced")
+#: How the Siamese stage runs and picks its D0 (MetricLearningConfig.protocol): "paper" is §4 as
+#: written (warm starts, the smallest training loss), "cold" ours (cold validation maps).
+PROTOCOLS = ("paper", "cold")
 STORE_BACKINGS = ("memory", "disk")
 DEVICES = ("cpu", "cuda")
 
@@ -216,6 +219,14 @@ class MetricLearningConfig:
     """The Siamese stage (``conf/metric_learning/``; used when ``grid.kind`` is learned).
 
     Attributes:
+        protocol: "cold" (ours): the D0 kept has the smallest loss of ``val_pairs`` fixed
+            training pairs on fresh cold maps, the initial D0 competing as epoch 0;
+            ``cold_refresh_every`` and ``pairs`` apply. "paper" (§3.2 and §4 as written): every
+            epoch warm-starts each shape's Γ from the previous epoch (``cold_refresh_every``
+            must be 0), pairs consecutive shapes of a random permutation (``pairs`` must be
+            "permutation"), and the D0 kept is the one after the epoch with the smallest
+            training loss; no validation pairs are scored (``val_pairs`` is unused and out of
+            the run hash). See :mod:`gwcnn_repro.train.metric_learning`.
         epochs: passes over the training pairs (paper: 100 on SHREC'11, 10 on ModelNet).
         margin: m of Eq. (3), a positive number, or "auto": the mean distance between images
             of different classes at the initial D0, on ``margin_shapes`` training shapes (the
@@ -223,9 +234,9 @@ class MetricLearningConfig:
         margin_shapes: training shapes whose cold images estimate the auto margin.
         lr: Adam step size on the metric's parameters.
         pairs_per_step: pairs per optimisation step.
-        val_pairs: fixed training pairs scored on cold maps each epoch (half same-class); the
-            D0 kept has the smallest such loss.
-        cold_refresh_every: drop the warm store every k epochs (0: never).
+        val_pairs: protocol "cold": fixed training pairs scored on cold maps each epoch (half
+            same-class); the D0 kept has the smallest such loss.
+        cold_refresh_every: protocol "cold": drop the warm store every k epochs (0: never).
         pairs: "permutation" (§4: consecutive shapes of a random permutation) or "balanced"
             (every second pair's partner replaced by a shape of the first one's class).
         store_backing: "disk" or "memory": where the warm-start store keeps Γ (never changes a
@@ -241,6 +252,7 @@ class MetricLearningConfig:
     cold_refresh_every: int = 0
     pairs: str = "permutation"
     store_backing: str = "disk"
+    protocol: str = "cold"
 
     def validate(self, prefix: str = "metric_learning") -> None:
         _check_ints(self, prefix, ("epochs", "margin_shapes", "pairs_per_step", "val_pairs"), 1)
@@ -251,6 +263,14 @@ class MetricLearningConfig:
             raise _fail(f"{prefix}.lr", self.lr, "a number > 0")
         _check_choice(f"{prefix}.pairs", self.pairs, PAIRINGS)
         _check_choice(f"{prefix}.store_backing", self.store_backing, STORE_BACKINGS)
+        _check_choice(f"{prefix}.protocol", self.protocol, PROTOCOLS)
+        if self.protocol == "paper" and self.cold_refresh_every != 0:
+            raise _fail(f"{prefix}.cold_refresh_every", self.cold_refresh_every,
+                        f"0 with {prefix}.protocol='paper' (§3.2: every epoch warm-starts from "
+                        "the previous one)")
+        if self.protocol == "paper" and self.pairs != "permutation":
+            raise _fail(f"{prefix}.pairs", self.pairs,
+                        f"'permutation' with {prefix}.protocol='paper' (§4)")
 
 
 @dataclass(frozen=True)
@@ -459,6 +479,8 @@ class CellConfig:
             d["data"].pop("synthetic")
         if not self.learned:
             d.pop("metric_learning")
+        else:
+            self._protocol_keys(d["metric_learning"])
         if self.model.kind == "histogram":
             for k in ("channels", "hidden", "dropout"):
                 d["model"].pop(k)
@@ -468,3 +490,13 @@ class CellConfig:
             for k in ("bins", "C"):
                 d["model"].pop(k)
         return d
+
+    @staticmethod
+    def _protocol_keys(ml: dict) -> None:
+        """``metric_learning.protocol`` is hashed only when it is not "cold", the behaviour of
+        every run made before the setting existed (whose hashes so stay); a "paper" run scores
+        no validation pairs, so ``val_pairs`` cannot change its result."""
+        if ml["protocol"] == "cold":
+            ml.pop("protocol")
+        else:
+            ml.pop("val_pairs")

@@ -1,4 +1,4 @@
-"""Siamese metric learning of the grid metric D0 (paper §4, Eq. 3), selected on cold maps.
+"""Siamese metric learning of the grid metric D0 (paper §4, Eq. 3), under two protocols.
 
 Shape legend: S shapes, P pairs in a step, B = 2P shapes, N points, K channels, k grid side,
 M = k·k cells.
@@ -10,14 +10,31 @@ the warm-start store (:meth:`MetricAlignment.twin`); the loss is Eq. (3),
     L = ‖f0 − g0‖₂                 for y1 = y2,
     L = max(0, m − ‖f0 − g0‖₂)      for y1 ≠ y2.
 
-The first map of a shape is a cold 50-iteration solve, later ones 5 iterations warm-started from
-the previous epoch (§3.2). Warm-chain maps drift away from what a cold solve gives at the same
-D0 (measured before this module existed: a Siamese loss of 12.9 on warm maps was 35.7 on fresh
+The first map of a shape is a cold 50-iteration solve, later ones I = ``solver.n_iter_warm``
+iterations (the paper's I = 5) warm-started from the previous epoch (§3.2). Which D0 is kept
+depends on ``metric_learning.protocol``:
+
+``paper`` (§4 as written): the warm chain is never dropped, the pairs are always the
+permutation's, and the D0 kept is the one at the end of the epoch with the smallest *training*
+loss: the mean Eq. (3) loss over that epoch's pairs, as computed during the epoch on the
+warm-chain maps the optimiser saw ("we use the Siamese network with the smallest training
+error"). No validation pairs are drawn or scored. The initial D0 does NOT compete: the paper
+chooses among trained networks, and the initial grid has no training loss of its own: scoring
+it on epoch 1's pairs would cost a forward pass over every training shape and would give a
+loss at one fixed D0, not comparable to an epoch's loss over a D0 that moves step by step.
+The fixed initial grid is Table 2's "distorted grid" row, where it is compared anyway. Epoch 0
+is in the history (its losses NaN); it is returned only if no epoch has a finite loss.
+
+``cold`` (ours): warm-chain maps drift away from what a cold solve gives at the same D0
+(measured before this module existed: a Siamese loss of 12.9 on warm maps was 35.7 on fresh
 cold maps, worse than the initial D0's 32.5), and unseen test shapes always get cold maps. So
 every epoch also measures the loss of a fixed subset of training pairs on *cold* maps, and the
-D0 kept is the one with the smallest cold loss (the paper keeps "the Siamese network with the
-smallest training error"); the initial D0 competes too, as epoch 0. ``cold_refresh_every``
-optionally drops the warm store every k epochs, so the chain restarts cold.
+D0 kept is the one with the smallest cold loss; the initial D0 competes too, as epoch 0.
+``cold_refresh_every`` optionally drops the warm store every k epochs, so the chain restarts
+cold, and ``pairs=balanced`` makes about half the pairs same-class.
+
+Under both, the classifier then sees cold maps of every shape at the kept D0
+(:func:`gwcnn_repro.train.experiment.map_shapes`).
 """
 
 from __future__ import annotations
@@ -54,8 +71,9 @@ STATE_VERSION = 1
 @dataclass
 class EpochRecord:
     """One epoch's figures. ``train_loss_warm``: mean Eq. (3) loss of the epoch's pairs on the
-    warm-chain maps the optimiser saw; ``val_loss_cold`` / ``val_loss_warm``: the fixed subset
-    on fresh cold maps / on warm maps from the store, both at the end-of-epoch D0."""
+    warm-chain maps the optimiser saw (NaN at epoch 0); ``val_loss_cold`` / ``val_loss_warm``:
+    the fixed subset on fresh cold maps / on warm maps from the store, both at the end-of-epoch
+    D0 (NaN under protocol "paper", which scores no validation pairs)."""
 
     epoch: int
     train_loss_warm: float
@@ -73,12 +91,13 @@ class MetricLearningResult:
     """The selected D0 and the history.
 
     Attributes:
-        D0: (M,M) float32 the D0 with the smallest cold validation loss (epoch 0 = initial).
-        best_epoch: the epoch it comes from (0: learning did not beat the initial grid).
+        D0: (M,M) float32 the D0 kept: protocol "cold", the smallest cold validation loss
+            (epoch 0 = the initial grid); "paper", the smallest training loss (epochs >= 1).
+        best_epoch: the epoch it comes from (0: the initial grid was kept).
         margin: the margin used.
         history: one :class:`EpochRecord` per epoch; epoch 0 holds the initial D0's losses.
         config: the settings, as a dict.
-        val_pairs: (P,2) training-set indices of the validation pairs.
+        val_pairs: (P,2) training-set indices of the validation pairs (none under "paper").
     """
 
     D0: Tensor
@@ -116,6 +135,12 @@ class MetricLearningResult:
             config=state["config"],
             val_pairs=None if state["val_pairs"] is None else np.asarray(state["val_pairs"]),
         )
+
+
+def selection_loss(rec: EpochRecord, protocol: str) -> float:
+    """The figure the kept D0 minimises: the epoch's training loss under protocol "paper", its
+    cold validation loss under "cold"."""
+    return rec.train_loss_warm if protocol == "paper" else rec.val_loss_cold
 
 
 def contrastive_loss(f0: Tensor, g0: Tensor, same: Tensor, margin: float) -> Tensor:
@@ -236,7 +261,8 @@ def learn_metric(
     store_dir: str | None = None,
     hooks=None,
 ) -> MetricLearningResult:
-    """Learn D0 on the training split with the Siamese loss; return the cold-selected D0.
+    """Learn D0 on the training split with the Siamese loss; return the D0 that
+    ``cfg.protocol`` selects (see the module's docstring).
 
     Args:
         train: the training shapes (normalised features), e.g. ``ds.split("train")``.
@@ -355,7 +381,8 @@ class SiameseRun:
             self.layer = _layer(cfg, settings, D0_init, self.dev, store_dir)
         self.branch_b = self.layer.twin()  # second Siamese copy: same D0, same warm store
         self.opt = torch.optim.Adam(self.layer.metric.parameters(), lr=cfg.lr)
-        val = validation_pairs(self.labels, cfg.val_pairs, self.rng)
+        val = (validation_pairs(self.labels, cfg.val_pairs, self.rng) if cfg.protocol == "cold"
+               else np.empty((0, 2), dtype=np.int64))  # "paper" scores no validation pairs
         self.val_idx = np.unique(val)
         val_pos = {int(s): p for p, s in enumerate(self.val_idx)}
         self.val_local = np.vectorize(val_pos.__getitem__)(val) if len(val) else val
@@ -368,14 +395,17 @@ class SiameseRun:
         t_start = time.perf_counter()
         self.layer.reset_stats()
         self.history = [self._evaluate(0, math.nan, t_start, 0.0)]
-        log.info("metric learning: %d training shapes, margin %.2f, validation cold loss %.3f "
-                 "at the initial D0", len(self.train), self.margin,
-                 self.history[0].val_loss_cold)
+        log.info("metric learning (protocol %s): %d training shapes, margin %.2f%s",
+                 self.cfg.protocol, len(self.train), self.margin,
+                 "" if self.cfg.protocol == "paper" else
+                 f", validation cold loss {self.history[0].val_loss_cold:.3f} at the initial D0")
         # Epoch 0 is the initial grid itself, exactly (the layer's softplus parametrisation
         # gives it back only to rounding): a run that keeps it maps its shapes at the same D0
         # as the fixed-grid cells, so they share the Γ cache (measured before: every ModelNet
         # fold that kept the grid re-solved its 450 cold maps, 8 min, instead of reading them).
-        self.best = (self.history[0].val_loss_cold, 0,
+        # Under "paper" its loss is NaN, so any epoch with a finite training loss replaces it.
+        loss0 = selection_loss(self.history[0], self.cfg.protocol)
+        self.best = (loss0 if math.isfinite(loss0) else math.inf, 0,
                      D0_init.detach().clone().float().to(self.dev))
 
     @property
@@ -397,17 +427,25 @@ class SiameseRun:
         pick = self.rng.choice(n, size=min(self.cfg.margin_shapes, n), replace=False)
         return auto_margin(cold_images(self.layer, self.train, pick, self.dev), self.labels[pick])
 
-    def _evaluate(self, epoch: int, train_loss: float, t0: float, gw_s: float) -> EpochRecord:
+    def _validation(self, epoch: int) -> tuple[float, float]:
+        """(cold, warm) loss of the validation pairs at the current D0; NaN under "paper"."""
+        if self.cfg.protocol == "paper":
+            return math.nan, math.nan
         layer, train, dev = self.layer, self.train, self.dev
-        counts = dict(layer.stats)  # the epoch's training solves, before the evaluation's
         cold = cold_images(layer, train, self.val_idx, dev)
         warm = _warm_images(layer, train, self.val_idx, dev) if epoch > 0 else cold
         val_labels = self.labels[self.val_idx]
+        return (_pair_loss(cold, self.val_local, val_labels, self.margin),
+                _pair_loss(warm, self.val_local, val_labels, self.margin))
+
+    def _evaluate(self, epoch: int, train_loss: float, t0: float, gw_s: float) -> EpochRecord:
+        counts = dict(self.layer.stats)  # the epoch's training solves, before the evaluation's
+        val_cold, val_warm = self._validation(epoch)
         return EpochRecord(
             epoch=epoch,
             train_loss_warm=train_loss,
-            val_loss_cold=_pair_loss(cold, self.val_local, val_labels, self.margin),
-            val_loss_warm=_pair_loss(warm, self.val_local, val_labels, self.margin),
+            val_loss_cold=val_cold,
+            val_loss_warm=val_warm,
             seconds=time.perf_counter() - t0,
             gw_seconds=gw_s,
             n_cold=counts.get("cold", 0),
@@ -466,12 +504,14 @@ class SiameseRun:
         rec = self._evaluate(epoch, sum(p.losses) / len(p.pairs), t0, p.gw_s)
         self.history.append(rec)
         self._open = None
-        if rec.val_loss_cold < self.best[0]:
-            self.best = (rec.val_loss_cold, epoch, self.layer.metric().detach().clone())
-        log.info("metric learning epoch %d/%d: train loss %.3f, validation cold %.3f / warm "
-                 "%.3f, best epoch %d, %.0f s (%d cold / %d warm solves)", epoch, cfg.epochs,
-                 rec.train_loss_warm, rec.val_loss_cold, rec.val_loss_warm, self.best[1],
-                 rec.seconds, rec.n_cold, rec.n_warm)
+        score = selection_loss(rec, cfg.protocol)
+        if score < self.best[0]:  # a NaN loss never wins
+            self.best = (score, epoch, self.layer.metric().detach().clone())
+        val = ("" if cfg.protocol == "paper" else
+               f", validation cold {rec.val_loss_cold:.3f} / warm {rec.val_loss_warm:.3f}")
+        log.info("metric learning epoch %d/%d: train loss %.3f%s, best epoch %d, %.0f s (%d "
+                 "cold / %d warm solves)", epoch, cfg.epochs, rec.train_loss_warm, val,
+                 self.best[1], rec.seconds, rec.n_cold, rec.n_warm)
         return rec
 
     # -- checkpoints ------------------------------------------------------------------------
@@ -495,7 +535,8 @@ class SiameseRun:
         else:
             warm = {"kind": "full", **store.state_dict()}
         return {
-            "version": STATE_VERSION, "epochs_done": self.epochs_done,
+            "version": STATE_VERSION, "protocol": self.cfg.protocol,
+            "epochs_done": self.epochs_done,
             "metric": self.layer.metric.state_dict(), "opt": self.opt.state_dict(),
             "history": [asdict(h) for h in self.history], "margin": self.margin,
             "best": {"loss": self.best[0], "epoch": self.best[1], "D0": self.best[2].cpu()},
@@ -514,6 +555,10 @@ class SiameseRun:
         if state.get("version") != STATE_VERSION:
             raise SettingError(f"Siamese checkpoint version {state.get('version')!r}, this "
                                f"code reads {STATE_VERSION}")
+        saved = state.get("protocol", "cold")  # checkpoints made before the setting: "cold"
+        if saved != self.cfg.protocol:
+            raise SettingError(f"metric_learning.protocol={self.cfg.protocol!r}: the Siamese "
+                               f"checkpoint was made under {saved!r}")
         self.layer.metric.load_state_dict(state["metric"])
         self.opt.load_state_dict(state["opt"])
         self.history = [EpochRecord(**h) for h in state["history"]]

@@ -1,0 +1,560 @@
+"""The paper's claims, one row each, tested on the runs of one profile: ``gwcnn-report --claims``.
+
+A claim is one or more *links*. A link is a difference, ours(a) − ours(b) between two of our
+cells, or ours(a) − the paper's figure for a method we do not run (GI), and the claim puts it
+above (or below) a threshold: 0 for "a > b", −COMPETITIVE_MAP for "competitive",
+(ABOUT_FACTOR − 1) × the paper's time for "takes about". Its 95 % interval:
+
+- paired t (``compare.paired_difference``): the two cells' runs share at least MIN_PAIRS
+  (seed, fold) keys: same seed, same split draw (SHREC'11 split 10 draws it from the seed) and
+  the same ModelNet fold; the interval is over the per-key differences;
+- one-sample t, against a paper figure: over our runs, with the figure as every run's partner;
+- percentile bootstrap: the cells have MIN_RUNS runs or more each but share fewer than
+  MIN_PAIRS keys, so nothing pairs them: BOOTSTRAP_RESAMPLES resamples of each cell's runs,
+  seed BOOTSTRAP_SEED, the 2.5 and 97.5 percentiles of the difference of the means. With so few
+  runs a t-interval assumes normal differences, the bootstrap assumes nothing but is narrow
+  (with 2-3 runs it is about the range of the values); neither is exact, the method is named;
+- none below MIN_RUNS runs (or pairs).
+
+The verdict of a link: "reproduced" when the interval lies entirely on the claimed side of the
+threshold, "not reproduced" when entirely on the other side, "inconclusive" when it holds the
+threshold or there is no interval. A chained claim (a > b > c, or several rows) is reproduced
+when every link is, not reproduced when any link is not, and inconclusive otherwise.
+
+Runs: the FINISHED cell runs of one profile (``--profile``, or that of the cell run that ended
+last), each on its cell's data (``data.name`` shrec / modelnet10 / modelnet40 and the real
+``data.dataset``; the smoke profile's synthetic stand-ins under ``profile=smoke`` only); per
+cell the settings whose latest run ended last, one run per (seed, fold), as the tables.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gwcnn_repro.report.compare import paired_difference
+from gwcnn_repro.report.paper import ROWS, TITLES
+
+REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE = "reproduced", "not reproduced", "inconclusive"
+#: Shared (seed, fold) keys needed to pair two cells' runs (a t-interval needs 2 differences).
+MIN_PAIRS = 2
+#: Runs (or pairs) needed for any interval: one run has no spread.
+MIN_RUNS = 2
+#: The unpaired percentile bootstrap: resamples and their fixed seed (the report regenerates
+#: to the same digits).
+BOOTSTRAP_RESAMPLES = 10_000
+BOOTSTRAP_SEED = 0
+#: "Competitive retrieval" (claim 5): our mAP at most this far (0.05 = 5 points) below GI's.
+COMPETITIVE_MAP = 0.05
+#: "Takes about T" (claim 6): our time at most this multiple of the paper's (faster counts).
+ABOUT_FACTOR = 2.0
+
+
+@dataclass(frozen=True)
+class Measure:
+    """A logged metric, shown as ``scale`` × its value in ``unit`` with format ``fmt``."""
+
+    name: str
+    metric: str
+    scale: float = 1.0
+    unit: str = ""
+    fmt: str = ".2f"
+
+    def show(self, v: float | None, sign: bool = False) -> str:
+        if v is None or not math.isfinite(v):
+            return "–"
+        return format(v, ("+" if sign else "") + self.fmt)
+
+
+ACC = Measure("accuracy, %", "test_accuracy", 100.0, "%", ".1f")
+MAP = Measure("mAP", "test_map", 1.0, "", ".3f")
+
+
+@dataclass(frozen=True)
+class Link:
+    """One comparison: a − b (b: our cells, or None for the paper's figure ``paper_b``),
+    claimed above ``threshold`` (side +1) or below it (side −1)."""
+
+    text: str
+    measure: Measure
+    a: tuple[str, ...]
+    b: tuple[str, ...] | None
+    paper_a: float | None
+    paper_b: float | None
+    threshold: float = 0.0
+    side: int = 1
+    #: the profile whose settings the paper's figure is for (None: any): a time at other
+    #: points or epochs tests nothing, so elsewhere the link has no interval
+    profile: str | None = None
+
+    @property
+    def claimed(self) -> str:
+        t = "0" if self.threshold == 0 else self.measure.show(self.threshold, True)
+        return f"{'>' if self.side > 0 else '<'} {t}"
+
+
+@dataclass(frozen=True)
+class Claim:
+    number: str
+    text: str
+    links: tuple[Link, ...]
+
+
+def _paper(cell: str, table: int, what: int, method: str | None = None) -> float | None:
+    """The paper's accuracy (what=0) or mAP (1) of our cell's row, or of a baseline method."""
+    for r in ROWS:
+        if r.cell == cell and r.table == table:
+            return (r.baselines[method] if method else r.gwcnn)[what]
+    raise KeyError((cell, table))
+
+
+def _order(measure: Measure, table: int, cells: list[tuple[str, str]]) -> tuple[Link, ...]:
+    """The chain cells[0] > cells[1] > ... of one table: one link per neighbour pair."""
+    i = 0 if measure is ACC else 1
+    return tuple(Link(f"{na} − {nb}", measure, (a,), (b,), _paper(a, table, i),
+                      _paper(b, table, i)) for (a, na), (b, nb)
+                 in zip(cells[:-1], cells[1:], strict=True))
+
+
+#: SHREC'11 GWCNN cells whose per-shape GW timings are pooled; the paper-protocol cells
+#: that train as the paper timed it (100 Siamese, 200 classifier epochs at profile paper).
+SHREC_GWCNN = ("split16_learned", "split10_learned_paper", "split10_learned", "split10_distorted",
+               "split10_euclidean", "split10_gc_cf", "split10_gc")
+SHREC_PAPER = ("split16_learned", "split10_learned_paper")
+
+
+def _timing(text: str, measure: Measure, cells: tuple[str, ...], paper: float) -> Link:
+    return Link(text, measure, cells, None, None, paper, (ABOUT_FACTOR - 1) * paper, side=-1,
+                profile="paper")
+
+
+def paper_claims() -> tuple[Claim, ...]:
+    """The claims of the paper (§5, Tables 1-4 and the timing paragraph)."""
+    ours16 = [_paper("split16_learned", 1, i) for i in (0, 1)]
+    gi16 = [_paper("split16_learned", 1, i, "GI") for i in (0, 1)]
+    hours = Measure("h (siamese_total_s)", "siamese_total_s", 1 / 3600, "h", ".1f")
+    minutes = Measure("min (classifier_total_s)", "classifier_total_s", 1 / 60, "min", ".1f")
+    return (
+        Claim("1", "Table 2: learned > distorted > D4-augmented grid (split 10, accuracy; "
+              "learned under the paper's protocol)", _order(ACC, 2, [
+                  ("split10_learned_paper", "learned (paper's protocol)"),
+                  ("split10_distorted", "distorted"), ("split10_augmented", "D4-augmented")])),
+        Claim("1b", "Table 2: the same, learned under our protocol", _order(ACC, 2, [
+            ("split10_learned", "learned (our protocol)"), ("split10_distorted", "distorted"),
+            ("split10_augmented", "D4-augmented")])),
+        Claim("2", "Table 3: geodesic > Euclidean distances (GC+CF+WKS, accuracy)", _order(
+            ACC, 3, [("split10_learned", "geodesic"), ("split10_euclidean", "Euclidean")])),
+        Claim("3", "Table 3: GC+CF+WKS > GC+CF > GC (geodesic, accuracy)", _order(ACC, 3, [
+            ("split10_learned", "GC+CF+WKS"), ("split10_gc_cf", "GC+CF"),
+            ("split10_gc", "GC")])),
+        Claim("4", "Table 1: GWCNN ≥ GI on SHREC'11 split 16 (GI: the paper's figures)", (
+            Link("GWCNN − GI, accuracy", ACC, ("split16_learned",), None, ours16[0], gi16[0]),
+            Link("GWCNN − GI, mAP", MAP, ("split16_learned",), None, ours16[1], gi16[1]))),
+        Claim("5", f"Table 4: ModelNet retrieval competitive with GI (mAP at most "
+              f"{COMPETITIVE_MAP:g} below GI's)", tuple(
+                  Link(f"GWCNN − GI, mAP, {c}", MAP, (c,), None, _paper(c, 4, 1),
+                       _paper(c, 4, 1, "GI"), -COMPETITIVE_MAP) for c in ("modelnet10",
+                                                                          "modelnet40"))),
+        Claim("6", f"§5 timing: each figure at most {ABOUT_FACTOR:g} × the paper's (its 2017 "
+              "GPU; ours: the runs' device)", (
+                  _timing("initial Γ, 50 iterations", _per_shape("gw_initial_s"), SHREC_GWCNN,
+                          1.0),
+                  _timing("warm Γ, 5 iterations", _per_shape("gw_step_s"), SHREC_GWCNN, 0.2),
+                  _timing("gradient w.r.t. D0", _per_shape("gw_grad_s"), SHREC_GWCNN, 1.0),
+                  _timing("Siamese stage, SHREC'11", hours, SHREC_PAPER, 12.0),
+                  _timing("classifier, SHREC'11", minutes, SHREC_PAPER, 6.0),
+                  _timing("Siamese stage, ModelNet40", hours, ("modelnet40",), 25.0),
+                  _timing("classifier, ModelNet40", minutes, ("modelnet40",), 20.0))),
+    )
+
+
+def _per_shape(metric: str) -> Measure:
+    return Measure(f"s per shape ({metric})", metric, 1.0, "s", ".2f")
+
+
+# --- the runs -----------------------------------------------------------------------------------
+
+
+@dataclass
+class Run:
+    """One FINISHED cell run, as the claims read it."""
+
+    cell: str
+    seed: int
+    fold: int  # -1 without folds
+    metrics: dict[str, float]
+    params: dict[str, str]
+    tags: dict[str, str]
+    start_ms: int
+    end_ms: int
+
+    @property
+    def wall_s(self) -> float:
+        return max(0, self.end_ms - self.start_ms) / 1000
+
+
+def cell_data(cell: str, profile: str) -> tuple[str, str]:
+    """(data.name, data.dataset) a cell's claim runs must have."""
+    name = cell if cell.startswith("modelnet") else "shrec"
+    if profile == "smoke":
+        return name, "synthetic"
+    return name, "modelnet" if name.startswith("modelnet") else "shrec"
+
+
+def select_runs(runs: Iterable[Run], profile: str) -> dict[str, list[Run]]:
+    """Cell -> its runs of ``profile`` on its data: the settings whose latest run ended last,
+    the latest run per (seed, fold)."""
+    groups: dict[tuple[str, str], dict[tuple[int, int], Run]] = {}
+    for r in runs:
+        want = cell_data(r.cell, profile)
+        if r.tags.get("profile") != profile or (
+                r.params.get("data.name"), r.params.get("data.dataset")) != want:
+            continue
+        if "test_accuracy" not in r.metrics:
+            continue
+        g = groups.setdefault((r.cell, r.tags.get("settings_hash", "")), {})
+        key = (r.seed, r.fold)
+        if key not in g or r.end_ms > g[key].end_ms:
+            g[key] = r
+    out: dict[str, list[Run]] = {}
+    for (cell, _), g in groups.items():
+        chosen = [g[k] for k in sorted(g)]
+        if cell not in out or max(r.end_ms for r in chosen) > max(r.end_ms for r in out[cell]):
+            out[cell] = chosen
+    return out
+
+
+def read_runs(uri: str, experiment: str = "gwcnn") -> list[Run]:
+    """Every FINISHED cell run of the store's experiment."""
+    from mlflow import MlflowClient
+
+    from gwcnn_repro.tracking.runs import KIND_CELL, search_all
+
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        return []
+    flt = f"tags.kind = '{KIND_CELL}' and attributes.status = 'FINISHED'"
+    return [Run(cell=r.data.tags.get("cell", "?"), seed=int(r.data.tags.get("seed", -1)),
+                fold=int(r.data.tags.get("fold", -1)), metrics=dict(r.data.metrics),
+                params=dict(r.data.params), tags=dict(r.data.tags),
+                start_ms=r.info.start_time or 0, end_ms=r.info.end_time or 0)
+            for r in search_all(client, exp.experiment_id, flt)]
+
+
+def latest_profile(runs: list[Run]) -> str | None:
+    """The profile of the cell run that ended last."""
+    return max(runs, key=lambda r: r.end_ms).tags.get("profile") if runs else None
+
+
+# --- intervals and verdicts ---------------------------------------------------------------------
+
+
+def bootstrap_difference(a: list[float], b: list[float], resamples: int = BOOTSTRAP_RESAMPLES,
+                         seed: int = BOOTSTRAP_SEED) -> tuple[float, float, float]:
+    """mean(a) − mean(b) and its 95 % percentile-bootstrap interval, each sample resampled
+    on its own (unpaired)."""
+    rng = np.random.default_rng(seed)
+    x, y = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    mx = x[rng.integers(len(x), size=(resamples, len(x)))].mean(1)  # (resamples,)
+    my = y[rng.integers(len(y), size=(resamples, len(y)))].mean(1)
+    lo, hi = np.percentile(mx - my, [2.5, 97.5])
+    return float(x.mean() - y.mean()), float(lo), float(hi)
+
+
+def verdict(lo: float, hi: float, threshold: float, side: int, n: int) -> str:
+    """The rule of the module's docstring for one link."""
+    if n < MIN_RUNS or not (math.isfinite(lo) and math.isfinite(hi)):
+        return INCONCLUSIVE
+    above, below = lo > threshold, hi < threshold
+    if side < 0:
+        above, below = below, above
+    return REPRODUCED if above else NOT_REPRODUCED if below else INCONCLUSIVE
+
+
+def combine(verdicts: Iterable[str]) -> str:
+    """A chained claim: every link reproduced, or any not reproduced, else inconclusive."""
+    vs = list(verdicts)
+    if vs and all(v == REPRODUCED for v in vs):
+        return REPRODUCED
+    return NOT_REPRODUCED if NOT_REPRODUCED in vs else INCONCLUSIVE
+
+
+@dataclass
+class LinkResult:
+    """A link on our runs: our means (display units), the difference and its interval."""
+
+    link: Link
+    ours_a: float | None
+    ours_b: float | None
+    diff: float
+    lo: float
+    hi: float
+    n: int
+    n_a: int
+    n_b: int
+    method: str
+    runs: list[Run] = field(default_factory=list)
+
+    @property
+    def verdict(self) -> str:
+        return verdict(self.lo, self.hi, self.link.threshold, self.link.side, self.n)
+
+
+def _values(runs: dict[str, list[Run]], cells: tuple[str, ...], m: Measure
+            ) -> dict[tuple, float]:
+    """Key -> the scaled metric: (seed, fold) for one cell, (cell, seed, fold) pooled."""
+    out = {}
+    for c in cells:
+        for r in runs.get(c, []):
+            v = r.metrics.get(m.metric)
+            if v is not None and math.isfinite(v):
+                key = (r.seed, r.fold) if len(cells) == 1 else (c, r.seed, r.fold)
+                out[key] = m.scale * v
+    return out
+
+
+def _mean(v: dict) -> float | None:
+    return sum(v.values()) / len(v) if v else None
+
+
+def evaluate_link(link: Link, runs: dict[str, list[Run]], profile: str | None = None
+                  ) -> LinkResult:
+    """Our means, the difference a − b and its 95 % interval (module docstring), for the runs
+    of ``profile``."""
+    a = _values(runs, link.a, link.measure)
+    used = [r for c in link.a + (link.b or ()) for r in runs.get(c, [])]
+    if link.profile is not None and profile != link.profile:
+        d = _mean(a) - link.paper_b if a and link.b is None else math.nan
+        return LinkResult(link, _mean(a), link.paper_b, d, math.nan, math.nan, 0, len(a), 0,
+                          f"– (profile {link.profile} only)", used)
+    if link.b is None:
+        d, half, n = paired_difference({k: link.paper_b for k in a}, a)
+        method = "one-sample t" if n >= MIN_RUNS else "–"
+        return LinkResult(link, _mean(a), link.paper_b, d, d - half, d + half, n, len(a), 0,
+                          method, used)
+    b = _values(runs, link.b, link.measure)
+    ma, mb = _mean(a), _mean(b)
+    if len(set(a) & set(b)) >= MIN_PAIRS:
+        d, half, n = paired_difference(b, a)  # mean over the shared keys of a − b
+        lo, hi, method = d - half, d + half, "paired t"
+    elif len(a) >= MIN_RUNS and len(b) >= MIN_RUNS:
+        d, lo, hi = bootstrap_difference(list(a.values()), list(b.values()))
+        n, method = min(len(a), len(b)), "bootstrap (unpaired)"
+    else:
+        d = ma - mb if ma is not None and mb is not None else math.nan
+        lo = hi = math.nan
+        n, method = min(len(a), len(b)), "–"
+    return LinkResult(link, ma, mb, d, lo, hi, n, len(a), len(b), method, used)
+
+
+# --- compute ------------------------------------------------------------------------------------
+
+#: What the paper says its training cost (§5 Timing; one 2017 GPU), per table.
+PAPER_COMPUTE = {
+    1: "12 h Siamese (100 epochs) + 6 min classifier per SHREC'11 network; no total given",
+    2: "as Table 1 (per learned network); the fixed grids: the classifier only",
+    3: "as Table 1, per row",
+    4: "ModelNet40: 25 h Siamese + 20 min classifier; ModelNet10: not given",
+}
+
+
+@dataclass
+class Compute:
+    """The compute of a table's runs: wall hours (end − start, summed), core-hours (measured
+    ``cpu_s`` where logged, else wall × ``resources.torch_threads``), the largest peak RSS."""
+
+    label: str
+    runs: int = 0
+    wall_h: float = 0.0
+    core_h: float = 0.0
+    measured: int = 0
+    peak_gib: float | None = None
+    paper: str = ""
+
+    def add(self, r: Run) -> None:
+        self.runs += 1
+        self.wall_h += r.wall_s / 3600
+        if "cpu_s" in r.metrics:
+            self.core_h += r.metrics["cpu_s"] / 3600
+            self.measured += 1
+        else:
+            threads = r.params.get("resources.torch_threads", "1")
+            self.core_h += r.wall_s / 3600 * (int(threads) if threads.isdigit() else 1)
+        if "peak_rss_mb" in r.metrics:
+            gib = r.metrics["peak_rss_mb"] / 1024
+            self.peak_gib = gib if self.peak_gib is None else max(self.peak_gib, gib)
+
+
+def compute_used(runs: dict[str, list[Run]]) -> list[Compute]:
+    """Per table (a shared cell's runs count in each of its tables), then all distinct runs."""
+    out = []
+    for t in sorted(TITLES):
+        c = Compute(f"Table {t}", paper=PAPER_COMPUTE[t])
+        for cell in dict.fromkeys(r.cell for r in ROWS if r.table == t):
+            for r in runs.get(cell, []):
+                c.add(r)
+        out.append(c)
+    total = Compute("all tables (each run once)")
+    for rs in runs.values():
+        for r in rs:
+            total.add(r)
+    return [*out, total]
+
+
+# --- the report ---------------------------------------------------------------------------------
+
+
+def _rules() -> list[str]:
+    return [
+        "## How to read it", "",
+        "- Each claim is one or more links: a difference *a − b* between two of our cells, or "
+        "between one of our cells and the paper's figure for a method we do not run (GI), or a "
+        "time of ours against the paper's. The claim puts the difference above (or below) a "
+        "threshold: 0 for *a > b* and *a ≥ b*; "
+        f"−{COMPETITIVE_MAP:g} for \"competitive\" (our mAP at most {COMPETITIVE_MAP:g}, "
+        f"i.e. {100 * COMPETITIVE_MAP:g} points, below GI's); (ABOUT_FACTOR − 1) × the paper's "
+        f"time for \"takes about\" (ours at most {ABOUT_FACTOR:g} × the paper's; faster "
+        "counts).",
+        "- 95 % interval of the difference, over seeds or folds: **paired t** where the two "
+        f"cells' runs share at least {MIN_PAIRS} (seed, fold) keys (same seed: same split-10 "
+        "draw; same ModelNet fold), over the per-key differences; **one-sample t** against a "
+        "paper figure, over our runs; **percentile bootstrap** (unpaired, "
+        f"{BOOTSTRAP_RESAMPLES} resamples, seed {BOOTSTRAP_SEED}) where both cells have "
+        f"{MIN_RUNS}+ runs but too few shared keys to pair them; none below {MIN_RUNS} runs. "
+        "With 2-5 runs every interval leans on its assumptions (t: normal differences; the "
+        "bootstrap: about the range of the runs), so the method is named in each row.",
+        "- Verdict of a link: **reproduced** when the interval lies entirely on the claimed "
+        "side of the threshold; **not reproduced** when entirely on the other side; "
+        f"**inconclusive** when it holds the threshold, or with fewer than {MIN_RUNS} runs. "
+        "A claim of several links (a > b > c): reproduced when every link is, not reproduced "
+        "when any link is not, else inconclusive.",
+        "- Accuracy in % points, mAP in [0, 1], times in the units shown. Paper: the paper's "
+        "own figures; ours: the mean over our runs. The times (claim 6) are tested at profile "
+        "`paper` only (the paper's points, epochs and set sizes); elsewhere they are shown "
+        "without a verdict.", ""]
+
+
+def _paper_col(r: LinkResult) -> str:
+    lk, m = r.link, r.link.measure
+    if lk.paper_a is None or lk.paper_b is None:
+        return m.show(lk.paper_b)
+    diff = lk.paper_a - lk.paper_b
+    return f"{m.show(lk.paper_a)} − {m.show(lk.paper_b)} = {m.show(diff, True)}"
+
+
+def _ours_col(r: LinkResult) -> str:
+    m = r.link.measure
+    if r.link.b is None:
+        return m.show(r.ours_a)
+    return f"{m.show(r.ours_a)} − {m.show(r.ours_b)}"
+
+
+def _runs_col(r: LinkResult) -> str:
+    if r.method == "paired t":
+        return f"{r.n} pairs ({r.n_a} + {r.n_b} runs)"
+    if r.link.b is None:
+        return f"{r.n_a} run" + ("" if r.n_a == 1 else "s")
+    return f"{r.n_a} + {r.n_b} runs"
+
+
+def _link_row(number: str, r: LinkResult) -> str:
+    m = r.link.measure
+    interval = (f"({m.show(r.lo, True)}, {m.show(r.hi, True)})" if math.isfinite(r.lo)
+                and math.isfinite(r.hi) else "–")
+    return (f"| {number} | {r.link.text} | {m.name} | {_paper_col(r)} | {_ours_col(r)} | "
+            f"{m.show(r.diff, True)} | {interval} | {r.link.claimed} | {r.method} | "
+            f"{_runs_col(r)} | {r.verdict} |")
+
+
+def _claims_tables(results: list[tuple[Claim, list[LinkResult]]]) -> list[str]:
+    lines = ["## Claims", "", "| # | claim | verdict | its links |", "|---|---|---|---|"]
+    for claim, rs in results:
+        links = ", ".join(r.verdict for r in rs)
+        lines.append(f"| {claim.number} | {claim.text} | **{combine(r.verdict for r in rs)}** "
+                     f"| {links} |")
+    lines += ["", "## Links", "",
+              "| # | link (a − b) | measure | paper | ours | Δ ours | 95 % interval | claimed "
+              "| interval by | runs | verdict |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for claim, rs in results:
+        lines += [_link_row(claim.number, r) for r in rs]
+    timing = [run for claim, rs in results if claim.number == "6" for r in rs for run in r.runs]
+    if timing:
+        def seen(key: str) -> str:
+            return ", ".join(sorted({r.params.get(key, "?") for r in timing}))
+        lines += ["", f"Claim 6's runs: device {seen('resources.device')}, "
+                  f"{seen('data.n_points')} points per shape (the paper: about 1000), torch "
+                  f"threads {seen('resources.torch_threads')}; the paper's figures are on one "
+                  "2017 GPU (Torch, cuDNN, MAGMA)."]
+    return lines + [""]
+
+
+def _compute_table(runs: dict[str, list[Run]]) -> list[str]:
+    lines = ["## Compute used", "",
+             "Wall time: each run's end − start, summed (a resumed run's includes the time it "
+             "lay stopped). Core-hours: the CPU seconds a run logged (`cpu_s`: user + system "
+             "time of the job's process and its ended children), else its wall time × "
+             "`resources.torch_threads` (the cores it was given). Peak RSS: the largest "
+             "`peak_rss_mb` of the table's runs. A cell in two tables counts in both.", "",
+             "| | runs | wall time, h | core-hours | (measured / all) | peak RSS, GiB | "
+             "the paper (one GPU) |", "|---|---|---|---|---|---|---|"]
+    for c in compute_used(runs):
+        peak = "–" if c.peak_gib is None else f"{c.peak_gib:.2f}"
+        lines.append(f"| {c.label} | {c.runs} | {c.wall_h:.2f} | {c.core_h:.2f} | "
+                     f"{c.measured} / {c.runs} | {peak} | {c.paper or '–'} |")
+    return lines + [""]
+
+
+def _made_by(runs: dict[str, list[Run]]) -> list[str]:
+    lines = ["## The runs", ""]
+    if not runs:
+        lines.append("- no FINISHED cell run of this profile on the claims' data in the store")
+    for cell in sorted(runs):
+        rs = runs[cell]
+        folds = sorted({r.fold for r in rs if r.fold >= 0})
+        commits = sorted({r.tags.get("git_commit", "?") for r in rs})
+        protocol = sorted({r.params.get("metric_learning.protocol", "cold") for r in rs
+                           if r.params.get("grid.kind") == "learned"})
+        commands = sorted({r.tags["command"] for r in rs if r.tags.get("command")})
+        lines.append(f"- `{cell}`: {len(rs)} run{'s' if len(rs) > 1 else ''}, seeds "
+                     f"{sorted({r.seed for r in rs})}" + (f", folds {folds}" if folds else "")
+                     + (f", protocol {', '.join(protocol)}" if protocol else "")
+                     + f", settings hash `{rs[0].tags.get('settings_hash', '?')}`, commit "
+                     + ", ".join(f"`{c}`" for c in commits))
+        lines += [f"  - command: `{c}`" for c in commands]
+    return lines + [""]
+
+
+def render_claims(claims: Iterable[Claim], runs: dict[str, list[Run]], profile: str | None,
+                  provenance: str = "", store: str = "") -> str:
+    """The claims report (Markdown) of ``runs`` (those of one profile, :func:`select_runs`)."""
+    lines = ["# The paper's claims, tested on our runs", ""]
+    if profile == "smoke":
+        lines += ["> Profile `smoke`: synthetic shapes, tiny settings. These verdicts show that "
+                  "the report runs; they say nothing about the paper's claims.", ""]
+    n = sum(len(rs) for rs in runs.values())
+    lines += [f"- runs: the FINISHED cell runs of profile `{profile}` only ({n} runs of "
+              f"{len(runs)} cells), each on its cell's data; store {store}",
+              provenance.rstrip(), "", *_rules()]
+    results = [(c, [evaluate_link(lk, runs, profile) for lk in c.links]) for c in claims]
+    lines += _claims_tables(results) + _compute_table(runs) + _made_by(runs)
+    return "\n".join(line for line in lines if line is not None) + "\n"
+
+
+def write_claims(uri: str, out, experiment: str = "gwcnn", profile: str | None = None,
+                 provenance: str = ""):
+    """Write the claims report of the store's runs of ``profile`` (default: the profile of
+    the cell run that ended last) to the file ``out``; returns its path."""
+    from pathlib import Path
+
+    all_runs = read_runs(uri, experiment)
+    profile = profile or latest_profile(all_runs)
+    runs = select_runs(all_runs, profile) if profile else {}
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(render_claims(paper_claims(), runs, profile, provenance,
+                                 f"`{uri}`, experiment `{experiment}`"))
+    return out

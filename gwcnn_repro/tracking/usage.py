@@ -1,0 +1,57 @@
+"""What one cell cost the machine, logged with its result (metrics at step 0):
+
+    cpu_s        user + system CPU seconds of the job's process, and of its children that ended
+                 and were waited for, during the cell: core-seconds, whatever the threads
+    peak_rss_mb  the peak resident set of the process during the cell (Linux: its high-water
+                 mark, reset when the cell starts through /proc/self/clear_refs, so a launcher
+                 process that runs several cells reports each one's own), or the largest ended
+                 child's if larger (since the process started)
+
+Elsewhere than Linux the peak is the process's since it started (``ru_maxrss``). A resumed run
+logs its last attempt's figures. ``gwcnn-report --claims`` sums them per table.
+"""
+
+from __future__ import annotations
+
+import resource
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+
+def _cpu_s() -> float:
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def _reset_peak() -> bool:
+    """Reset the process's peak RSS (Linux >= 4.0: "5" to clear_refs); False where it cannot."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+        return True
+    except OSError:
+        return False
+
+
+def _peak_rss_mb() -> float:
+    # ru_maxrss: KiB on Linux (which also resets it with clear_refs), bytes on macOS
+    unit = 1.0 if sys.platform == "darwin" else 1024.0
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return max(own, kids) * unit / 2**20
+
+
+@dataclass
+class UsageMeter:
+    """Started before a cell; :meth:`metrics` after it gives ``cpu_s`` and ``peak_rss_mb``."""
+
+    cpu0: float
+
+    @classmethod
+    def start(cls) -> UsageMeter:
+        _reset_peak()
+        return cls(_cpu_s())
+
+    def metrics(self) -> dict[str, float]:
+        return {"cpu_s": _cpu_s() - self.cpu0, "peak_rss_mb": _peak_rss_mb()}

@@ -1,0 +1,243 @@
+"""The claims report (issue 18): intervals and verdicts against hand computations, the chained
+claims' combination, the runs it reads (one profile, the claims' data), the compute per table,
+and ``gwcnn-report --claims`` on a small synthetic MLflow store."""
+
+from __future__ import annotations
+
+import itertools
+import math
+import sys
+
+import pytest
+
+from gwcnn_repro.report import claims as cl
+from gwcnn_repro.report.compare import T975
+
+HOUR_MS = 3_600_000
+_clock = itertools.count(1)
+
+
+def _run(client, exp, cell: str, seed: int, acc: float, mp: float = 0.8, *,
+         profile: str = "paper", fold: int | None = None, data: tuple[str, str] | None = None,
+         metrics: dict | None = None, hours: float = 1.0) -> None:
+    """A FINISHED cell run; ``hours`` of wall time, ending after every run made before it."""
+    end = next(_clock) * 100 * HOUR_MS
+    name, dataset = data or cl.cell_data(cell, profile)
+    tags = {"kind": "cell", "cell": cell, "seed": str(seed), "profile": profile,
+            "settings_hash": f"h-{cell}-{profile}-{name}", "git_commit": "abc123"}
+    if fold is not None:
+        tags["fold"] = str(fold)
+    rid = client.create_run(exp, start_time=int(end - hours * HOUR_MS), tags=tags).info.run_id
+    for k, v in {"data.name": name, "data.dataset": dataset, "resources.device": "cpu",
+                 "data.n_points": "1000", "resources.torch_threads": "2"}.items():
+        client.log_param(rid, k, v)
+    for k, v in {"test_accuracy": acc, "test_map": mp, **(metrics or {})}.items():
+        client.log_metric(rid, k, v)
+    client.set_terminated(rid, "FINISHED", end_time=end)
+
+
+ACC = {  # per seed 0, 1, 2
+    "split10_learned_paper": [0.91, 0.92, 0.93],
+    "split10_distorted": [0.90, 0.90, 0.90],
+    "split10_augmented": [0.84, 0.84, 0.83],
+    "split10_learned": [0.85, 0.86, 0.87],
+    "split10_euclidean": [0.90, 0.92, 0.94],
+    "split10_gc_cf": [0.80, 0.80, 0.80],
+    "split10_gc": [0.85, 0.85, 0.86],
+}
+GW_INITIAL = [1.5, 1.6, 1.7]  # s per shape, the distorted cell's runs
+MN10_MAP = [0.72, 0.73, 0.74, 0.75, 0.76]  # per fold
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    from mlflow import MlflowClient
+
+    from gwcnn_repro.tracking import ensure_store
+
+    uri = f"sqlite:///{tmp_path_factory.mktemp('claims')}/m.db"
+    exp = ensure_store(uri, "gwcnn")
+    client = MlflowClient(tracking_uri=uri)
+    for seed in range(3):  # another profile, made first: never read by a paper report
+        _run(client, exp, "split10_distorted", seed, 0.10, profile="fast")
+    for cell, accs in ACC.items():
+        for seed, acc in enumerate(accs):
+            m = {"cpu_s": 7200.0, "peak_rss_mb": 1024.0 * (1 + seed)}
+            if cell == "split10_distorted":
+                m["gw_initial_s"] = GW_INITIAL[seed]
+            _run(client, exp, cell, seed, acc, metrics=m)
+    _run(client, exp, "split16_learned", 0, 0.97, 0.93)  # one run: no interval
+    for fold, mp in enumerate(MN10_MAP):
+        _run(client, exp, "modelnet10", 0, 0.8, mp, fold=fold, hours=2.0)
+    # another dataset under a paper cell's name, ending last: never read either
+    _run(client, exp, "split10_distorted", 0, 0.10, data=("folder:/x", "folder"))
+    return uri
+
+
+@pytest.fixture(scope="module")
+def results(store):
+    runs = cl.select_runs(cl.read_runs(store), "paper")
+    return runs, {c.number: [cl.evaluate_link(lk, runs, "paper") for lk in c.links]
+                  for c in cl.paper_claims()}
+
+
+def _t_interval(diffs: list[float]) -> tuple[float, float]:
+    n = len(diffs)
+    m = sum(diffs) / n
+    sd = math.sqrt(sum((d - m) ** 2 for d in diffs) / (n - 1))
+    half = T975[n - 1] * sd / math.sqrt(n)
+    return m - half, m + half
+
+
+def test_the_hand_computed_paired_case_is_inconclusive(results):
+    """Differences 1, 2, 3 points: mean 2, sd 1, t(0.975, 2) = 4.303, half-width
+    4.303 / sqrt(3) = 2.484, interval (-0.48, 4.48): it holds 0."""
+    r = results[1]["1"][0]
+    assert r.link.text == "learned (paper's protocol) − distorted" and r.method == "paired t"
+    assert (r.n, r.n_a, r.n_b) == (3, 3, 3)
+    assert r.diff == pytest.approx(2.0)
+    assert (r.lo, r.hi) == pytest.approx((2 - 4.303 / math.sqrt(3), 2 + 4.303 / math.sqrt(3)))
+    assert r.lo == pytest.approx(-0.484, abs=1e-3) and r.hi == pytest.approx(4.484, abs=1e-3)
+    assert r.verdict == cl.INCONCLUSIVE
+    assert r.ours_a == pytest.approx(92.0) and r.ours_b == pytest.approx(90.0)
+
+
+def test_reproduced_and_not_reproduced_links_and_their_chains(results):
+    _, res = results
+    aug = res["1"][1]  # distorted − augmented: 6, 6, 7 points
+    assert (aug.lo, aug.hi) == pytest.approx(_t_interval([6, 6, 7]))
+    assert aug.lo > 0 and aug.verdict == cl.REPRODUCED
+    geo = res["2"][0]  # geodesic − Euclidean: -5, -6, -7: entirely below 0
+    assert (geo.lo, geo.hi) == pytest.approx((-6 - 4.303 / math.sqrt(3), -6 + 4.303 / math.sqrt(3)))
+    assert geo.hi < 0 and geo.verdict == cl.NOT_REPRODUCED
+    wks, cf = res["3"]  # 5, 6, 7 then -5, -5, -6
+    assert (wks.verdict, cf.verdict) == (cl.REPRODUCED, cl.NOT_REPRODUCED)
+    verdicts = {n: cl.combine(r.verdict for r in rs) for n, rs in res.items()}
+    assert verdicts["1"] == cl.INCONCLUSIVE  # inconclusive + reproduced
+    assert verdicts["1b"] == cl.NOT_REPRODUCED  # ours − distorted: -5, -4, -3
+    assert verdicts["2"] == verdicts["3"] == cl.NOT_REPRODUCED  # one link not: the chain not
+
+
+def test_one_sample_links_against_the_papers_figures(results):
+    _, res = results
+    acc16, map16 = res["4"]  # one run of split16_learned: no interval
+    assert (acc16.n, acc16.method, acc16.verdict) == (1, "–", cl.INCONCLUSIVE)
+    assert cl._runs_col(acc16) == "1 run"
+    assert acc16.diff == pytest.approx(97.0 - 96.6) and map16.diff == pytest.approx(0.93 - 0.72)
+    mn10, mn40 = res["5"]  # ModelNet10 folds against GI's 0.75, claimed above -0.05
+    assert mn10.method == "one-sample t" and mn10.n == 5
+    assert (mn10.lo, mn10.hi) == pytest.approx(_t_interval([m - 0.75 for m in MN10_MAP]))
+    assert mn10.lo > -cl.COMPETITIVE_MAP and mn10.verdict == cl.REPRODUCED
+    assert (mn40.n_a, mn40.verdict) == (0, cl.INCONCLUSIVE)  # not run
+    assert cl.combine(r.verdict for r in res["5"]) == cl.INCONCLUSIVE
+
+
+def test_timings_are_tested_against_about_the_papers_at_profile_paper_only(results):
+    runs, res = results
+    initial = res["6"][0]  # 1.5, 1.6, 1.7 s against "about 1 s": below 2 x 1 s
+    assert initial.link.threshold == pytest.approx((cl.ABOUT_FACTOR - 1) * 1.0)
+    assert (initial.lo, initial.hi) == pytest.approx(_t_interval([0.5, 0.6, 0.7]))
+    assert initial.verdict == cl.REPRODUCED
+    assert all(r.verdict == cl.INCONCLUSIVE for r in res["6"][1:])  # not logged
+    fast = cl.evaluate_link(initial.link, runs, "fast")
+    assert fast.verdict == cl.INCONCLUSIVE and "profile paper only" in fast.method
+
+
+def test_only_the_profiles_runs_on_the_claims_data_are_read(results):
+    runs, _ = results
+    distorted = runs["split10_distorted"]
+    assert [r.seed for r in distorted] == [0, 1, 2]
+    assert [r.metrics["test_accuracy"] for r in distorted] == ACC["split10_distorted"]
+    assert {r.params["data.name"] for rs in runs.values() for r in rs} <= {"shrec", "modelnet10"}
+    assert [r.fold for r in runs["modelnet10"]] == [0, 1, 2, 3, 4]
+
+
+def test_another_profile_is_its_own_report(store):
+    runs = cl.select_runs(cl.read_runs(store), "fast")
+    assert list(runs) == ["split10_distorted"]
+    assert [r.metrics["test_accuracy"] for r in runs["split10_distorted"]] == [0.1] * 3
+    # the latest run is the other dataset's, of profile paper: the default profile
+    assert cl.latest_profile(cl.read_runs(store)) == "paper"
+
+
+def test_unpaired_runs_get_a_seeded_percentile_bootstrap():
+    def runs_of(cell, seeds, accs):
+        return [cl.Run(cell, s, -1, {"test_accuracy": a}, {}, {}, 0, 1)
+                for s, a in zip(seeds, accs, strict=True)]
+
+    runs = {"split10_learned": runs_of("split10_learned", [0, 1, 2], [0.90, 0.92, 0.94]),
+            "split10_euclidean": runs_of("split10_euclidean", [3, 4], [0.85, 0.86])}
+    link = next(c for c in cl.paper_claims() if c.number == "2").links[0]  # geodesic − Eucl.
+    r = cl.evaluate_link(link, runs)
+    assert r.method == "bootstrap (unpaired)" and (r.n, r.n_a, r.n_b) == (2, 3, 2)
+    assert r.diff == pytest.approx(92.0 - 85.5)
+    # every resampled difference of means lies between the extreme ones: 90 - 86 and 94 - 85
+    assert 4.0 - 1e-9 <= r.lo < r.diff < r.hi <= 9.0 + 1e-9
+    assert r.verdict == cl.REPRODUCED
+    assert cl.evaluate_link(link, runs).lo == r.lo  # the fixed seed: the same digits again
+    d, lo, hi = cl.bootstrap_difference([1.0, 1.0], [0.0, 0.0])
+    assert (d, lo, hi) == (1.0, 1.0, 1.0)
+
+
+def test_verdict_and_combination_rules():
+    assert cl.verdict(0.1, 2.0, 0.0, 1, 3) == cl.REPRODUCED
+    assert cl.verdict(-2.0, -0.1, 0.0, 1, 3) == cl.NOT_REPRODUCED
+    assert cl.verdict(-0.1, 2.0, 0.0, 1, 3) == cl.INCONCLUSIVE
+    assert cl.verdict(0.1, 2.0, 0.0, 1, 1) == cl.INCONCLUSIVE  # fewer than 2 runs
+    assert cl.verdict(0.2, 0.5, 1.0, -1, 3) == cl.REPRODUCED  # below the threshold claimed
+    assert cl.verdict(1.2, 1.5, 1.0, -1, 3) == cl.NOT_REPRODUCED
+    assert cl.combine([cl.REPRODUCED] * 2) == cl.REPRODUCED
+    assert cl.combine([cl.REPRODUCED, cl.NOT_REPRODUCED, cl.INCONCLUSIVE]) == cl.NOT_REPRODUCED
+    assert cl.combine([cl.REPRODUCED, cl.INCONCLUSIVE]) == cl.INCONCLUSIVE
+    assert cl.combine([]) == cl.INCONCLUSIVE
+
+
+def test_compute_per_table(results):
+    runs, _ = results
+    by = {c.label: c for c in cl.compute_used(runs)}
+    t2 = by["Table 2"]  # learned x2, distorted, augmented: 3 runs each, 1 h and 2 CPU-h each
+    assert (t2.runs, t2.measured) == (12, 12)
+    assert t2.wall_h == pytest.approx(12.0) and t2.core_h == pytest.approx(24.0)
+    assert t2.peak_gib == pytest.approx(3.0)
+    t4 = by["Table 4"]  # 5 folds without cpu_s: 2 h x 2 torch threads each
+    assert (t4.runs, t4.measured, t4.peak_gib) == (5, 0, None)
+    assert t4.wall_h == pytest.approx(10.0) and t4.core_h == pytest.approx(20.0)
+    assert by["all tables (each run once)"].runs == 7 * 3 + 1 + 5
+    assert "25 h" in t4.paper
+
+
+def test_gwcnn_report_writes_the_claims(store, tmp_path):
+    from gwcnn_repro.cli.report import main
+
+    out = tmp_path / "reports" / "claims.md"
+    assert main(["--tracking-uri", store, "--claims", str(out)]) == 0  # default: latest profile
+    text = out.read_text()
+    assert "FINISHED cell runs of profile `paper` only (27 runs of 9 cells)" in text
+    assert "report made by: `" in text and "machine: " in text and "`abc123`" in text
+    assert ("| 1 | Table 2: learned > distorted > D4-augmented grid (split 10, accuracy; learned "
+            "under the paper's protocol) | **inconclusive** | inconclusive, reproduced |") in text
+    assert ("| 1 | learned (paper's protocol) − distorted | accuracy, % | 90.3 − 88.7 = +1.6 | "
+            "92.0 − 90.0 | +2.0 | (-0.5, +4.5) | > 0 | paired t | 3 pairs (3 + 3 runs) | "
+            "inconclusive |") in text
+    assert "**not reproduced**" in text and "## Compute used" in text
+    assert "| Table 2 | 12 | 12.00 | 24.00 | 12 / 12 | 3.00 |" in text
+    assert "Claim 6's runs: device cpu, 1000 points per shape" in text
+    assert "Profile `smoke`" not in text
+    with pytest.raises(SystemExit):
+        main(["--tracking-uri", store])  # neither --out nor --claims
+
+
+def test_the_usage_meter_gives_cpu_seconds_and_the_peak_since_its_start():
+    """What gwcnn-run logs per cell (cpu_s, peak_rss_mb) and the compute table sums: 200 MiB
+    touched after the start is in the peak; on Linux a later start resets the peak."""
+    from gwcnn_repro.tracking.usage import UsageMeter
+
+    meter = UsageMeter.start()
+    block = bytearray(200 * 2**20)
+    block[::4096] = b"\x01" * len(range(0, len(block), 4096))  # touch every page
+    sum(i * i for i in range(200_000))
+    m = meter.metrics()
+    assert m["cpu_s"] > 0 and m["peak_rss_mb"] >= 200
+    del block
+    if sys.platform.startswith("linux"):
+        assert UsageMeter.start().metrics()["peak_rss_mb"] < m["peak_rss_mb"] - 150
