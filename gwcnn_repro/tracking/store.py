@@ -81,8 +81,18 @@ def artifact_location(uri: str) -> str | None:
     return (db.parent / "mlartifacts").as_uri() if db is not None else None
 
 
+#: The experiment tag that records an experiment's kind, and the kind for classic model training
+#: (not GenAI). MLflow's kind selector writes this tag. The 3.18 UI picks its view from the
+#: sidebar switch instead, so scripts/ui_screenshot.py sets the view in the URL
+#: (docs/facts.md#mlflow-ui).
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
+EXPERIMENT_KIND = "custom_model_development"
+
+
 def ensure_store(uri: str, experiment: str) -> str:
-    """Create the store (if new) and the experiment (if missing), under the store's lock.
+    """Create the store (if new) and the experiment (if missing), under the store's lock. The
+    experiment is tagged as model training (:data:`EXPERIMENT_KIND`); an existing one gets the
+    tag if it has none (a kind set by hand is kept).
 
     Returns:
         The experiment id.
@@ -95,5 +105,8 @@ def ensure_store(uri: str, experiment: str) -> str:
         if exp is not None:
             if exp.lifecycle_stage == "deleted":
                 client.restore_experiment(exp.experiment_id)
+            if EXPERIMENT_KIND_TAG not in exp.tags:
+                client.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
             return exp.experiment_id
-        return client.create_experiment(experiment, artifact_location=artifact_location(uri))
+        return client.create_experiment(experiment, artifact_location=artifact_location(uri),
+                                        tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND})
