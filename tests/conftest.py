@@ -53,3 +53,17 @@ def modelnet10_dir() -> Path:
 def modelnet40_points_dir() -> Path:
     """``$GWCNN_DATA/modelnet40_points``: ModelNet40 as (1024, 3) float16 .npy point clouds."""
     return _data_dir("modelnet40_points")
+
+
+@pytest.fixture(scope="module")
+def synthetic_train(tmp_path_factory):
+    """The training split of 15 synthetic shapes (3 classes, 4 train + 1 test each, n = 40),
+    normalised: the Siamese stage's data in the checkpoint and protocol tests."""
+    from gwcnn_repro.data import make_synthetic_dataset, prepare_lazy_dataset
+
+    root = tmp_path_factory.mktemp("syn")
+    recs = make_synthetic_dataset(root / "d", n_classes=3, n_per_class=5, n_train=4,
+                                  n_vertices=300)
+    ds, _ = prepare_lazy_dataset(recs, n_points=40, cache_dir=str(root / "cache"),
+                                 progress=False, n_jobs=1)
+    return ds.with_normalizer(ds.fit_normalizer("train")).split("train")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import pwd
+import re
 import shutil
 import subprocess
 import sys
@@ -112,7 +113,12 @@ def test_smoke_job_logs_to_mlflow_server_on_postgres(postgres, tmp_path):
         assert run.data.tags["cell"] == "split10_distorted" and run.data.tags["seed"] == "0"
         assert 0 <= run.data.metrics["test_accuracy"] <= 1
         parents = client.search_runs([exp.experiment_id], "tags.kind = 'parent'")
-        assert [r.info.run_name for r in parents] == ["table2"]
+        # named by table, profile and a short id of the run's group (tracking/runs.py)
+        assert len(parents) == 1 and re.fullmatch(r"table2 · smoke · [0-9a-f]{4}",
+                                                  parents[0].info.run_name)
+        # the run's train and test sets went through the server as its inputs
+        assert {d.dataset.name for d in run.inputs.dataset_inputs} == {
+            "synthetic-shrec_c3_n6_t4-train", "synthetic-shrec_c3_n6_t4-test"}
         assert run.data.tags["mlflow.parentRunId"] == parents[0].info.run_id
         # Artifacts went through the server into --artifacts-destination.
         assert run.info.artifact_uri.startswith("mlflow-artifacts:")

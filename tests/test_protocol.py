@@ -13,7 +13,6 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from gwcnn_repro.cli.run import CONF_DIR, resolved
-from gwcnn_repro.data import make_synthetic_dataset, prepare_lazy_dataset
 from gwcnn_repro.errors import SettingError
 from gwcnn_repro.gw import GWSettings, make_grid_metric
 from gwcnn_repro.tracking import config_hash
@@ -39,13 +38,8 @@ def _learn(train, cfg, hooks=None):
 
 
 @pytest.fixture(scope="module")
-def train(tmp_path_factory):
-    root = tmp_path_factory.mktemp("syn")
-    recs = make_synthetic_dataset(root / "d", n_classes=3, n_per_class=5, n_train=4,
-                                  n_vertices=300)
-    ds, _ = prepare_lazy_dataset(recs, n_points=40, cache_dir=str(root / "cache"),
-                                 progress=False, n_jobs=1)
-    return ds.with_normalizer(ds.fit_normalizer("train")).split("train")
+def train(synthetic_train):
+    return synthetic_train
 
 
 @pytest.fixture(scope="module")

@@ -19,6 +19,11 @@ Where Figs. 7-9 get their learned D0 (``figure.d0``):
   then show twice the same);
 - ``runs:/<run id>/model/learned_D0.pt`` (any MLflow artifact URI), or a file path written by
   ``MetricLearningResult.save`` (or holding a bare (M,M) tensor).
+
+Fig. 9 draws a trained CNN. Under ``auto``, when that table cell run logged its model
+(:mod:`gwcnn_repro.tracking.model`) with the figure's classes and image shape, the figure
+loads it and its D0 (:func:`cell_model`) instead of training a CNN; otherwise it trains one at
+the D0 above. Its ``classifier`` and ``d0_source`` notes say which.
 """
 
 from __future__ import annotations
@@ -32,7 +37,14 @@ from pathlib import Path
 
 import torch
 
-from gwcnn_repro.figures import FIGURES, load_cell_data, make_figure, write_readme, write_sidecar
+from gwcnn_repro.figures import (
+    FIGURES,
+    MODEL_FIGURES,
+    load_cell_data,
+    make_figure,
+    write_readme,
+    write_sidecar,
+)
 from gwcnn_repro.figures.shapes import FigureData
 from gwcnn_repro.train import experiment
 from gwcnn_repro.train.config import CellConfig
@@ -165,6 +177,34 @@ def _snap(D0: torch.Tensor, label: str, data: FigureData) -> torch.Tensor:
     return D0
 
 
+def cell_model(conf: dict, data: FigureData):
+    """(the logged model, where it came from) of the table cell's FINISHED run that ``auto``
+    finds (:func:`_from_store`), when that run logged one that fits ``data`` (classes, image
+    shape); else (None, "")."""
+    from mlflow import MlflowClient
+
+    from gwcnn_repro.figures.fig9 import model_matches
+    from gwcnn_repro.predict import load_model
+    from gwcnn_repro.tracking.model import run_model
+
+    uri = str(conf["tracking"].get("d0_uri") or conf["tracking"]["uri"])
+    found = _from_store(uri, conf, data.cfg)
+    if found is None:
+        return None, ""
+    run_id, how = found
+    logged = run_model(MlflowClient(tracking_uri=uri), run_id)
+    if logged is None:
+        log.info("run %s logged no model: the figure trains its classifier", run_id)
+        return None, ""
+    model_uri = f"models:/{logged.model_id}"
+    model = load_model(model_uri, tracking_uri=uri)
+    if not model_matches(model, data):
+        log.warning("%s (run %s) has other classes or image shape than the figure's data: "
+                    "the figure trains its classifier", model_uri, run_id)
+        return None, ""
+    return model, f"{model_uri}, the model of run {run_id} in {uri} ({how})"
+
+
 def run_figure_job(client, run_id: str, conf: dict, cell_cfg: CellConfig,
                    provenance: dict[str, str]) -> dict[str, float]:
     """Draw the figure of ``conf["figure"]`` from the data of the cell ``cell_cfg`` (stage 1),
@@ -186,12 +226,19 @@ def run_figure_job(client, run_id: str, conf: dict, cell_cfg: CellConfig,
     out = Path(paths.output_dir or ".") / "figures"
     out.mkdir(parents=True, exist_ok=True)
     data = load_cell_data(cell_cfg)
-    D0, label, source = None, "", ""
-    if FIGURES[name].needs_d0:
+    D0, label, source, model = None, "", "", None
+    if name in MODEL_FIGURES and str(fig.get("d0", "auto")) == "auto":
+        model, source = cell_model(conf, data)
+    if model is not None:
+        grid = model.spec.grid
+        label = "learned D0 of the logged model" if grid == "learned" else f"{grid} grid"
+        log.info("%s: the classifier and D0 of %s", name, source)
+    elif FIGURES[name].needs_d0:
         D0, label, source = resolve_d0(fig.get("d0", "auto"), conf, data, out,
                                        fig.get("learn_epochs"))
         log.info("%s: D0 from %s (%s)", name, source, label)
-    res = make_figure(name, data, settings, out, D0=D0, d0_label=label or "learned D0")
+    res = make_figure(name, data, settings, out, D0=D0, d0_label=label or "learned D0",
+                      model=model)
     wall = time.perf_counter() - t0
     res.metrics["wall_s"] = round(wall, 1)
     if source:

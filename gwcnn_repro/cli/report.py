@@ -5,7 +5,11 @@ each value of one setting, side by side (gwcnn_repro/report/compare.py).
 
 ``gwcnn-report --profile paper --claims reports/claims.md``: the paper's claims, one per row, with
 their 95 % intervals and verdicts, and the compute per table, from the runs of one profile
-(gwcnn_repro/report/claims.py); with ``--out DIR`` too, the tables and the claims at once."""
+(gwcnn_repro/report/claims.py); with ``--out DIR`` too, the tables and the claims at once.
+
+``gwcnn-report --register --table 2 --profile fast``: the runs that table reports, one
+registered model version each (``gwcnn-<cell>``; a rerun adds none;
+gwcnn_repro/report/register.py)."""
 
 from __future__ import annotations
 
@@ -38,9 +42,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--experiment", default="gwcnn", help="MLflow experiment name")
     p.add_argument("--profile", default=None,
                    help="only runs of this profile (default: each cell's latest settings)")
+    p.add_argument("--register", action="store_true",
+                   help="register the logged models of the reported runs (one registered "
+                        "model gwcnn-<cell>, a version per run)")
+    p.add_argument("--table", type=int, default=None, choices=(1, 2, 3, 4),
+                   help="with --register: only the cells of this table (default: all)")
     args = p.parse_args(argv)
-    if not (args.out or args.claims):
-        p.error("give --out DIR (the tables), --claims FILE, or both")
+    if not (args.out or args.claims or args.register):
+        p.error("give --out DIR (the tables), --claims FILE, --register, or several")
+    if args.table is not None and not args.register:
+        p.error("--table goes with --register")
+    if args.register:
+        from gwcnn_repro.report.register import register_table, render_registrations
+
+        print(render_registrations(register_table(args.tracking_uri, args.table,
+                                                  args.experiment, args.profile)))
     code_dir = Path(__file__).resolve().parents[2]
     prov = (f"- report made by: `{command_line()}` at commit `{git_commit(cwd=code_dir)}`\n"
             f"- machine: {machine_summary()}\n")

@@ -139,6 +139,7 @@ def _run_tags(conf: dict, cell_cfg, job: Job, h: str, uri: str, exp_id: str):
     from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
 
     from gwcnn_repro.provenance import command_line, git_commit
+    from gwcnn_repro.report.tables import parent_tags
     from gwcnn_repro.tracking import settings_hash
     from gwcnn_repro.tracking.callback import sweep_group
     from gwcnn_repro.tracking.runs import KIND_CELL, KIND_FIGURE, ensure_parents, parent_key
@@ -149,7 +150,8 @@ def _run_tags(conf: dict, cell_cfg, job: Job, h: str, uri: str, exp_id: str):
     command = tr["command"] or command_line()
     common = {"git_commit": git_commit(cwd=REPO_DIR), "profile": job.profile,
               "experiment": job.sweep}
-    parents = ensure_parents(uri, exp_id, group, [key], {**common, "command": command})
+    parents = ensure_parents(uri, exp_id, group, [key], {**common, "command": command},
+                             {key: parent_tags(key, conf["data"], job.profile, group)})
     parent_id, created = parents[key]
     tags = {
         **common, "kind": KIND_FIGURE if job.figure else KIND_CELL, "cell": job.cell,
@@ -200,11 +202,24 @@ def _execute(client, run_id: str, conf: dict, cell_cfg, job: Job, claim, hooks) 
     res = run_cell(cell_cfg, hooks=hooks)
     hooks.flush()
     log_cell_result(client, run_id, res, cell_cfg.paths.output_dir, logger=hooks.log_metrics)
+    _log_inputs(client, run_id, cell_cfg, res.data)
     hooks.log_metrics([(k, v, 0) for k, v in usage.metrics().items()])  # cpu_s, peak_rss_mb
     log.info("%s seed %d: accuracy %.3f, mAP %.3f in %.1f s (run %s%s)", job.what, job.seed,
              res.metrics["test_accuracy"], res.metrics["test_map"], time.perf_counter() - t0,
              run_id, f", resumed from {claim.resumed_from}" if claim.resumed_from else "")
     return {k: res.metrics[k] for k in ("test_accuracy", "test_map")}
+
+
+def _log_inputs(client, run_id: str, cell_cfg, data) -> None:
+    """The run's train / val / test sets as MLflow inputs (gwcnn_repro/tracking/inputs.py);
+    a store that refuses them costs the run its lineage, not its result."""
+    from gwcnn_repro.tracking.inputs import log_cell_inputs
+
+    try:
+        for s in log_cell_inputs(client, run_id, cell_cfg, data):
+            log.debug("input %s (%s, %s): %s", s.name, s.context, s.digest, s.source)
+    except Exception as e:
+        log.warning("could not log the inputs of run %s: %s", run_id, e)
 
 
 def _ensure_synthetic(cell_cfg) -> None:

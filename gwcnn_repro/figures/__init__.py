@@ -52,6 +52,10 @@ FIGURES: dict[str, FigureSpec] = {
 }
 
 
+#: The figures that draw a trained CNN, and so can take the table cell's logged model.
+MODEL_FIGURES = ("fig9",)
+
+
 def figure_config(name: str, settings: Mapping[str, object]):
     """The figure's config dataclass from a plain dict (unknown keys are an error; lists
     become tuples)."""
@@ -67,12 +71,19 @@ def figure_config(name: str, settings: Mapping[str, object]):
 
 
 def make_figure(name: str, data: FigureData, settings: Mapping[str, object], out_dir: str | Path,
-                D0: Tensor | None = None, d0_label: str = "learned D0") -> FigureResult:
-    """Draw figure ``name`` into ``out_dir`` (Figs. 7-9 need ``D0``)."""
+                D0: Tensor | None = None, d0_label: str = "learned D0",
+                model=None) -> FigureResult:
+    """Draw figure ``name`` into ``out_dir`` (Figs. 7-9 need ``D0``; Fig. 9 takes a logged
+    ``model``, :class:`~gwcnn_repro.predict.GWCNNPredictor`, instead of training a CNN)."""
     cfg = figure_config(name, settings)
     spec = FIGURES[name]
     if not spec.needs_d0:
         return spec.draw(data, cfg, out_dir)
+    if model is not None:
+        if name not in MODEL_FIGURES:
+            raise ValueError(f"figure {name} draws no classifier; only {MODEL_FIGURES} take "
+                             "a model")
+        return spec.draw(data, model.D0, cfg, out_dir, d0_label=d0_label, model=model)
     if D0 is None:
         raise ValueError(f"figure {name} needs a learned D0")
     return spec.draw(data, D0, cfg, out_dir, d0_label=d0_label)
@@ -80,6 +91,7 @@ def make_figure(name: str, data: FigureData, settings: Mapping[str, object], out
 
 __all__ = [
     "FIGURES",
+    "MODEL_FIGURES",
     "Fig2Config",
     "Fig34Config",
     "Fig7Config",

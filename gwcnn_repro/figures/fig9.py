@@ -2,9 +2,12 @@
 
 Shape legend: n points, k grid side, M = k·k cells, c a layer's channels, h its side.
 
-A classifier is trained on the training split's images at D0 by the cell's own stages (the
-cold maps of :func:`~gwcnn_repro.train.experiment.map_shapes`, then ``classify`` and ``evaluate``,
-with the cell's settings; no fine-tuning). For a shape, each conv block's activations
+The classifier is the table cell's own when its run logged one (``model``: the run's GWCNN
+model, :func:`gwcnn_repro.predict.load_model`, with the D0 its images were mapped at); else one
+is trained here on the training split's images at D0 by the cell's own stages (the cold maps of
+:func:`~gwcnn_repro.train.experiment.map_shapes`, then ``classify`` and ``evaluate``, with the
+cell's settings; no fine-tuning). The caption and the ``classifier`` note say which. Either way
+it is evaluated on the cell's test images. For a shape, each conv block's activations
 (after ReLU, (c,h,h)) are brought to the k×k grid (each activation covers the (k/h)² cells under
 it) and mapped back onto the shape's points through Γᵀ·diag(μ0), the adjoint of the layer's map
 Γ·diag(μ) (paper §5: "we map the output of each convolution layer back to the shape using the
@@ -29,6 +32,7 @@ from torch import Tensor
 from gwcnn_repro.figures import render
 from gwcnn_repro.figures.result import FigureResult
 from gwcnn_repro.figures.shapes import FigureData, farthest_points, to_points
+from gwcnn_repro.train.experiment import MappedShapes
 
 PAPER = ("Paper's Fig. 9: features of the first (top) and the last (bottom) convolution layer of "
          "the SHREC'11 classifier, as the distance from a selected point (tip of the nose or of "
@@ -71,35 +75,79 @@ def point_features(model, image: Tensor, gamma: np.ndarray) -> list[np.ndarray]:
     return out
 
 
-def fig9_features(data: FigureData, D0: Tensor, cfg: Fig9Config, out_dir: str | Path,
-                  d0_label: str = "learned D0") -> FigureResult:
-    """Train the classifier at ``D0`` (stages 3-5 of the cell); draw ``fig9.png``."""
-    from gwcnn_repro.train import experiment
+@dataclass
+class Fig9Classifier:
+    """The network Fig. 9 draws: the CNN (CPU, eval mode), the maps it classifies (at its D0),
+    its test accuracy, and how it was obtained (``how``: for the caption; ``note``: a tag)."""
 
+    cnn: torch.nn.Module
+    maps: MappedShapes
+    test_accuracy: float
+    how: str
+    note: str
+    epochs: int | None = None
+
+
+def model_matches(model, data: FigureData) -> bool:
+    """Whether a logged model can draw on ``data``: the same classes and image shape (K,k,k)."""
+    k = data.grid_size
+    return (tuple(model.class_names) == tuple(data.class_names)
+            and tuple(model.spec.image_shape) == (len(data.cfg.features.use), k, k))
+
+
+def fig9_classifier(data: FigureData, D0: Tensor, cfg: Fig9Config,
+                    model=None) -> Fig9Classifier:
+    """The logged model's CNN at its own D0 (``model``: a
+    :class:`~gwcnn_repro.predict.GWCNNPredictor`), else one trained here at ``D0`` (stages 3-5
+    of the cell, no fine-tuning, ``cfg.epochs`` or the cell's)."""
+    from gwcnn_repro.train import experiment
+    from gwcnn_repro.train.classifier import ClassifierResult
+
+    ccfg = dataclasses.replace(data.cfg,
+                               resources=dataclasses.replace(data.cfg.resources, progress=False))
+    if model is not None:
+        maps = data.maps(model.D0)  # every shape, as the logged CNN saw them
+        clf = experiment.Classification(result=ClassifierResult(model=model.cnn), maps=maps)
+        acc = experiment.evaluate(data, clf, ccfg).test_accuracy
+        return Fig9Classifier(model.cnn.cpu().eval(), maps, acc,
+                              f"the table cell's logged classifier ({model.uri})",
+                              f"logged model {model.uri}")
     maps = data.maps(D0)  # every shape, as the cell's classifier sees them
     trainer = dataclasses.replace(data.cfg.trainer, finetune_epochs=0)
     if cfg.epochs is not None:
         trainer = dataclasses.replace(trainer, epochs=int(cfg.epochs))
-    ccfg = dataclasses.replace(data.cfg, trainer=trainer,
-                               resources=dataclasses.replace(data.cfg.resources, progress=False))
+    ccfg = dataclasses.replace(ccfg, trainer=trainer)
     clf = experiment.classify(data, maps, ccfg)
     acc = experiment.evaluate(data, clf, ccfg).test_accuracy
-    model = clf.result.model.cpu().eval()
-    images = maps.images
+    return Fig9Classifier(clf.result.model.cpu().eval(), maps, acc,
+                          f"a classifier trained here ({trainer.epochs} epochs)",
+                          f"trained here, {trainer.epochs} epochs", trainer.epochs)
+
+
+def fig9_features(data: FigureData, D0: Tensor, cfg: Fig9Config, out_dir: str | Path,
+                  d0_label: str = "learned D0", model=None) -> FigureResult:
+    """Draw ``fig9.png`` with the classifier of :func:`fig9_classifier`: the logged ``model``
+    (at its own D0) when given, else one trained at ``D0``."""
+    net = fig9_classifier(data, D0, cfg, model)
+    if model is not None:
+        D0 = model.D0
+    acc, images = net.test_accuracy, net.maps.images
 
     ca, cc = data.pick_classes(cfg.classes, 2)
     ia, ib = data.pick_shapes(ca, 2, split=None)
     ic = data.pick_shapes(cc, 1, split=None)[0]
     shapes = [data.shape(i) for i in (ia, ib, ic)]
     gammas = data.gammas([ia, ib, ic], D0)
-    feats = [point_features(model, images[S.index], g) for S, g in
+    feats = [point_features(net.cnn, images[S.index], g) for S, g in
              zip(shapes, gammas, strict=True)]  # [shape][layer] (n,c)
     A = shapes[0]
     p = int(farthest_points(A.D, cfg.n_marked)[cfg.point])
     layers = {"first": 0, "last": len(feats[0]) - 1}
     dist = {name: [np.linalg.norm(f[li] - feats[0][li][p], axis=1) for f in feats]
             for name, li in layers.items()}
-    metrics = {"test_accuracy": acc, "classifier_epochs": float(trainer.epochs)}
+    metrics = {"test_accuracy": acc, "classifier_logged": float(net.epochs is None)}
+    if net.epochs is not None:
+        metrics["classifier_epochs"] = float(net.epochs)
     for name, ds in dist.items():
         base = float(ds[0].mean())
         metrics[f"{name}_same_class_ratio"] = float(ds[1].mean()) / base
@@ -131,8 +179,8 @@ def fig9_features(data: FigureData, D0: Tensor, cfg: Fig9Config, out_dir: str | 
     fig.suptitle(f"Conv features mapped back to the shapes through Γᵀ ({d0_label}; classifier "
                  f"test accuracy {acc:.2f}): distance to point p", fontsize=12)
     caption = (
-        f"Fig. 9 (ours): a classifier trained ({trainer.epochs} epochs) on the images at the "
-        f"{d0_label}; the activations of its first ({metrics['first_channels']:.0f} channels) "
+        f"Fig. 9 (ours): {net.how}, on the images at the {d0_label}; the activations of its "
+        f"first ({metrics['first_channels']:.0f} channels) "
         f"and last ({metrics['last_channels']:.0f}) conv layers mapped back to the points "
         f"through Γᵀ·diag(μ0). Left: the layer's first principal component on {A.label}; then "
         f"the distance in that feature space from point p (red, A's extremity {cfg.point + 1} "
@@ -144,5 +192,6 @@ def fig9_features(data: FigureData, D0: Tensor, cfg: Fig9Config, out_dir: str | 
         + PAPER
     )
     png = render.save(fig, Path(out_dir) / "fig9.png", caption)
-    notes = {"shapes": ",".join(S.label for S in shapes), "point": str(p)}
+    notes = {"shapes": ",".join(S.label for S in shapes), "point": str(p),
+             "classifier": net.note}
     return FigureResult("fig9", {"fig9": png}, caption, metrics, notes)

@@ -25,6 +25,7 @@ class PaperRow:
         baselines: the other methods of the row, by name (Tables 1 and 4).
         method: the name of the row's measured method: GWCNN, or an extra method of ours
             (the no-map baseline) that the paper does not have (its ``gwcnn`` is then empty).
+        data: the ``data.name`` of the paper's dataset the row is on (:data:`PAPER_DATA`).
     """
 
     table: int
@@ -33,6 +34,7 @@ class PaperRow:
     gwcnn: Score
     baselines: dict[str, Score] = field(default_factory=dict)
     method: str = "GWCNN"
+    data: str = "shrec"
 
 
 TITLES = {
@@ -65,11 +67,13 @@ ROWS: tuple[PaperRow, ...] = (
     PaperRow(3, "GC, CF / geodesic", "split10_gc_cf", (89.3, 0.87)),
     PaperRow(3, "GC / geodesic", "split10_gc", (89.0, 0.84)),
     PaperRow(4, "ModelNet10", "modelnet10", (85.8, 0.74),
-             {"SN": (83.5, 0.68), "GI": (88.4, 0.75)}),
-    PaperRow(4, "ModelNet10", "modelnet10_baseline", (None, None), method=NO_MAP),
+             {"SN": (83.5, 0.68), "GI": (88.4, 0.75)}, data="modelnet10"),
+    PaperRow(4, "ModelNet10", "modelnet10_baseline", (None, None), method=NO_MAP,
+             data="modelnet10"),
     PaperRow(4, "ModelNet40", "modelnet40", (74.6, 0.59),
-             {"SN": (77.0, 0.49), "GI": (83.9, 0.51)}),
-    PaperRow(4, "ModelNet40", "modelnet40_baseline", (None, None), method=NO_MAP),
+             {"SN": (77.0, 0.49), "GI": (83.9, 0.51)}, data="modelnet40"),
+    PaperRow(4, "ModelNet40", "modelnet40_baseline", (None, None), method=NO_MAP,
+             data="modelnet40"),
 )
 
 
@@ -80,3 +84,29 @@ def rows_of(table: int) -> list[PaperRow]:
 def tables_of_cell(cell: str) -> list[int]:
     """The tables a cell appears in (a shared cell: several)."""
     return sorted({r.table for r in ROWS if r.cell == cell})
+
+
+# --- the paper's datasets -----------------------------------------------------------------------
+
+#: ``data.name`` -> ``data.dataset`` of the paper's datasets (SHREC'11 for Tables 1-3, ModelNet
+#: for Table 4). Runs on any other data are never reported beside the paper's numbers.
+PAPER_DATA = {"shrec": "shrec", "modelnet10": "modelnet", "modelnet40": "modelnet"}
+
+
+def cell_data(cell: str) -> str | None:
+    """The ``data.name`` of the paper's dataset a cell's rows are on (None: not a paper cell)."""
+    return next((r.data for r in ROWS if r.cell == cell), None)
+
+
+def on_paper_data(name: str | None, dataset: str | None, profile: str | None) -> bool:
+    """Whether data (``data.name``, ``data.dataset``) is one of the paper's datasets, or, in
+    the smoke profile, its synthetic stand-in (the cell keeps its ``data.name``)."""
+    if name not in PAPER_DATA:
+        return False
+    return dataset == PAPER_DATA[name] or (profile == "smoke" and dataset == "synthetic")
+
+
+def table_data(table: int) -> str:
+    """The paper's datasets of a table, by name: ``shrec11``, ``modelnet10, modelnet40``."""
+    names = dict.fromkeys(r.data for r in rows_of(table))
+    return ", ".join("shrec11" if n == "shrec" else n for n in names)

@@ -1,9 +1,16 @@
 """Report tables from the MLflow store: the paper's value, ours (mean ± std over seeds), the
 difference, and the number of seeds, under the commit and command that made them.
 
-A cell's runs are the FINISHED child runs with its ``cell`` tag. When the store holds the cell
-under several settings (two profiles, a changed setting), the report uses the settings whose
-latest run ended last (or those of ``profile`` when one is given), and the seeds of those.
+A cell's runs are the FINISHED child runs with its ``cell`` tag, grouped by the data they read
+(their ``data.name`` / ``data.dataset`` / ``data.root`` params: :func:`data_group`). The paper's
+tables report only the runs on the paper's data (SHREC'11 for Tables 1-3, ModelNet10 / 40 for
+Table 4; in the smoke profile their synthetic stand-ins); the runs on any other data (a
+``data=folder`` sweep, a synthetic set) get a table of their own per dataset
+(:func:`render_dataset`: no paper column, no Δ). When the store holds a cell on one data under
+several settings (two profiles, a changed setting), the report uses the settings whose latest
+run ended last (or those of ``profile`` when one is given), and the seeds of those.
+
+A parent run summarises its sweep's share when the sweep ends (:func:`summarise_parent`).
 """
 
 from __future__ import annotations
@@ -11,16 +18,28 @@ from __future__ import annotations
 import csv
 import io
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from gwcnn_repro.report.paper import TITLES, PaperRow, rows_of
+from gwcnn_repro.report.paper import (
+    ROWS,
+    TITLES,
+    PaperRow,
+    cell_data,
+    on_paper_data,
+    rows_of,
+    table_data,
+)
 
 CSV_COLUMNS = (
     "table", "row", "method", "cell", "paper_accuracy", "paper_map", "ours_accuracy_mean",
     "ours_accuracy_std", "ours_map_mean", "ours_map_std", "diff_accuracy", "diff_map",
     "n_seeds", "seeds", "profile", "settings_hash", "git_commits", "commands", "folds",
 )
+
+#: The data group of the runs on the paper's data (or, in the smoke profile, its stand-ins).
+PAPER = ""
 
 
 @dataclass
@@ -51,6 +70,10 @@ class CellRuns:
     wall_s: list[float] = field(default_factory=list)
     #: how the GW products took the metrics (:func:`solver_form`), one per distinct value
     solver_forms: list[str] = field(default_factory=list)
+    #: the data group (:func:`data_group`: :data:`PAPER` or the data's name) and its root
+    dataset: str = PAPER
+    data_label: str = ""
+    data_root: str = "None"
 
 
 def solver_form(params: dict) -> str:
@@ -77,69 +100,114 @@ def mean_std(values: list[float]) -> tuple[float, float]:
     return m, s
 
 
-def collect(uri: str, experiment: str = "gwcnn", profile: str | None = None
-            ) -> dict[str, CellRuns]:
-    """Cell name -> its runs, from the FINISHED child runs of the store."""
-    from mlflow import MlflowClient
+def data_group(cell: str, params: dict, tags: dict) -> str:
+    """:data:`PAPER` when a run of ``cell`` read the paper's dataset of the cell's rows (or in
+    the smoke profile its synthetic stand-in), else the name of its data
+    (:func:`~gwcnn_repro.tracking.inputs.data_label`: ``folder:mymeshes``, ``synthetic-...``)."""
+    from gwcnn_repro.tracking.inputs import data_from_params, data_label
 
+    d = data_from_params(params)
+    want = cell_data(cell)
+    if want is not None and d.get("name") == want and on_paper_data(
+            want, d.get("dataset"), tags.get("profile")):
+        return PAPER
+    return data_label(d)
+
+
+def _finished_runs(client, experiment_id: str, profile: str | None,
+                   sweep_group: str | None) -> list:
     from gwcnn_repro.tracking.runs import KIND_CELL, search_all
+
+    flt = f"tags.kind = '{KIND_CELL}' and attributes.status = 'FINISHED'"
+    if profile:
+        flt += f" and tags.profile = '{profile}'"
+    if sweep_group:
+        flt += " and tags.sweep_group = '{}'".format(sweep_group.replace("'", "\\'"))
+    return [r for r in search_all(client, experiment_id, flt) if "test_accuracy" in r.data.metrics]
+
+
+def group_runs(client, runs: list) -> dict[str, dict[str, CellRuns]]:
+    """Data group (:func:`data_group`) -> cell -> its runs: per cell and data the settings
+    whose latest run ended last, the latest run of each (seed, fold)."""
+    from gwcnn_repro.tracking.inputs import data_from_params, data_label
+
+    # Replicates of a cell: its seeds, and for ModelNet its cross-validation folds.
+    groups: dict[tuple[str, str, str], dict[tuple[int, int], object]] = {}
+    for run in runs:
+        t = run.data.tags
+        key = (data_group(t["cell"], run.data.params, t), t["cell"], t["settings_hash"])
+        by_seed = groups.setdefault(key, {})
+        seed = (int(t["seed"]), int(t.get("fold", -1)))
+        if seed not in by_seed or run.info.end_time > by_seed[seed].info.end_time:
+            by_seed[seed] = run
+    parent_commands: dict[str, str] = {}
+    out: dict[str, dict[str, CellRuns]] = {}
+    for (data, cell, sh), by_seed in groups.items():
+        cr = _cell_runs(client, cell, sh, [by_seed[s] for s in sorted(by_seed)],
+                        parent_commands)
+        cr.dataset = data
+        cr.data_label = data_label(data_from_params(by_seed[min(by_seed)].data.params))
+        cells = out.setdefault(data, {})
+        if cell not in cells or cr.last_end > cells[cell].last_end:
+            cells[cell] = cr
+    return out
+
+
+def _cell_runs(client, cell: str, sh: str, runs: list, parent_commands: dict[str, str]
+               ) -> CellRuns:
+    """The CellRuns of one cell's replicates (``parent_commands``: a cache of parents' tags)."""
+    cr = CellRuns(cell, sh, runs[0].data.tags.get("profile", "?"),
+                  data_root=runs[0].data.params.get("data.root", "None"))
+    for run in runs:
+        t, m, par = run.data.tags, run.data.metrics, run.data.params
+        cr.seeds.append(int(t["seed"]))
+        if "fold" in t:
+            cr.folds.append(int(t["fold"]))
+        cr.accuracy.append(m["test_accuracy"])
+        cr.map.append(m["test_map"])
+        cr.run_ids.append(run.info.run_id)
+        if "siamese_best_epoch" in m:
+            cr.siamese_epochs.append(int(par.get("metric_learning.epochs", -1)))
+            cr.kept_epoch.append(int(m["siamese_best_epoch"]))
+            cr.val_cold.append((m.get("siamese_val_cold_initial", math.nan),
+                                m.get("siamese_val_cold_best", math.nan)))
+        form = solver_form(par)
+        if form not in cr.solver_forms:
+            cr.solver_forms.append(form)
+        if run.info.end_time and run.info.start_time:
+            cr.wall_s.append((run.info.end_time - run.info.start_time) / 1000)
+        cr.last_end = max(cr.last_end, run.info.end_time or 0)
+        if t.get("git_commit") and t["git_commit"] not in cr.git_commits:
+            cr.git_commits.append(t["git_commit"])
+        pid = t.get("mlflow.parentRunId")
+        if pid and pid not in parent_commands:
+            try:
+                parent_commands[pid] = client.get_run(pid).data.tags.get("command", "")
+            except Exception:  # a deleted parent: fall back to the job's own command
+                parent_commands[pid] = ""
+        cmd = (parent_commands.get(pid) if pid else "") or t.get("command", "")
+        if cmd and cmd not in cr.commands:
+            cr.commands.append(cmd)
+    return cr
+
+
+def collect_all(uri: str, experiment: str = "gwcnn", profile: str | None = None,
+                sweep_group: str | None = None) -> dict[str, dict[str, CellRuns]]:
+    """Data group -> cell -> its runs, from the FINISHED child runs of the store (of one sweep
+    with ``sweep_group``); :data:`PAPER` holds the runs the paper's tables report."""
+    from mlflow import MlflowClient
 
     client = MlflowClient(tracking_uri=uri)
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
         return {}
-    flt = f"tags.kind = '{KIND_CELL}' and attributes.status = 'FINISHED'"
-    if profile:
-        flt += f" and tags.profile = '{profile}'"
-    # Replicates of a cell: its seeds, and for ModelNet its cross-validation folds.
-    groups: dict[tuple[str, str], dict[tuple[int, int], object]] = {}
-    for run in search_all(client, exp.experiment_id, flt):
-        t = run.data.tags
-        if "test_accuracy" not in run.data.metrics:
-            continue
-        by_seed = groups.setdefault((t["cell"], t["settings_hash"]), {})
-        seed = (int(t["seed"]), int(t.get("fold", -1)))
-        if seed not in by_seed or run.info.end_time > by_seed[seed].info.end_time:
-            by_seed[seed] = run
-    parent_commands: dict[str, str] = {}
-    out: dict[str, CellRuns] = {}
-    for (cell, sh), by_seed in groups.items():
-        runs = [by_seed[s] for s in sorted(by_seed)]
-        cr = CellRuns(cell, sh, runs[0].data.tags.get("profile", "?"))
-        for run in runs:
-            t = run.data.tags
-            cr.seeds.append(int(t["seed"]))
-            if "fold" in t:
-                cr.folds.append(int(t["fold"]))
-            cr.accuracy.append(run.data.metrics["test_accuracy"])
-            cr.map.append(run.data.metrics["test_map"])
-            cr.run_ids.append(run.info.run_id)
-            m, par = run.data.metrics, run.data.params
-            if "siamese_best_epoch" in m:
-                cr.siamese_epochs.append(int(par.get("metric_learning.epochs", -1)))
-                cr.kept_epoch.append(int(m["siamese_best_epoch"]))
-                cr.val_cold.append((m.get("siamese_val_cold_initial", math.nan),
-                                    m.get("siamese_val_cold_best", math.nan)))
-            form = solver_form(par)
-            if form not in cr.solver_forms:
-                cr.solver_forms.append(form)
-            if run.info.end_time and run.info.start_time:
-                cr.wall_s.append((run.info.end_time - run.info.start_time) / 1000)
-            cr.last_end = max(cr.last_end, run.info.end_time or 0)
-            if t.get("git_commit") and t["git_commit"] not in cr.git_commits:
-                cr.git_commits.append(t["git_commit"])
-            pid = t.get("mlflow.parentRunId")
-            if pid and pid not in parent_commands:
-                try:
-                    parent_commands[pid] = client.get_run(pid).data.tags.get("command", "")
-                except Exception:  # a deleted parent: fall back to the job's own command
-                    parent_commands[pid] = ""
-            cmd = (parent_commands.get(pid) if pid else "") or t.get("command", "")
-            if cmd and cmd not in cr.commands:
-                cr.commands.append(cmd)
-        if cell not in out or cr.last_end > out[cell].last_end:
-            out[cell] = cr
-    return out
+    return group_runs(client, _finished_runs(client, exp.experiment_id, profile, sweep_group))
+
+
+def collect(uri: str, experiment: str = "gwcnn", profile: str | None = None,
+            sweep_group: str | None = None) -> dict[str, CellRuns]:
+    """Cell name -> its runs on the paper's data (what the paper's tables report)."""
+    return collect_all(uri, experiment, profile, sweep_group).get(PAPER, {})
 
 
 # --- formatting ---------------------------------------------------------------------------------
@@ -228,6 +296,13 @@ def render_markdown(table: int, rows: list[dict], cells: dict[str, CellRuns]) ->
     lines += ["", "## Made by", ""]
     if not used:
         lines.append("- no finished run of this table's cells in the store")
+    lines += _made_by(used)
+    return "\n".join(lines) + "\n"
+
+
+def _made_by(used: list[CellRuns]) -> list[str]:
+    """The provenance lines of the cells' runs: profile, seeds, hash, commit, command."""
+    lines = []
     for c in used:
         folds = f", folds {c.folds}" if c.folds else ""
         lines.append(f"- `{c.cell}`: profile `{c.profile}`, seeds {c.seeds}{folds}, settings hash "
@@ -239,7 +314,7 @@ def render_markdown(table: int, rows: list[dict], cells: dict[str, CellRuns]) ->
         how = _how_it_ran(c)
         if how:
             lines.append(f"  - {how}")
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def _how_it_ran(c: CellRuns) -> str:
@@ -269,16 +344,169 @@ def render_csv(rows: list[dict]) -> str:
     return buf.getvalue()
 
 
+# --- runs on other data ------------------------------------------------------------------------
+
+#: The suffix of our no-map baseline cells (``split10_baseline``, ``modelnet10_baseline``).
+BASELINE = "_baseline"
+
+
+def dataset_file(label: str) -> str:
+    """The report file of one dataset's table (``folder:mymeshes``:
+    ``dataset_folder_mymeshes.md``)."""
+    return "dataset_" + re.sub(r"[^A-Za-z0-9._-]+", "_", label).strip("_") + ".md"
+
+
+def no_map_cell(cell: str, cells: dict[str, CellRuns]) -> str | None:
+    """The no-map baseline that ran beside ``cell`` on the same data: ``<prefix>_baseline``
+    (split10_distorted -> split10_baseline, modelnet10 -> modelnet10_baseline), else the only
+    baseline of ``cells``."""
+    if cell.endswith(BASELINE):
+        return None
+    own = cell.split("_")[0] + BASELINE
+    if own in cells:
+        return own
+    baselines = [c for c in cells if c.endswith(BASELINE)]
+    return baselines[0] if len(baselines) == 1 else None
+
+
+def _spread(values: list[float], scale: float, digits: int) -> str:
+    """``mean ± std`` (``± –`` for one value)."""
+    m, sd = mean_std([scale * v for v in values])
+    return f"{m:.{digits}f} ± " + ("–" if len(values) == 1 else f"{sd:.{digits}f}")
+
+
+def _replicates(c: CellRuns) -> str:
+    n = len(c.folds)
+    return f"{n} fold{'s' if n > 1 else ''}" if n else str(len(c.seeds))
+
+
+def render_dataset(cells: dict[str, CellRuns]) -> str:
+    """The table of one dataset that is not the paper's: a row per cell (mean ± std over
+    seeds), the no-map baseline beside it where it ran, and no paper column."""
+    first = next(iter(cells.values()))
+    label = first.data_label
+    order = {r.cell: i for i, r in enumerate(ROWS)}
+    beside = {no_map_cell(c, cells) for c in cells} - {None}
+    rows = sorted((c for c in cells if c not in beside), key=lambda c: (order.get(c, 99), c))
+    root = "" if first.data_root in ("None", "null", "") else f" (root `{first.data_root}`)"
+    lines = [f"# Our runs on `{label}`", "",
+             f"Not the paper's data{root}: no paper number and no Δ stands beside these runs. "
+             "Accuracy in %, mAP in [0, 1], mean ± sample std over seeds, or over the "
+             "cross-validation folds where the column says folds (– for one run). No map: our "
+             "baseline without any GW map (histograms + logistic regression) on the same data, "
+             "where it ran.", "",
+             "| cell | acc. | mAP | seeds | no map | no map acc. | no map mAP |",
+             "|---|---|---|---|---|---|---|"]
+    for cell in rows:
+        c, base = cells[cell], no_map_cell(cell, cells)
+        b = cells[base] if base else None
+        lines.append(f"| `{cell}` | {_spread(c.accuracy, 100, 1)} | {_spread(c.map, 1, 2)} | "
+                     f"{_replicates(c)} | " + (f"`{base}` | {_spread(b.accuracy, 100, 1)} | "
+                                               f"{_spread(b.map, 1, 2)} |" if b else "– | – | – |"))
+    lines += ["", "## Made by", "", *_made_by([cells[c] for c in sorted(cells)])]
+    return "\n".join(lines) + "\n"
+
+
+# --- a parent run's summary ---------------------------------------------------------------------
+
+
+def parent_tags(key: str, data: dict, profile: str, group: str) -> dict[str, str]:
+    """The name, ``dataset`` and description of the parent of table (or sweep) ``key`` whose
+    cells read ``data`` (the sweep's ``data`` settings as a dict)."""
+    from mlflow.utils.mlflow_tags import MLFLOW_RUN_NAME, MLFLOW_RUN_NOTE
+
+    from gwcnn_repro.tracking.inputs import data_label
+    from gwcnn_repro.tracking.runs import parent_run_name
+
+    table = int(key) if key.isdigit() and int(key) in TITLES else None
+    paper = on_paper_data(data.get("name"), data.get("dataset"), profile)
+    dataset = data_label(data)
+    if paper and table:
+        dataset = table_data(table) + (" (synthetic stand-ins)"
+                                       if data.get("dataset") == "synthetic" else "")
+    return {MLFLOW_RUN_NAME: parent_run_name(key, profile, group, None if paper else dataset),
+            "dataset": dataset, MLFLOW_RUN_NOTE: parent_note(table, dataset, paper, profile)}
+
+
+def parent_note(table: int | None, dataset: str, paper: bool, profile: str) -> str:
+    """A parent's description: the paper's numbers for its table's cells (only when its runs
+    read the paper's data), and where its own numbers go when the sweep ends."""
+    ours = ("When the sweep ends, this run logs each cell's `<cell>/test_accuracy_mean`, "
+            "`_std`, `<cell>/test_map_mean`, `_std` and `<cell>/n_runs` (accuracy as a "
+            "fraction), and its report table under `report/`.")
+    if table is None:
+        return f"Sweep on `{dataset}`, profile `{profile}`. {ours}"
+    if not paper:
+        return (f"Table {table}'s cells on `{dataset}`, profile `{profile}`: not the paper's "
+                f"data ({table_data(table)}), so no paper number is compared. {ours}")
+    lines = [f"**{TITLES[table]}**, profile `{profile}`, data `{dataset}`.", "",
+             "The paper's numbers for this table's cells (accuracy %, mAP):", "",
+             "| row | method | cell | paper acc. | paper mAP |", "|---|---|---|---|---|"]
+    for r in rows_of(table):
+        lines.append(f"| {r.label} | {r.method} | `{r.cell}` | {_paper(r.gwcnn[0], 'acc')} | "
+                     f"{_paper(r.gwcnn[1], 'map')} |")
+    return "\n".join([*lines, "", ours])
+
+
+def parent_metrics(groups: dict[str, dict[str, CellRuns]]) -> dict[str, float]:
+    """``<cell>/test_accuracy_mean`` and ``_std``, ``<cell>/test_map_mean`` and ``_std`` (sample
+    std over seeds or folds), ``<cell>/n_runs``; a cell that ran on two data groups is
+    prefixed by its data's name beyond the first."""
+    out: dict[str, float] = {}
+    for cells in groups.values():
+        for cell, c in cells.items():
+            name = cell if f"{cell}/n_runs" not in out else f"{c.data_label}/{cell}"
+            for metric, values in (("test_accuracy", c.accuracy), ("test_map", c.map)):
+                m, sd = mean_std(values)
+                out[f"{name}/{metric}_mean"], out[f"{name}/{metric}_std"] = m, sd
+            out[f"{name}/n_runs"] = float(len(c.run_ids))
+    return out
+
+
+def summarise_parent(client, parent) -> None:
+    """What a parent logs as its sweep ends (the ``summarise`` of
+    :func:`~gwcnn_repro.tracking.runs.close_parents`): :func:`parent_metrics` of the sweep's
+    FINISHED runs of its table's cells (every cell run of the sweep for a parent without a
+    table), and the report of those runs: ``report/table<t>.md`` for the runs on the paper's
+    data, ``report/dataset_<name>.md`` for any other data."""
+    import time
+
+    from mlflow.entities import Metric
+
+    t = parent.data.tags
+    key, group = t.get("table", ""), t.get("sweep_group", "")
+    runs = _finished_runs(client, parent.info.experiment_id, None, group)
+    if key.isdigit():
+        runs = [r for r in runs if key in r.data.tags.get("tables", "").split(",")]
+    groups = group_runs(client, runs)
+    now = int(time.time() * 1000)
+    have = parent.data.metrics
+    metrics = [Metric(k, v, now, 0) for k, v in parent_metrics(groups).items()
+               if have.get(k) != v]  # a reopened parent logs only what changed
+    if metrics:
+        client.log_batch(parent.info.run_id, metrics=metrics)
+    for data, cells in groups.items():
+        if data == PAPER and key.isdigit() and int(key) in TITLES:
+            table = int(key)
+            text, name = render_markdown(table, table_rows(table, cells), cells), f"table{key}.md"
+        else:
+            text, name = render_dataset(cells), dataset_file(next(iter(cells.values())).data_label)
+        client.log_text(parent.info.run_id, text, f"report/{name}")
+
+
 def write_reports(uri: str, out: str | Path, experiment: str = "gwcnn",
                   profile: str | None = None, provenance: str = "") -> list[Path]:
-    """``table1.md`` … ``table4.md``, their ``.csv``, and an index ``README.md`` under ``out``.
+    """``table1.md`` … ``table4.md`` and their ``.csv`` (the runs on the paper's data), a
+    ``dataset_<name>.md`` per other dataset (:func:`render_dataset`), and an index
+    ``README.md`` under ``out``.
 
     Args:
         provenance: markdown lines (command, commit, machine) of the report itself.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    cells = collect(uri, experiment, profile)
+    groups = collect_all(uri, experiment, profile)
+    cells = groups.get(PAPER, {})
     written = []
     index = ["# GWCNN reproduction: tables from the MLflow store", "",
              f"- store: `{uri}`, experiment `{experiment}`"
@@ -297,6 +525,18 @@ def write_reports(uri: str, out: str | Path, experiment: str = "gwcnn",
         index.append(f"| [{TITLES[t]}](table{t}.md) ([csv](table{t}.csv)) | "
                      f"{len(ran)} / {len(ours)} | {', '.join(map(str, seeds)) or '–'} | "
                      f"{', '.join(profiles) or '–'} |")
+    others = {data: c for data, c in sorted(groups.items()) if data != PAPER}
+    if others:
+        index += ["", "Runs on other data than the paper's (no paper numbers beside them):", "",
+                  "| data | cells run | seeds | profiles |", "|---|---|---|---|"]
+    for data, dcells in others.items():
+        name = dataset_file(data)
+        (out / name).write_text(render_dataset(dcells))
+        written.append(out / name)
+        seeds = sorted({len(c.run_ids) for c in dcells.values()})
+        profiles = sorted({c.profile for c in dcells.values()})
+        index.append(f"| [{data}]({name}) | {len(dcells)} | {', '.join(map(str, seeds))} | "
+                     f"{', '.join(profiles)} |")
     (out / "README.md").write_text("\n".join(line for line in index if line is not None) + "\n")
     written.append(out / "README.md")
     return written

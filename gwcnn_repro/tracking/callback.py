@@ -2,10 +2,13 @@
 
 ``on_multirun_start`` runs once in the launching process, before the launcher starts any job:
 it creates the store and the experiment (so parallel jobs never race to create a fresh SQLite
-store) and the parent run of each table of the sweep. ``on_multirun_end`` ends those parents
-FINISHED. A sweep in which a job raised never reaches ``on_multirun_end`` (Hydra re-raises the
-job's error first), so an ``atexit`` hook ends the parents FAILED then; a sweep killed outright
-leaves them RUNNING, and the rerun with the same sweep directory reopens and reuses them.
+store) and the parent run of each table of the sweep, named and described by
+:func:`gwcnn_repro.report.tables.parent_tags`. ``on_multirun_end`` has each parent log its
+summary (:func:`gwcnn_repro.report.tables.summarise_parent`) and ends it FINISHED. A sweep in
+which a job raised never reaches ``on_multirun_end`` (Hydra re-raises the job's error first), so
+an ``atexit`` hook ends the parents FAILED then (with the summary of what finished); a sweep
+killed outright leaves them RUNNING, and the rerun with the same sweep directory reopens and
+reuses them.
 """
 
 from __future__ import annotations
@@ -39,7 +42,10 @@ class TrackingCallback(Callback):
         self._open: tuple[str, str, str] | None = None
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        from omegaconf import OmegaConf
+
         from gwcnn_repro.provenance import command_line, git_commit
+        from gwcnn_repro.report.tables import parent_tags
         from gwcnn_repro.tracking.runs import ensure_parents, sweep_parent_keys
         from gwcnn_repro.tracking.store import ensure_store
 
@@ -48,9 +54,14 @@ class TrackingCallback(Callback):
         exp_id = ensure_store(uri, name)
         keys = sweep_parent_keys(list(config.sweep.tables), str(config.sweep.name))
         code_dir = Path(__file__).resolve().parents[2]
+        profile = str(config.profile.name)
         tags = {"command": command_line(), "git_commit": git_commit(cwd=code_dir),
-                "profile": str(config.profile.name), "experiment": str(config.sweep.name)}
-        parents = ensure_parents(uri, exp_id, group, keys, tags)
+                "profile": profile, "experiment": str(config.sweep.name)}
+        # The sweep's data: a command-line data=... reaches every job; without one, each
+        # cell reads its own paper dataset (parent_tags then names the table's).
+        data = OmegaConf.to_container(config.data, resolve=True)
+        per_key = {k: parent_tags(k, data, profile, group) for k in keys}
+        parents = ensure_parents(uri, exp_id, group, keys, tags, per_key)
         log.info("MLflow store %s, experiment %s (%s), parents %s", uri, name, exp_id,
                  {k: v[0] for k, v in parents.items()})
         self._open = (uri, exp_id, group)
@@ -61,10 +72,11 @@ class TrackingCallback(Callback):
         self._close("FINISHED")
 
     def _close(self, status: str) -> None:
+        from gwcnn_repro.report.tables import summarise_parent
         from gwcnn_repro.tracking.runs import close_parents
 
         if self._open is None:
             return
         uri, exp_id, group = self._open
         self._open = None
-        close_parents(uri, exp_id, group, status)
+        close_parents(uri, exp_id, group, status, summarise=summarise_parent)

@@ -3,7 +3,11 @@
 Tags:
     parent: ``kind=parent``, ``table`` (1-4, or the sweep's name when it has no table),
         ``sweep_group`` (the sweep directory: the parents of one sweep), ``command``,
-        ``git_commit``, ``profile``, ``experiment``.
+        ``git_commit``, ``profile``, ``experiment``, ``dataset`` (the data its cells read), and
+        the description ``mlflow.note.content``. Its name: :func:`parent_run_name`, e.g.
+        ``table1 · fast · 3f9a``, ``table2 · fast · folder:mymeshes · 3f9a``. When the sweep
+        ends, :func:`close_parents` has it summarise its cells (the report's aggregates and
+        table: :func:`gwcnn_repro.report.tables.summarise_parent`).
     child: ``kind=cell``, ``cell``, ``tables`` ("1,2,3" for a shared cell), ``seed``,
         ``profile``, ``config_hash``, ``settings_hash``, ``command``, ``git_commit``,
         ``sweep_group``, ``process`` (host:pid:start of the process running it),
@@ -25,6 +29,7 @@ cells, from their last checkpoints. The claim of a cell x seed is atomic:
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import logging
 import os
 import shutil
@@ -33,7 +38,7 @@ import tempfile
 import threading
 import time
 import traceback
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 
 log = logging.getLogger(__name__)
@@ -130,10 +135,28 @@ def sweep_parent_keys(sweep_tables: Sequence[int], sweep_name: str) -> list[str]
     return [] if sweep_name in ("", "single") else [sweep_name]
 
 
+def short_id(group: str) -> str:
+    """A few hex digits of the sweep group's hash: what tells two sweeps' parents apart."""
+    return hashlib.sha256(group.encode()).hexdigest()[:4]
+
+
+def parent_run_name(key: str, profile: str, group: str, dataset: str | None = None) -> str:
+    """``table<key> · <profile> · [<dataset> · ]<short id>``: ``dataset`` only when the sweep
+    is not on the paper's data (a sweep without tables is named by its key)."""
+    what = f"table{key}" if key.isdigit() else key
+    return " · ".join([what, profile, *([dataset] if dataset else []), short_id(group)])
+
+
 def ensure_parents(uri: str, experiment_id: str, group: str, keys: Iterable[str],
-                   tags: dict[str, str]) -> dict[str, tuple[str, bool]]:
+                   tags: dict[str, str], per_key: Mapping[str, Mapping[str, str]] | None = None
+                   ) -> dict[str, tuple[str, bool]]:
     """The parent run of each table key in ``group``, created if missing (under the store
     lock, so parallel jobs never create two); a FINISHED one of the same group is reopened.
+
+    Args:
+        tags: the tags of every parent created.
+        per_key: more tags of one key's parent (its name ``mlflow.runName``, ``dataset``, its
+            description); without a name, :func:`parent_run_name` of ``tags["profile"]``.
 
     Returns:
         key -> (run id, created by this call).
@@ -156,18 +179,25 @@ def ensure_parents(uri: str, experiment_id: str, group: str, keys: Iterable[str]
                     client.update_run(run.info.run_id, status="RUNNING")
                 out[key] = (run.info.run_id, False)
                 continue
-            name = f"table{key}" if key.isdigit() else key
+            own = dict((per_key or {}).get(key, {}))
+            own.setdefault(MLFLOW_RUN_NAME,
+                           parent_run_name(key, tags.get("profile", "?"), group))
             run = client.create_run(experiment_id, tags={
-                **tags, "kind": KIND_PARENT, "table": key, "sweep_group": group,
-                MLFLOW_RUN_NAME: name,
-            })
+                **tags, **own, "kind": KIND_PARENT, "table": key, "sweep_group": group})
             out[key] = (run.info.run_id, True)
     return out
 
 
+#: What a closing parent logs before it ends: ``summarise(client, parent_run)``.
+Summariser = Callable[[object, object], None]
+
+
 def close_parents(uri: str, experiment_id: str, group: str, status: str = "FINISHED",
-                  run_ids: Iterable[str] | None = None) -> list[str]:
-    """End the RUNNING parents of ``group`` (or just ``run_ids``) with ``status``."""
+                  run_ids: Iterable[str] | None = None,
+                  summarise: Summariser | None = None) -> list[str]:
+    """End the RUNNING parents of ``group`` (or just ``run_ids``) with ``status``, each after
+    ``summarise`` logged its summary (a summary that fails is logged as a warning: the
+    parent still ends)."""
     from mlflow import MlflowClient
 
     client = MlflowClient(tracking_uri=uri)
@@ -178,6 +208,11 @@ def close_parents(uri: str, experiment_id: str, group: str, status: str = "FINIS
     closed = []
     for run in found:
         if wanted is None or run.info.run_id in wanted:
+            if summarise is not None:
+                try:
+                    summarise(client, run)
+                except Exception as e:  # the parent's status matters more than its summary
+                    log.warning("could not summarise parent %s: %s", run.info.run_id, e)
             client.set_terminated(run.info.run_id, status=status)
             closed.append(run.info.run_id)
     return closed

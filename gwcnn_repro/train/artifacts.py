@@ -1,4 +1,5 @@
-"""The files a cell writes beside its metrics: confusion matrix, tSNEs, a grid of mapped images.
+"""The files a cell writes beside its metrics: confusion matrix, tSNEs, a grid of mapped images,
+and the spec of its model (what turns a mesh into the CNN's input, :class:`ModelSpec`).
 
 Shape legend: S shapes, K channels, k grid side.
 """
@@ -6,11 +7,21 @@ Shape legend: S shapes, K channels, k grid side.
 from __future__ import annotations
 
 import dataclasses
+import json
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from gwcnn_repro.train.config import CellConfig
+
+#: The spec's file name, in a cell's output folder and among a logged model's extra files.
+MODEL_SPEC_FILE = "gwcnn_model.json"
+#: Bump when :class:`ModelSpec` changes meaning (older specs are refused by ``from_json``).
+MODEL_SPEC_FORMAT = 1
+#: The sampling seed of every shape's preprocessing: ``prepare_cell_data`` leaves
+#: ``prepare_lazy_dataset`` at its default.
+PREPARE_SEED = 0
 
 
 def write_artifacts(out: Path, cfg: CellConfig, res) -> dict[str, str]:
@@ -25,7 +36,7 @@ def write_artifacts(out: Path, cfg: CellConfig, res) -> dict[str, str]:
         p = plot_confusion(res.confusion, names, out / "confusion.png",
                            title=f"no-map baseline, split {split}: accuracy {100 * acc:.1f} %")
         return {"confusion": str(p)}
-    arts = {}
+    arts = {"model_spec": str(write_model_spec(out, cfg, res))}
     if res.d0 is not None and res.d0.learned is not None:
         arts["d0"] = str(res.d0.learned.save(out / "learned_D0.pt"))
     p = out / "confusion.png"
@@ -72,4 +83,80 @@ def _image_grid(out: Path, cfg: CellConfig, res) -> Path:
     p = out / "mapped_images.png"
     plot_image_grid(images[idx].numpy(), [names[labels[i]] for i in idx], str(p),
                     channel_names=list(cfg.features.use))
+    return p
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """How a cell turned a shape into its CNN's input, so that a new mesh gets the same image.
+
+    Attributes:
+        class_names: the C classes, by label (the CNN's output order).
+        n_points, distance, features, prepare_seed: ``prepare_shape``'s arguments (every
+            prepared feature, one channel each).
+        normalizer: the training split's ``FeatureNormalizer.to_dict()`` (on ``features``).
+        channels: indices into ``features`` of the K channels the CNN sees; ``channel_names``
+            their names.
+        solver: the :class:`~gwcnn_repro.gw.GWSettings` fields of the cold maps.
+        grid_size: k; ``grid``: the cell's grid kind (its D0 is stored beside, not here).
+    """
+
+    class_names: tuple[str, ...]
+    n_points: int
+    distance: str
+    features: tuple[str, ...]
+    normalizer: dict
+    channels: tuple[int, ...]
+    channel_names: tuple[str, ...]
+    solver: dict
+    grid_size: int
+    grid: str
+    prepare_seed: int = PREPARE_SEED
+    format: int = MODEL_SPEC_FORMAT
+
+    @property
+    def image_shape(self) -> tuple[int, int, int]:
+        """(K,k,k), the CNN's input per shape."""
+        return (len(self.channels), self.grid_size, self.grid_size)
+
+    def settings(self):
+        """The solver settings as a :class:`~gwcnn_repro.gw.GWSettings`."""
+        from gwcnn_repro.gw.settings import GWSettings
+
+        return GWSettings(**self.solver)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=1)
+
+    @classmethod
+    def from_json(cls, text: str, source: str = "model spec") -> ModelSpec:
+        """Raises :class:`~gwcnn_repro.errors.SettingError` naming ``source`` on a bad spec."""
+        from gwcnn_repro.errors import SettingError
+
+        try:
+            d = json.loads(text)
+            if d.get("format") != MODEL_SPEC_FORMAT:
+                raise ValueError(f"format {d.get('format')!r}, this code reads "
+                                 f"{MODEL_SPEC_FORMAT}")
+            tuples = ("class_names", "features", "channels", "channel_names")
+            return cls(**{k: tuple(v) if k in tuples else v for k, v in d.items()})
+        except (ValueError, TypeError, AttributeError) as e:
+            raise SettingError(f"{source}: not a GWCNN model spec ({e})") from None
+
+
+def model_spec(cfg: CellConfig, res) -> ModelSpec:
+    """The :class:`ModelSpec` of a finished GWCNN cell (``res``: its CellResult)."""
+    return ModelSpec(
+        class_names=tuple(res.class_names), n_points=cfg.data.n_points,
+        distance=cfg.distance.kind, features=tuple(cfg.features.prepare),
+        normalizer=res.data.data.ds.normalizer.to_dict(),
+        channels=tuple(cfg.features.channels), channel_names=tuple(cfg.features.use),
+        solver=asdict(cfg.solver), grid_size=cfg.grid.size, grid=cfg.grid.kind,
+    )
+
+
+def write_model_spec(out: Path, cfg: CellConfig, res) -> Path:
+    """``gwcnn_model.json`` under ``out`` (the tracking logs it with the CNN and D0)."""
+    p = Path(out) / MODEL_SPEC_FILE
+    p.write_text(model_spec(cfg, res).to_json())
     return p

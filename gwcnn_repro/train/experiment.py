@@ -281,19 +281,27 @@ class CellResult:
 # --- stage 1: data ------------------------------------------------------------------------------
 
 
+def data_root(cfg: CellConfig) -> Path:
+    """The folder the cell's shapes are read from: ``data.root``, else the dataset's folder
+    under ``paths.data_dir`` (the synthetic set's under the cache)."""
+    d = cfg.data
+    if d.dataset == "synthetic":
+        return synthetic_root(cfg)
+    if d.root:
+        return Path(d.root)
+    return Path(cfg.paths.data_dir) / DATA_FOLDERS[d.dataset]
+
+
 def index_records(cfg: CellConfig) -> list[ShapeRecord]:
     """The cell's dataset index (train and test records; "val" for a ModelNet fold)."""
     d = cfg.data
-    data_dir = Path(cfg.paths.data_dir)
+    root = data_root(cfg)
     if d.dataset == "shrec":
-        root = Path(d.root) if d.root else data_dir / DATA_FOLDERS["shrec"]
         return index_shrec(root, split=d.split, seed=cfg.seed)
     if d.dataset == "modelnet":
-        root = Path(d.root) if d.root else data_dir / DATA_FOLDERS["modelnet"]
         return _modelnet_records(root, cfg)
     if d.dataset == "folder":
-        return index_folder(d.root, train_fraction=d.train_fraction, seed=cfg.seed)
-    root = synthetic_root(cfg)
+        return index_folder(root, train_fraction=d.train_fraction, seed=cfg.seed)
     s = d.synthetic
     records = make_synthetic_dataset(root, n_classes=s.classes, n_per_class=s.per_class,
                                      n_train=s.train, layout=s.layout)
