@@ -50,13 +50,14 @@ def _job(work: Path, cache: Path, attempt: int = 0, kill: str | None = None):
 
 
 def _result(uri: str, run) -> dict:
-    """The run's result figures (no wall times, no cache counters) and its curves."""
+    """The run's result figures (no wall times, no cache counters, no resource usage: cpu_s and
+    peak_rss_mb measure the attempt, not the result) and its curves."""
     from mlflow import MlflowClient
 
     client = MlflowClient(uri)
     final = {k: v for k, v in run.data.metrics.items()
              if not (k.endswith("_s") or k.split("/")[0] in ("time", "checkpoint")
-                     or k == "maps_cached")}
+                     or k in ("maps_cached", "peak_rss_mb"))}
     curves = {k: [(m.step, m.value) for m in sorted(client.get_metric_history(
         run.info.run_id, k), key=lambda m: m.step)] for k in CURVES}
     return {"final": final, "curves": curves}
