@@ -188,7 +188,7 @@ def test_an_outside_sigterm_mid_run_is_resumable(tmp_path, cache, reference):
 
 
 def test_two_identical_sweeps_at_once_run_each_cell_and_seed_once(tmp_path, cache):
-    """Table 2's smoke sweep (3 cells x 2 seeds) twice at the same instant on one store (two
+    """Table 2's smoke sweep (4 cells x 2 seeds) twice at the same instant on one store (two
     sweep folders, one cache): every cell x seed runs once, the other sweep finds it taken."""
     from gwcnn_repro.report.tables import collect
 
@@ -201,12 +201,12 @@ def test_two_identical_sweeps_at_once_run_each_cell_and_seed_once(tmp_path, cach
     outs = [p.communicate(timeout=900)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], [o[-3000:] for o in outs]
     runs = _children(uri)  # every child run of the store, whatever its status
-    assert len(runs) == 6 and {r.info.status for r in runs} == {"FINISHED"}  # 3 cells x 2
-    assert len({r.data.tags["config_hash"] for r in runs}) == 6
+    assert len(runs) == 8 and {r.info.status for r in runs} == {"FINISHED"}  # 4 cells x 2
+    assert len({r.data.tags["config_hash"] for r in runs}) == 8
     ran = [o.count(": accuracy ") for o in outs]
     taken = [o.count("running as run") + o.count("done as run") for o in outs]
     print(f"two sweeps: jobs run {ran}, jobs that found their cell taken {taken}")
-    assert sum(ran) == 6 and sum(taken) >= 1
+    assert sum(ran) == 8 and sum(taken) >= 1
     for cell in collect(uri).values():
         assert sorted(cell.seeds) == [0, 1]  # the report counts each seed once
 

@@ -130,5 +130,5 @@ def test_runs_page_shows_the_metric_columns_and_the_child_runs(tmp_path):
     run_png, run_html = tmp_path / "ui_run.png", (tmp_path / "ui_run.html").read_text()
     assert _is_png(run_png)
     assert "train/classifier_loss" in run_html and "js-plotly-plot" in run_html
-    # No logged model in this store: the model page is skipped.
-    assert not (tmp_path / "ui_model.png").exists()
+    # Every GWCNN cell logs its model (gwcnn_repro.tracking.model): the model page is shown.
+    assert _is_png(tmp_path / "ui_model.png")

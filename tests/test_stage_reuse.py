@@ -153,8 +153,9 @@ def test_the_training_benchmark_runs_the_stages(tmp_path, calls, monkeypatch):
     assert _bench("train", "--root", str(root), "--n", "24", "--grid", "8", "--shapes", "3",
                   "--pairs", "2", "--val-pairs", "2", "--epochs", "2", "--jobs", "1",
                   "--finetune", "--report", str(out)) == 0
-    # fine-tuning re-maps every shape cold at the new D0 (inside classify)
-    assert _count(calls) == {"prepare_cell_data": 1, "fit_d0": 1, "classify": 1,
+    # one prepare + Siamese stage per form (dense, factored D, factored D and D0: default
+    # --forms); the classifier once; fine-tuning re-maps every shape cold at the new D0
+    assert _count(calls) == {"prepare_cell_data": 3, "fit_d0": 3, "classify": 1,
                              "map_shapes": 1}
     cfg = calls[0][1][0]
     assert (cfg.data.n_points, cfg.grid.size, cfg.metric_learning.epochs) == (24, 8, 2)
