@@ -200,14 +200,12 @@ class MetricAlignment(nn.Module):
         if (self.settings.d0_rank is None or isinstance(D0, LowRankMetric)
                 or not D0.requires_grad or not torch.is_grad_enabled()):
             return None
-        W = self.metric.W
-        key = (W.data_ptr(), W._version, D0.dtype, D0.device)
-        if self._prefix_factors is None or self._prefix_factors[0] != key:
+        def make():
             F0 = randomized_factor(D0.detach(), self.settings.d_rank_tol)
-            if F0 is not None and isinstance(self.settings.d0_rank, int):
-                F0 = None if F0.rank > self.settings.d0_rank else F0
-            self._prefix_factors = (key, F0)
-        return self._prefix_factors[1]
+            cap = self.settings.d0_rank
+            return None if F0 is not None and isinstance(cap, int) and F0.rank > cap else F0
+
+        return self._per_d0_version("_prefix_factors", D0.dtype, D0.device, make)
 
     def _fingerprints(self, D: Metric, mu: Tensor, valid: Tensor, fingerprints) -> list[str]:
         B = mu.shape[0]
@@ -225,12 +223,20 @@ class MetricAlignment(nn.Module):
         D0 = self.metric()
         if self.settings.d0_rank is None or D0.requires_grad:
             return D0.to(dtype=dtype, device=device)
+        return self._per_d0_version("_d0_factors", dtype, device, lambda: factor_grid_metric(
+            D0.detach(), self.settings.d0_rank, self.settings.d_rank_tol
+        ).to(dtype=dtype, device=device))
+
+    def _per_d0_version(self, slot: str, dtype, device, make):
+        """``make()`` once per state of the metric's parameter (and dtype, device), cached in
+        the attribute ``slot`` as (key, value)."""
         W = self.metric.W
         key = (W.data_ptr(), W._version, dtype, device)
-        if self._d0_factors is None or self._d0_factors[0] != key:
-            F0 = factor_grid_metric(D0.detach(), self.settings.d0_rank, self.settings.d_rank_tol)
-            self._d0_factors = (key, F0.to(dtype=dtype, device=device))
-        return self._d0_factors[1]
+        cached = getattr(self, slot)
+        if cached is None or cached[0] != key:
+            cached = (key, make())
+            setattr(self, slot, cached)
+        return cached[1]
 
     def _shape_metric(self, D: Metric, mask: Tensor | None) -> Metric:
         """D as the products take it: factors pass through; a dense D is factored when
