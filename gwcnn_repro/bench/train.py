@@ -384,8 +384,8 @@ def _fmt(v, unit: str) -> str:
         return v
     if not math.isfinite(v):
         return "—"
-    if unit == "h":
-        return f"{v:.2f} h"
+    if unit == "h":  # hours; under 0.1 h in seconds, so a small projection never reads "0.00 h"
+        return f"{v:.2f} h" if v >= 0.1 else _fmt(v * 3600, "s")
     if unit == "MiB":
         return f"{v:.0f} MiB"
     # "s": seconds, with a ratio to dense; "t": seconds, without
