@@ -26,11 +26,18 @@ defaults:
   - figure: null
   - profile: paper
   - experiment: null
+  # Hydra's basic sweeper minus the jobs FINISHED in the store (a rerun launches only what is
+  # left); hparams_search files select sweeper=optuna (conf/sweeper/)
+  - sweeper: resume
+  # an Optuna search over a cell's settings (conf/hparams_search/), e.g. hparams_search=shrec_lr
+  - hparams_search: null
   - override hydra/launcher: local
-  # Hydra's basic sweeper minus the jobs FINISHED in the store (a rerun launches only what is left)
-  - override hydra/sweeper: resume
 
 seed: 0
+
+# A metric of the job's run (e.g. val_accuracy) that gwcnn-run returns to a search's sweeper
+# instead of its summary; conf/hparams_search/ sets it. null: the summary.
+optimized_metric: null
 
 # What a sweep covers; experiment files set it. A cell's child run is nested under the parent
 # run of its first table in `tables` (or of its own first table outside any experiment).

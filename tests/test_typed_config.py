@@ -88,7 +88,7 @@ def _alternative(value, name: str):
                "margin": 3.0, "layout": "modelnet", "dataset": "shrec",
                "fold": 1, "dropout": 0.25, "prepare": ("gc", "cf", "wks", "sdf"),
                "use": ("gc",), "channels": (4, 8), "name": "other", "sinkhorn_tol": 1e-7,
-               "train_fraction": 0.3, "protocol": "paper"}
+               "train_fraction": 0.3, "protocol": "paper", "val_fraction": 0.2}
     if name == "split":
         return "16" if value == "10" else "10"
     if name in special and special[name] is not None:

@@ -10,6 +10,11 @@ split: "16"
 fold: null
 n_folds: 5
 n_points: ${profile.n_points}
+# > 0: a stratified, seeded share of the training split held out as "val": it selects the
+# classifier's epoch and is what conf/hparams_search/ scores (the test split is never seen).
+# 0 (the paper's protocol): no validation split, and the run hashes stay those of the runs
+# already tracked (the key is hashed only when > 0).
+val_fraction: 0
 # Used only when dataset is "synthetic" (the smoke profile), in the SHREC layout (no
 # synthetic.layout key: it defaults to shrec, and leaving it out keeps the run hashes of the
 # SHREC cells those of the runs already tracked).

@@ -250,7 +250,7 @@ def setting_error_line(err: Exception, cfg: DictConfig | None = None) -> str:
 
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
-def main(cfg: DictConfig) -> dict:
+def main(cfg: DictConfig) -> dict | float:
     from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode
 
@@ -271,6 +271,10 @@ def main(cfg: DictConfig) -> dict:
 
             remember_job_hash(cfg.paths.cache_dir, hc.runtime.config_sources, hc.overrides.task,
                               out["config_hash"])
+        if cfg.get("optimized_metric"):  # a search (conf/hparams_search/) reads one number
+            from gwcnn_repro.cli.hparams_search import search_value
+
+            return search_value(str(cfg.tracking.uri), out, str(cfg.optimized_metric))
         return out
     except SettingError as e:
         # SystemExit passes through Hydra's error report: one line, no traceback.

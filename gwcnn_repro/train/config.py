@@ -111,6 +111,10 @@ class DataConfig:
         train_fraction: "folder" only: each class's share of training shapes.
         train_per_class, test_per_class: ModelNet only: at most this many shapes of each class
             of the official train / test split (0: all), drawn once with a fixed seed.
+        val_fraction: > 0: this share of each class's training shapes (at least one, seeded
+            by ``seed``) becomes the "val" split, which selects the classifier's epoch and is
+            what a hyper-parameter search scores (conf/hparams_search/); the test split stays
+            as it is. 0: no validation split. Not with a ModelNet fold (the fold is its "val").
         synthetic: the synthetic set (dataset "synthetic").
     """
 
@@ -124,6 +128,7 @@ class DataConfig:
     train_fraction: float = 0.5
     train_per_class: int = 0
     test_per_class: int = 0
+    val_fraction: float = 0.0
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
 
     def validate(self, prefix: str = "data") -> None:
@@ -141,6 +146,12 @@ class DataConfig:
             raise _fail(f"{prefix}.fold", self.fold, f"null or an integer in [0, {self.n_folds})")
         if not _real(self.train_fraction) or not 0.0 < self.train_fraction < 1.0:
             raise _fail(f"{prefix}.train_fraction", self.train_fraction, "a number in (0, 1)")
+        if not _real(self.val_fraction) or not 0.0 <= self.val_fraction < 1.0:
+            raise _fail(f"{prefix}.val_fraction", self.val_fraction, "a number in [0, 1)")
+        if self.val_fraction > 0 and self.fold is not None:
+            raise _fail(f"{prefix}.val_fraction", self.val_fraction,
+                        f"0 with {prefix}.fold={self.fold} (the held-out fold is the validation "
+                        "split)")
         self.synthetic.validate(f"{prefix}.synthetic")
 
     @property
@@ -459,9 +470,10 @@ class CellConfig:
 
     @property
     def select_split(self) -> str | None:
-        """"val" for a ModelNet fold (the held-out fold selects the classifier epoch; the test
-        split is never seen), else None."""
-        return "val" if self.data.uses_folds and self.data.fold is not None else None
+        """"val" for a ModelNet fold or a ``data.val_fraction`` > 0 (the held-out shapes select
+        the classifier epoch; the test split is never seen), else None."""
+        fold = self.data.uses_folds and self.data.fold is not None
+        return "val" if fold or self.data.val_fraction > 0 else None
 
     @property
     def learned(self) -> bool:
@@ -475,6 +487,8 @@ class CellConfig:
         for k in NOT_RESULT:
             d.pop(k)
         d["data"].pop("root")
+        if not self.data.val_fraction:  # as every run made before the setting existed
+            d["data"].pop("val_fraction")
         if self.data.dataset != "synthetic":
             d["data"].pop("synthetic")
         if not self.learned:

@@ -293,7 +293,15 @@ def data_root(cfg: CellConfig) -> Path:
 
 
 def index_records(cfg: CellConfig) -> list[ShapeRecord]:
-    """The cell's dataset index (train and test records; "val" for a ModelNet fold)."""
+    """The cell's dataset index (train and test records; "val" for a ModelNet fold or a
+    ``data.val_fraction`` > 0, taken from the training records)."""
+    records = _index_splits(cfg)
+    if cfg.data.val_fraction > 0:
+        records = mark_validation(records, cfg.data.val_fraction, cfg.seed)
+    return records
+
+
+def _index_splits(cfg: CellConfig) -> list[ShapeRecord]:
     d = cfg.data
     root = data_root(cfg)
     if d.dataset == "shrec":
@@ -331,6 +339,28 @@ def subset_per_class(records: list[ShapeRecord], split: str, k: int) -> list[Sha
         pos = [i for i, r in enumerate(records) if r.label == c and r.split == split]
         keep.update(pos if len(pos) <= k else rng.choice(pos, size=k, replace=False).tolist())
     return [r for i, r in enumerate(records) if r.split != split or i in keep]
+
+
+def mark_validation(records: list[ShapeRecord], fraction: float, seed: int
+                    ) -> list[ShapeRecord]:
+    """A stratified, seeded share of the train records becomes "val": of each class's ``n``
+    training records, ``round(fraction * n)`` clipped to [1, n - 1] (every class keeps shapes
+    on both sides). The test records and the order are kept.
+
+    Raises:
+        DatasetError: a class has fewer than 2 training records.
+    """
+    rng = np.random.default_rng(seed)
+    val: set[int] = set()
+    for c in sorted({r.label for r in records}):
+        pos = [i for i, r in enumerate(records) if r.label == c and r.split == "train"]
+        if len(pos) < 2:
+            raise DatasetError(f"data.val_fraction: class {c} has {len(pos)} training shapes; "
+                               "a validation split needs at least 2")
+        k = min(max(1, round(fraction * len(pos))), len(pos) - 1)
+        val.update(rng.choice(pos, size=k, replace=False).tolist())
+    return [dataclasses.replace(r, split="val") if i in val else r
+            for i, r in enumerate(records)]
 
 
 def _modelnet_records(root: Path, cfg: CellConfig) -> list[ShapeRecord]:

@@ -1,0 +1,1 @@
+"""Hydra plugin package (Hydra finds plugins only under the ``hydra_plugins`` namespace)."""
