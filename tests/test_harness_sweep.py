@@ -37,7 +37,9 @@ def cache(tmp_path_factory) -> Path:
 
 def _env(cache: Path) -> dict:
     env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
-    env.update(GWCNN_CACHE=str(cache), MLFLOW_DISABLE_TELEMETRY="true", PYTHONUNBUFFERED="1")
+    # MLflow's system metrics every second (default 10 s: longer than a smoke run)
+    env.update(GWCNN_CACHE=str(cache), MLFLOW_DISABLE_TELEMETRY="true", PYTHONUNBUFFERED="1",
+               MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL="1")
     return env
 
 
@@ -99,6 +101,26 @@ def test_smoke_sweep_logs_every_cell_and_seed_once(smoke):
     out = smoke["out"]
     assert out.count(CREATED) == 1 and out.index(CREATED) < out.index("Launching jobs")
     assert smoke["seconds"] < 180 * 2  # the ≤ 3 min goal on 2 idle cores, with slack for load
+
+
+def test_runs_carry_mlflows_source_git_and_system_metrics(smoke):
+    """Provenance from MLflow's run context (not our own tags), system metrics from
+    mlflow.start_run(log_system_metrics=True) while each child ran."""
+    from gwcnn_repro.provenance import REPO_ROOT
+
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True,
+                          text=True).stdout.strip()
+    children, parents = _children(smoke["uri"]), _parents(smoke["uri"])
+    for r in children + parents:
+        t = r.data.tags
+        assert Path(t["mlflow.source.name"]).name == "gwcnn-run", t["mlflow.source.name"]
+        assert t["mlflow.source.type"] == "LOCAL" and t.get("mlflow.user")
+        assert t["mlflow.source.git.commit"] == head and "git_commit" not in t
+    with_system = [r for r in children if "system/cpu_utilization_percentage" in r.data.metrics]
+    assert with_system, sorted(children[0].data.metrics)
+    m = with_system[0].data.metrics
+    assert 0 <= m["system/cpu_utilization_percentage"] <= 100
+    assert m["system/system_memory_usage_megabytes"] > 100
 
 
 def test_modelnet_cells_read_the_synthetic_modelnet_layout(smoke, cache):

@@ -211,3 +211,51 @@ def test_the_sweep_callback_names_its_parents(tmp_path, monkeypatch):
         "table3 · smoke ·": ("shrec11 (synthetic stand-ins)", "FINISHED"),
         "table4 · smoke ·": ("modelnet10, modelnet40 (synthetic stand-ins)", "FINISHED"),
         "table2 · fast · folder:mymeshes ·": ("folder:mymeshes", "FINISHED")}
+
+
+def test_tuned_runs_are_listed_apart_and_never_in_the_papers_tables(tmp_path):
+    """Two trials of a search on SHREC'11 (data.val_fraction = 0.2), ending after sweep A's
+    runs of the same cell: the paper's Table 2 and the claims keep A's runs; the trials get a
+    table of their own, a row per trial, best validation accuracy first."""
+    from mlflow import MlflowClient
+
+    from gwcnn_repro.report.tables import SEARCH
+    from gwcnn_repro.tracking import ensure_store
+
+    uri = f"sqlite:///{tmp_path}/m.db"
+    exp = ensure_store(uri, "gwcnn")
+    client = MlflowClient(tracking_uri=uri)
+    for seed, (a, m) in enumerate(zip(RUNS[0][4], RUNS[0][5], strict=True)):
+        _run(client, exp, "A", SHREC, "split10_distorted", "2", seed, a, m, "")
+    trials = [("0.001", 0.70, 0.95, 0.90), ("0.0001", 0.80, 0.60, 0.55)]  # lr, val, test, mAP
+    for i, (lr, val, acc, mp) in enumerate(trials):
+        end = next(_clock) * 3_600_000
+        tags = {"kind": "cell", "cell": "split10_distorted", "seed": "0", "profile": "fast",
+                "tables": "2", "sweep_group": "sweeps/search", "settings_hash": f"trial{i}",
+                "hparams_search": "hparams_search_shrec_lr"}
+        rid = client.create_run(exp, start_time=end - 60_000, tags=tags).info.run_id
+        for k, v in {**{f"data.{k}": v for k, v in SHREC.items()}, "data.val_fraction": "0.2",
+                     "trainer.lr": lr, "seed": "0"}.items():
+            client.log_param(rid, k, v)
+        for k, v in (("val_accuracy", val), ("test_accuracy", acc), ("test_map", mp)):
+            client.log_metric(rid, k, v)
+        client.set_terminated(rid, "FINISHED", end_time=end)
+
+    groups = collect_all(uri)
+    assert set(groups) == {PAPER, SEARCH + "shrec11"}
+    assert groups[PAPER]["split10_distorted"].accuracy == [0.90, 0.92, 0.94]
+    assert len(groups[SEARCH + "shrec11"]) == 2  # one entry per trial, not the latest only
+    runs = cl.select_runs(cl.read_runs(uri), "fast")
+    assert [r.metrics["test_accuracy"] for r in runs["split10_distorted"]] == [0.90, 0.92, 0.94]
+
+    written = {p.name for p in write_reports(uri, tmp_path / "r")}
+    assert "dataset_search_shrec11.md" in written
+    t2 = (tmp_path / "r" / "table2.md").read_text()
+    assert "92.0 ± 2.0" in t2 and "95.0" not in t2 and "60.0" not in t2
+    text = (tmp_path / "r" / "dataset_search_shrec11.md").read_text()
+    assert text.startswith("# Tuned runs on `shrec11`")
+    assert "`data.val_fraction` = 0.2" in text and "| `trainer.lr` |" in text
+    rows = [ln for ln in text.splitlines() if ln.startswith("| `split10_distorted`")]
+    # best validation accuracy first (0.80: lr 1e-4), though its test accuracy is the lower
+    assert rows[0].startswith("| `split10_distorted` (best) | 0.0001 | 80.0 | 60.0 ± – |")
+    assert rows[1].startswith("| `split10_distorted` | 0.001 | 70.0 | 95.0 ± – |")

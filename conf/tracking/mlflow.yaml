@@ -10,3 +10,6 @@ command: null
 # Figure cells (conf/figure/) only: the store whose split10_learned run lends Figs. 7-9 its
 # learned D0 (figure.d0=auto); null: uri. Not part of the config hash.
 d0_uri: null
+# MLflow's system metrics (psutil: CPU, memory, disk, network as system/* every 10 s) while a
+# child runs (mlflow.start_run(log_system_metrics=...)). Not part of the config hash.
+system_metrics: true

@@ -124,8 +124,10 @@ def run(cfg: DictConfig) -> dict:
         ckpt.start(claim.run_id, config_hash=h)
     hooks = CellHooks(ckpt, every_s=cell_cfg.resources.checkpoint_every_s,
                       attempt=claim.resume_count, kill_at=KillPoint.from_env())
+    system_metrics = bool(tr.get("system_metrics", True))
     with tracked_run(client, claim.run_id, close_parent=claim.close_parent,
-                     attempt=claim.resume_count) as rid, stop_on_signals(hooks):
+                     attempt=claim.resume_count, system_metrics=system_metrics) as rid, \
+            stop_on_signals(hooks):
         metrics = _execute(client, rid, conf, cell_cfg, job, claim, hooks)
     if not cell_cfg.resources.keep_checkpoints:
         ckpt.clear()
@@ -138,7 +140,7 @@ def _run_tags(conf: dict, cell_cfg, job: Job, h: str, uri: str, exp_id: str):
     single run outside a sweep, else None)."""
     from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
 
-    from gwcnn_repro.provenance import command_line, git_commit
+    from gwcnn_repro.provenance import command_line
     from gwcnn_repro.report.tables import parent_tags
     from gwcnn_repro.tracking import settings_hash
     from gwcnn_repro.tracking.callback import sweep_group
@@ -148,8 +150,8 @@ def _run_tags(conf: dict, cell_cfg, job: Job, h: str, uri: str, exp_id: str):
     group = sweep_group(tr["group"], conf["paths"]["output_dir"])
     key = parent_key(job.tables, job.sweep_tables, job.sweep)
     command = tr["command"] or command_line()
-    common = {"git_commit": git_commit(cwd=REPO_DIR), "profile": job.profile,
-              "experiment": job.sweep}
+    # the commit and source: MLflow's run-context tags (gwcnn_repro.tracking.context)
+    common = {"profile": job.profile, "experiment": job.sweep}
     parents = ensure_parents(uri, exp_id, group, [key], {**common, "command": command},
                              {key: parent_tags(key, conf["data"], job.profile, group)})
     parent_id, created = parents[key]
@@ -160,6 +162,9 @@ def _run_tags(conf: dict, cell_cfg, job: Job, h: str, uri: str, exp_id: str):
         MLFLOW_PARENT_RUN_ID: parent_id, MLFLOW_RUN_NAME: job.run_name,
         **({"figure": job.figure} if job.figure else {}),
         **({"fold": str(job.fold)} if job.fold is not None else {}),
+        # a trial of a hyper-parameter search (conf/hparams_search/): what it was scored on
+        **({"hparams_search": job.sweep, "optimized_metric": str(conf["optimized_metric"])}
+           if conf.get("optimized_metric") else {}),
     }
     return tags, parent_id if created else None
 
@@ -187,12 +192,13 @@ def _execute(client, run_id: str, conf: dict, cell_cfg, job: Job, claim, hooks) 
     if job.figure:
         from gwcnn_repro.cli.figure_job import run_figure_job
         from gwcnn_repro.provenance import machine_summary
+        from gwcnn_repro.tracking.context import run_commit
 
         data_env = f"GWCNN_DATA={cell_cfg.paths.data_dir} "
         command = claim.tags["command"]
         return run_figure_job(client, run_id, conf, cell_cfg, {
             "command": command if "GWCNN_DATA=" in command else data_env + command,
-            "git_commit": claim.tags["git_commit"], "profile": job.profile,
+            "git_commit": run_commit(claim.tags), "profile": job.profile,
             "machine": machine_summary(cell_cfg.resources.device)})
     from gwcnn_repro.tracking.usage import UsageMeter
     from gwcnn_repro.train.experiment import run_cell
@@ -250,7 +256,7 @@ def setting_error_line(err: Exception, cfg: DictConfig | None = None) -> str:
 
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
-def main(cfg: DictConfig) -> dict:
+def main(cfg: DictConfig) -> dict | float:
     from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode
 
@@ -271,6 +277,10 @@ def main(cfg: DictConfig) -> dict:
 
             remember_job_hash(cfg.paths.cache_dir, hc.runtime.config_sources, hc.overrides.task,
                               out["config_hash"])
+        if cfg.get("optimized_metric"):  # a search (conf/hparams_search/) reads one number
+            from gwcnn_repro.cli.hparams_search import search_value
+
+            return search_value(str(cfg.tracking.uri), out, str(cfg.optimized_metric))
         return out
     except SettingError as e:
         # SystemExit passes through Hydra's error report: one line, no traceback.

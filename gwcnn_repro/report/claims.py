@@ -37,6 +37,7 @@ import numpy as np
 
 from gwcnn_repro.report.compare import paired_difference
 from gwcnn_repro.report.paper import ROWS, TITLES
+from gwcnn_repro.tracking.context import run_commit
 
 REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE = "reproduced", "not reproduced", "inconclusive"
 #: Shared (seed, fold) keys needed to pair two cells' runs (a t-interval needs 2 differences).
@@ -206,14 +207,17 @@ def cell_data(cell: str, profile: str) -> tuple[str, str]:
 
 def select_runs(runs: Iterable[Run], profile: str) -> dict[str, list[Run]]:
     """Cell -> its runs of ``profile`` on its data: the settings whose latest run ended last,
-    the latest run per (seed, fold)."""
+    the latest run per (seed, fold). Tuned runs (a validation split held out of training:
+    :func:`~gwcnn_repro.report.tables.is_tuned`) are never a claim's."""
+    from gwcnn_repro.report.tables import is_tuned
+
     groups: dict[tuple[str, str], dict[tuple[int, int], Run]] = {}
     for r in runs:
         want = cell_data(r.cell, profile)
         if r.tags.get("profile") != profile or (
                 r.params.get("data.name"), r.params.get("data.dataset")) != want:
             continue
-        if "test_accuracy" not in r.metrics:
+        if "test_accuracy" not in r.metrics or is_tuned(r.params):
             continue
         g = groups.setdefault((r.cell, r.tags.get("settings_hash", "")), {})
         key = (r.seed, r.fold)
@@ -515,7 +519,7 @@ def _made_by(runs: dict[str, list[Run]]) -> list[str]:
     for cell in sorted(runs):
         rs = runs[cell]
         folds = sorted({r.fold for r in rs if r.fold >= 0})
-        commits = sorted({r.tags.get("git_commit", "?") for r in rs})
+        commits = sorted({run_commit(r.tags) for r in rs})
         protocol = sorted({r.params.get("metric_learning.protocol", "cold") for r in rs
                            if r.params.get("grid.kind") == "learned"})
         commands = sorted({r.tags["command"] for r in rs if r.tags.get("command")})

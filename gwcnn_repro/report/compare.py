@@ -15,6 +15,7 @@ import math
 from dataclasses import dataclass, field
 
 from gwcnn_repro.report.tables import mean_std
+from gwcnn_repro.tracking.context import run_commit
 
 #: Two-sided 95 % Student t quantiles by degrees of freedom (scipy.stats.t.ppf(0.975, df)).
 T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306,
@@ -69,7 +70,7 @@ def collect_groups(uri: str, cell: str, key: str, experiment: str = "gwcnn",
         g.accuracy[seed] = run.data.metrics["test_accuracy"]
         g.map[seed] = run.data.metrics["test_map"]
         g.wall_s[seed] = (run.info.end_time - run.info.start_time) / 1000
-        g.commits.add(run.data.tags.get("git_commit", "?"))
+        g.commits.add(run_commit(run.data.tags))
     return sorted(groups.values(), key=lambda g: (g.value != default, g.value))
 
 

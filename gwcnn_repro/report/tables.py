@@ -10,6 +10,11 @@ Table 4; in the smoke profile their synthetic stand-ins); the runs on any other 
 several settings (two profiles, a changed setting), the report uses the settings whose latest
 run ended last (or those of ``profile`` when one is given), and the seeds of those.
 
+Runs with a validation split held out of the training split (``data.val_fraction`` > 0: the
+trials of a hyper-parameter search, conf/hparams_search/) never enter the paper's tables: they
+trained on fewer shapes and their settings were chosen on that split. They form the group
+``search:<data>`` with a row per trial (:func:`render_search`), the report's "tuned" runs.
+
 A parent run summarises its sweep's share when the sweep ends (:func:`summarise_parent`).
 """
 
@@ -40,6 +45,8 @@ CSV_COLUMNS = (
 
 #: The data group of the runs on the paper's data (or, in the smoke profile, its stand-ins).
 PAPER = ""
+#: The prefix of the data group of tuned runs (a validation split: :func:`is_tuned`).
+SEARCH = "search:"
 
 
 @dataclass
@@ -74,6 +81,19 @@ class CellRuns:
     dataset: str = PAPER
     data_label: str = ""
     data_root: str = "None"
+    #: per seed: the validation accuracy (tuned runs: the score a search maximised), if logged
+    val_accuracy: list[float] = field(default_factory=list)
+    #: the params of the first run (a search's report shows those its trials vary)
+    params: dict = field(default_factory=dict)
+
+
+def is_tuned(params: dict) -> bool:
+    """Whether a run held a validation split out of its training split (``data.val_fraction``
+    > 0, as every hyper-parameter search's trial does): never a row of the paper's tables."""
+    try:
+        return float(params.get("data.val_fraction", 0) or 0) > 0
+    except ValueError:
+        return False
 
 
 def solver_form(params: dict) -> str:
@@ -107,6 +127,8 @@ def data_group(cell: str, params: dict, tags: dict) -> str:
     from gwcnn_repro.tracking.inputs import data_from_params, data_label
 
     d = data_from_params(params)
+    if is_tuned(params):
+        return SEARCH + data_label(d)
     want = cell_data(cell)
     if want is not None and d.get("name") == want and on_paper_data(
             want, d.get("dataset"), tags.get("profile")):
@@ -128,7 +150,9 @@ def _finished_runs(client, experiment_id: str, profile: str | None,
 
 def group_runs(client, runs: list) -> dict[str, dict[str, CellRuns]]:
     """Data group (:func:`data_group`) -> cell -> its runs: per cell and data the settings
-    whose latest run ended last, the latest run of each (seed, fold)."""
+    whose latest run ended last, the latest run of each (seed, fold). In a search group
+    (:data:`SEARCH`) every settings hash is a trial and keeps its own entry,
+    ``<cell>.<hash[:8]>`` (a valid MLflow metric prefix)."""
     from gwcnn_repro.tracking.inputs import data_from_params, data_label
 
     # Replicates of a cell: its seeds, and for ModelNet its cross-validation folds.
@@ -146,9 +170,11 @@ def group_runs(client, runs: list) -> dict[str, dict[str, CellRuns]]:
         cr = _cell_runs(client, cell, sh, [by_seed[s] for s in sorted(by_seed)],
                         parent_commands)
         cr.dataset = data
-        cr.data_label = data_label(data_from_params(by_seed[min(by_seed)].data.params))
+        cr.data_label = data or data_label(data_from_params(by_seed[min(by_seed)].data.params))
         cells = out.setdefault(data, {})
-        if cell not in cells or cr.last_end > cells[cell].last_end:
+        if data.startswith(SEARCH):
+            cells[f"{cell}.{sh[:8]}"] = cr
+        elif cell not in cells or cr.last_end > cells[cell].last_end:
             cells[cell] = cr
     return out
 
@@ -156,6 +182,8 @@ def group_runs(client, runs: list) -> dict[str, dict[str, CellRuns]]:
 def _cell_runs(client, cell: str, sh: str, runs: list, parent_commands: dict[str, str]
                ) -> CellRuns:
     """The CellRuns of one cell's replicates (``parent_commands``: a cache of parents' tags)."""
+    from gwcnn_repro.tracking.context import run_commit
+
     cr = CellRuns(cell, sh, runs[0].data.tags.get("profile", "?"),
                   data_root=runs[0].data.params.get("data.root", "None"))
     for run in runs:
@@ -166,6 +194,10 @@ def _cell_runs(client, cell: str, sh: str, runs: list, parent_commands: dict[str
         cr.accuracy.append(m["test_accuracy"])
         cr.map.append(m["test_map"])
         cr.run_ids.append(run.info.run_id)
+        if "val_accuracy" in m:
+            cr.val_accuracy.append(m["val_accuracy"])
+        if not cr.params:
+            cr.params = dict(par)
         if "siamese_best_epoch" in m:
             cr.siamese_epochs.append(int(par.get("metric_learning.epochs", -1)))
             cr.kept_epoch.append(int(m["siamese_best_epoch"]))
@@ -177,8 +209,9 @@ def _cell_runs(client, cell: str, sh: str, runs: list, parent_commands: dict[str
         if run.info.end_time and run.info.start_time:
             cr.wall_s.append((run.info.end_time - run.info.start_time) / 1000)
         cr.last_end = max(cr.last_end, run.info.end_time or 0)
-        if t.get("git_commit") and t["git_commit"] not in cr.git_commits:
-            cr.git_commits.append(t["git_commit"])
+        commit = run_commit(t)
+        if commit != "?" and commit not in cr.git_commits:
+            cr.git_commits.append(commit)
         pid = t.get("mlflow.parentRunId")
         if pid and pid not in parent_commands:
             try:
@@ -385,6 +418,8 @@ def render_dataset(cells: dict[str, CellRuns]) -> str:
     seeds), the no-map baseline beside it where it ran, and no paper column."""
     first = next(iter(cells.values()))
     label = first.data_label
+    if label.startswith(SEARCH):
+        return render_search(cells)
     order = {r.cell: i for i, r in enumerate(ROWS)}
     beside = {no_map_cell(c, cells) for c in cells} - {None}
     rows = sorted((c for c in cells if c not in beside), key=lambda c: (order.get(c, 99), c))
@@ -404,6 +439,44 @@ def render_dataset(cells: dict[str, CellRuns]) -> str:
                      f"{_replicates(c)} | " + (f"`{base}` | {_spread(b.accuracy, 100, 1)} | "
                                                f"{_spread(b.map, 1, 2)} |" if b else "– | – | – |"))
     lines += ["", "## Made by", "", *_made_by([cells[c] for c in sorted(cells)])]
+    return "\n".join(lines) + "\n"
+
+
+#: params a search's trials differ in that are not what it searched (bookkeeping)
+_NOT_SEARCHED = ("seed", "paths.", "tracking.", "hydra.", "data.root")
+
+
+def render_search(cells: dict[str, CellRuns]) -> str:
+    """The tuned runs on one dataset (a :data:`SEARCH` group): a row per trial, best validation
+    accuracy first, with the params its trials vary, the validation accuracy it was chosen on
+    and its test accuracy / mAP (which the search never saw)."""
+    first = next(iter(cells.values()))
+    label = first.data_label.removeprefix(SEARCH)
+    keys = sorted({k for c in cells.values() for k in c.params}
+                  - {k for k in first.params if k.startswith(_NOT_SEARCHED)})
+    varied = [k for k in keys if len({c.params.get(k) for c in cells.values()}) > 1]
+    fractions = sorted({c.params.get("data.val_fraction", "?") for c in cells.values()})
+
+    def score(c: CellRuns) -> float:
+        return max(c.val_accuracy) if c.val_accuracy else -math.inf
+
+    trials = sorted(cells.items(), key=lambda kv: (-score(kv[1]), kv[0]))
+    lines = [f"# Tuned runs on `{label}`: hyper-parameter search trials", "",
+             "Each run trained on the training split minus a stratified validation share "
+             f"(`data.val_fraction` = {', '.join(fractions)}); the classifier epoch and the "
+             "search's choice were made on that share's accuracy (`val`). The test split "
+             "never entered the search; its accuracy is shown for reading only. These runs "
+             "are not in the paper's tables. Accuracy in %, mAP in [0, 1]; best first.", "",
+             "| cell | " + " | ".join(f"`{k}`" for k in varied)
+             + " | val acc. | test acc. | test mAP | run |",
+             "|---|" + "---|" * len(varied) + "---|---|---|---|"]
+    for i, (_, c) in enumerate(trials):
+        val = f"{100 * score(c):.1f}" if c.val_accuracy else "–"
+        lines.append(f"| `{c.cell}`{' (best)' if i == 0 and c.val_accuracy else ''} | "
+                     + " | ".join(c.params.get(k, "–") for k in varied)
+                     + f" | {val} | {_spread(c.accuracy, 100, 1)} | {_spread(c.map, 1, 2)} | "
+                     f"`{c.run_ids[0][:8]}` |")
+    lines += ["", "## Made by", "", *_made_by([c for _, c in trials])]
     return "\n".join(lines) + "\n"
 
 

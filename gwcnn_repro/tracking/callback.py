@@ -44,7 +44,7 @@ class TrackingCallback(Callback):
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         from omegaconf import OmegaConf
 
-        from gwcnn_repro.provenance import command_line, git_commit
+        from gwcnn_repro.provenance import command_line
         from gwcnn_repro.report.tables import parent_tags
         from gwcnn_repro.tracking.runs import ensure_parents, sweep_parent_keys
         from gwcnn_repro.tracking.store import ensure_store
@@ -53,9 +53,8 @@ class TrackingCallback(Callback):
         group = sweep_group(config.tracking.group, config.hydra.sweep.dir)
         exp_id = ensure_store(uri, name)
         keys = sweep_parent_keys(list(config.sweep.tables), str(config.sweep.name))
-        code_dir = Path(__file__).resolve().parents[2]
         profile = str(config.profile.name)
-        tags = {"command": command_line(), "git_commit": git_commit(cwd=code_dir),
+        tags = {"command": command_line(),  # commit and source: MLflow's run-context tags
                 "profile": profile, "experiment": str(config.sweep.name)}
         # The sweep's data: a command-line data=... reaches every job; without one, each
         # cell reads its own paper dataset (parent_tags then names the table's).

@@ -36,6 +36,7 @@ import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from gwcnn_repro.tracking.context import run_context_tags
 from gwcnn_repro.tracking.runs import process_tag, run_alive, search_all
 from gwcnn_repro.tracking.store import sqlite_path, store_lock
 
@@ -165,7 +166,7 @@ def claim_run(client, uri: str, experiment_id: str, config_hash: str,
             return _reopen(client, old, label, claim_tag(), reopen_parent)
         tags, close_parent = new_run()
         tags = {**tags, **_live_tags()}
-        run = client.create_run(experiment_id, tags=tags)
+        run = client.create_run(experiment_id, tags=run_context_tags(tags))
         return Claim("run", run.info.run_id, tags=tags, close_parent=close_parent)
 
 
@@ -177,7 +178,7 @@ def _claim_server(client, experiment_id: str, config_hash: str, new_run, resumab
         return Claim("done", done[0].info.run_id, tags=done[0].data.tags)
     tags, close_parent = new_run()
     tags = {**tags, **_live_tags()}
-    mine = client.create_run(experiment_id, tags=tags).info.run_id
+    mine = client.create_run(experiment_id, tags=run_context_tags(tags)).info.run_id
     time.sleep(settle_s)
     runs = _runs_of(client, experiment_id, config_hash)
     done = [r for r in runs if r.info.status == "FINISHED"]

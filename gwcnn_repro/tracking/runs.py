@@ -3,19 +3,23 @@
 Tags:
     parent: ``kind=parent``, ``table`` (1-4, or the sweep's name when it has no table),
         ``sweep_group`` (the sweep directory: the parents of one sweep), ``command``,
-        ``git_commit``, ``profile``, ``experiment``, ``dataset`` (the data its cells read), and
+        ``profile``, ``experiment``, ``dataset`` (the data its cells read), and
         the description ``mlflow.note.content``. Its name: :func:`parent_run_name`, e.g.
         ``table1 · fast · 3f9a``, ``table2 · fast · folder:mymeshes · 3f9a``. When the sweep
         ends, :func:`close_parents` has it summarise its cells (the report's aggregates and
         table: :func:`gwcnn_repro.report.tables.summarise_parent`).
     child: ``kind=cell``, ``cell``, ``tables`` ("1,2,3" for a shared cell), ``seed``,
-        ``profile``, ``config_hash``, ``settings_hash``, ``command``, ``git_commit``,
-        ``sweep_group``, ``process`` (host:pid:start of the process running it),
+        ``profile``, ``config_hash``, ``settings_hash``, ``command``, ``sweep_group``, ``process`` (host:pid:start of the process running it),
         ``mlflow.parentRunId``. A figure's child has ``kind=figure`` and ``figure`` (its name)
         instead, and ``fig.*`` tags (what it drew).
 
         A running child also has ``heartbeat`` (unix seconds, renewed every HEARTBEAT_S by its
         process) and ``claim``; a resumed one ``resume_count`` and ``resumed_from``.
+
+    Both: MLflow's run-context tags (source, git commit / branch / repo URL, user) and
+    ``git_dirty`` when the tree differed (:mod:`~gwcnn_repro.tracking.context`); runs made
+    before those carry ``git_commit`` instead (:func:`~gwcnn_repro.tracking.context.run_commit`
+    reads either).
 
 Resume: a hash with a FINISHED child is skipped. A RUNNING child of that hash whose process is
 gone (same host, that pid no longer alive with the same start time; another host's: no
@@ -51,18 +55,19 @@ KIND_FIGURE = "figure"
 #: RUNNING child of another host counts as dead.
 HEARTBEAT_S = 60.0
 STALE_S = 300.0
+#: Runs per page of a search (MLflow's SQL store allows up to 50,000).
+SEARCH_PAGE = 1000
 
 
 def search_all(client, experiment_id: str, filter_string: str) -> list:
-    """Every run of the experiment that matches (all pages)."""
-    runs, token = [], None
-    while True:
-        page = client.search_runs([experiment_id], filter_string=filter_string,
-                                  max_results=1000, page_token=token)
-        runs.extend(page)
-        token = page.token
-        if not token:
-            return runs
+    """Every run of the experiment that matches, all pages (MLflow's own pager)."""
+    from mlflow.utils import get_results_from_paginated_fn
+
+    def page(max_results: int, token: str | None):
+        return client.search_runs([experiment_id], filter_string=filter_string,
+                                  max_results=max_results, page_token=token)
+
+    return get_results_from_paginated_fn(page, SEARCH_PAGE)
 
 
 def _q(value: str) -> str:
@@ -164,6 +169,7 @@ def ensure_parents(uri: str, experiment_id: str, group: str, keys: Iterable[str]
     from mlflow import MlflowClient
     from mlflow.utils.mlflow_tags import MLFLOW_RUN_NAME
 
+    from gwcnn_repro.tracking.context import run_context_tags
     from gwcnn_repro.tracking.store import store_lock
 
     client = MlflowClient(tracking_uri=uri)
@@ -182,8 +188,8 @@ def ensure_parents(uri: str, experiment_id: str, group: str, keys: Iterable[str]
             own = dict((per_key or {}).get(key, {}))
             own.setdefault(MLFLOW_RUN_NAME,
                            parent_run_name(key, tags.get("profile", "?"), group))
-            run = client.create_run(experiment_id, tags={
-                **tags, **own, "kind": KIND_PARENT, "table": key, "sweep_group": group})
+            run = client.create_run(experiment_id, tags=run_context_tags({
+                **tags, **own, "kind": KIND_PARENT, "table": key, "sweep_group": group}))
             out[key] = (run.info.run_id, True)
     return out
 
@@ -283,15 +289,22 @@ def _killed(e: BaseException) -> bool:
 
 @contextlib.contextmanager
 def tracked_run(client, run_id: str, close_parent: str | None = None,
-                attempt: int = 0) -> Iterator[str]:
-    """Run a claimed child ``run_id``: yield it; end it FINISHED when the block returns, KILLED
-    on a stop from outside (Ctrl-C, SIGTERM: ``KeyboardInterrupt``, ``SystemExit``,
+                attempt: int = 0, system_metrics: bool = True) -> Iterator[str]:
+    """Run a claimed child ``run_id`` as MLflow's active run
+    (``mlflow.start_run(run_id=..., log_system_metrics=system_metrics)``: psutil's CPU, memory,
+    disk and network figures as ``system/*`` metrics while it runs, resumed steps after a
+    restart): yield it; end it FINISHED when the block returns, KILLED on a stop from outside
+    (Ctrl-C, SIGTERM: ``KeyboardInterrupt``, ``SystemExit``,
     :class:`~gwcnn_repro.train.checkpoint.Preempted`), FAILED on any other error, whose one-line
     message is then tagged ``error`` and whose traceback goes up as ``logs/traceback.txt``. The
     job's log goes up under ``logs/`` in every case (``.resume<n>`` for attempt n). While it
     runs, a thread renews its ``heartbeat`` tag. ``close_parent``: a parent run id to end with
     the same status (a single run that created its own parent)."""
+    import mlflow
+
     status, error = "FAILED", None
+    mlflow.set_tracking_uri(client.tracking_uri)
+    active = mlflow.start_run(run_id=run_id, nested=True, log_system_metrics=system_metrics)
     beat = _Heartbeat(client, run_id)
     beat.start()
     try:
@@ -308,16 +321,25 @@ def tracked_run(client, run_id: str, close_parent: str | None = None,
     finally:
         beat.done.set()
         _upload_log(client, run_id, f".resume{attempt}" if attempt else "", error)
-        client.set_terminated(run_id, status=status)
+        run = mlflow.active_run()
+        if run is not None and run.info.run_id == active.info.run_id:
+            mlflow.end_run(status)  # stops the system metrics monitor, then sets the status
+        else:  # the block ended the active run itself
+            client.set_terminated(run_id, status=status)
         if close_parent:
             client.set_terminated(close_parent, status=status)
 
 
 @contextlib.contextmanager
 def child_run(client, experiment_id: str, tags: dict[str, str],
-              close_parent: str | None = None) -> Iterator[str]:
-    """Create a child run with ``tags`` (and ``process``) and run it as :func:`tracked_run`."""
-    run = client.create_run(experiment_id, tags={**tags, "process": process_tag(),
-                                                 "heartbeat": f"{time.time():.0f}"})
-    with tracked_run(client, run.info.run_id, close_parent=close_parent) as rid:
+              close_parent: str | None = None, system_metrics: bool = True) -> Iterator[str]:
+    """Create a child run with ``tags`` (and ``process``, and MLflow's run-context tags:
+    :func:`~gwcnn_repro.tracking.context.run_context_tags`) and run it as
+    :func:`tracked_run`."""
+    from gwcnn_repro.tracking.context import run_context_tags
+
+    run = client.create_run(experiment_id, tags=run_context_tags(
+        {**tags, "process": process_tag(), "heartbeat": f"{time.time():.0f}"}))
+    with tracked_run(client, run.info.run_id, close_parent=close_parent,
+                     system_metrics=system_metrics) as rid:
         yield rid

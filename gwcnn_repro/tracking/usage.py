@@ -4,8 +4,9 @@
                  and were waited for, during the cell: core-seconds, whatever the threads
     peak_rss_mb  the peak resident set of the process during the cell (Linux: its high-water
                  mark, reset when the cell starts through /proc/self/clear_refs, so a launcher
-                 process that runs several cells reports each one's own), or the largest ended
-                 child's if larger (since the process started)
+                 process that runs several cells reports each one's own), or the largest
+                 child's that ended during the cell, if larger (a child's peak cannot be
+                 reset: one that ended before the cell, however large, is not counted)
 
 Elsewhere than Linux the peak is the process's since it started (``ru_maxrss``). A resumed run
 logs its last attempt's figures. ``gwcnn-report --claims`` sums them per table.
@@ -34,12 +35,12 @@ def _reset_peak() -> bool:
         return False
 
 
-def _peak_rss_mb() -> float:
-    # ru_maxrss: KiB on Linux (which also resets it with clear_refs), bytes on macOS
-    unit = 1.0 if sys.platform == "darwin" else 1024.0
-    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return max(own, kids) * unit / 2**20
+#: ru_maxrss is in KiB on Linux (which also resets it with clear_refs), bytes on macOS
+_UNIT = 1.0 if sys.platform == "darwin" else 1024.0
+
+
+def _kids_peak() -> int:
+    return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
 
 
 @dataclass
@@ -47,11 +48,16 @@ class UsageMeter:
     """Started before a cell; :meth:`metrics` after it gives ``cpu_s`` and ``peak_rss_mb``."""
 
     cpu0: float
+    #: the ended children's largest peak at the start (theirs, not the cell's)
+    kids0: int = 0
 
     @classmethod
     def start(cls) -> UsageMeter:
         _reset_peak()
-        return cls(_cpu_s())
+        return cls(_cpu_s(), _kids_peak())
 
     def metrics(self) -> dict[str, float]:
-        return {"cpu_s": _cpu_s() - self.cpu0, "peak_rss_mb": _peak_rss_mb()}
+        own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        kids = _kids_peak()
+        peak = max(own, kids) if kids > self.kids0 else own  # a larger child ended since
+        return {"cpu_s": _cpu_s() - self.cpu0, "peak_rss_mb": peak * _UNIT / 2**20}
