@@ -26,7 +26,6 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 #: Artifact folders by CellResult artifact name.
@@ -48,11 +47,6 @@ def flatten(d: dict, prefix: str = "") -> dict[str, str]:
     return out
 
 
-def _chunks(items: list, n: int) -> Iterator[list]:
-    for i in range(0, len(items), n):
-        yield items[i:i + n]
-
-
 def log_config(client, run_id: str, conf: dict, yaml_text: str) -> None:
     """The flattened config as params, the resolved config as ``config.yaml``."""
     from mlflow.entities import Param
@@ -61,8 +55,7 @@ def log_config(client, run_id: str, conf: dict, yaml_text: str) -> None:
 
     # Paths as $GWCNN_DATA/... or repository-relative: a run reads the same on any machine.
     params = [Param(k, portable_arg(v)[:6000]) for k, v in sorted(flatten(conf).items())]
-    for chunk in _chunks(params, 100):
-        client.log_batch(run_id, params=chunk)
+    client.log_batch(run_id, params=params)  # MLflow splits it into the store's batch limits
     client.log_text(run_id, yaml_text, "config.yaml")
 
 
@@ -123,10 +116,9 @@ class MetricLogger:
         for k, v, step in rows:
             if (k, int(step)) not in self.logged and _is_number(v):
                 new.setdefault((k, int(step)), Metric(k, float(v), now, int(step)))
-        items = list(new.items())
-        for chunk in _chunks(items, 1000):
-            self.client.log_batch(self.run_id, metrics=[m for _, m in chunk])
-            self.logged.update(key for key, _ in chunk)  # only once the store has them
+        if new:  # MLflow splits the batch into the store's limits
+            self.client.log_batch(self.run_id, metrics=list(new.values()))
+            self.logged.update(new)  # only once the store has them
 
 
 def log_cell_result(client, run_id: str, res, out_dir: str | Path | None,
@@ -164,8 +156,8 @@ def log_figure_result(client, run_id: str, res) -> None:
 
     now = int(time.time() * 1000)
     metrics = [Metric(k, float(v), now, 0) for k, v in res.metrics.items() if _is_number(v)]
-    for chunk in _chunks(metrics, 1000):
-        client.log_batch(run_id, metrics=chunk)
+    if metrics:
+        client.log_batch(run_id, metrics=metrics)
     for path in res.pngs.values():
         client.log_artifact(run_id, str(path), "figures")
     client.log_text(run_id, res.caption, "caption.md")

@@ -9,9 +9,10 @@ Tags:
         ends, :func:`close_parents` has it summarise its cells (the report's aggregates and
         table: :func:`gwcnn_repro.report.tables.summarise_parent`).
     child: ``kind=cell``, ``cell``, ``tables`` ("1,2,3" for a shared cell), ``seed``,
-        ``profile``, ``config_hash``, ``settings_hash``, ``command``, ``sweep_group``, ``process`` (host:pid:start of the process running it),
-        ``mlflow.parentRunId``. A figure's child has ``kind=figure`` and ``figure`` (its name)
-        instead, and ``fig.*`` tags (what it drew).
+        ``profile``, ``config_hash``, ``settings_hash``, ``command``, ``sweep_group``,
+        ``process`` (host:pid:start of the process running it), ``mlflow.parentRunId``. A
+        figure's child has ``kind=figure`` and ``figure`` (its name) instead, and ``fig.*``
+        tags (what it drew).
 
         A running child also has ``heartbeat`` (unix seconds, renewed every HEARTBEAT_S by its
         process) and ``claim``; a resumed one ``resume_count`` and ``resumed_from``.
