@@ -105,6 +105,9 @@ def _resumed(work: Path, cache: Path, first, label: str, reference: dict):
     (run,) = _children(uri)  # one run per cell x seed
     assert run.info.run_id == first.info.run_id and run.info.status == "FINISHED"
     assert run.data.tags["resume_count"] == "1" and run.data.tags["resumed_from"] == label
+    # the single run's own parent ends with it, also when the SIGKILL left it RUNNING
+    parent = MlflowClient(uri).get_run(run.data.tags["mlflow.parentRunId"])
+    assert parent.info.status == "FINISHED"
     got = _result(uri, run)
     assert got["final"] == reference["final"]
     assert got["curves"] == reference["curves"]

@@ -108,8 +108,8 @@ def _resumable(runs: list, resumable: Callable[[str], str | None], killed: set[s
 
 def _reopen(client, run, label: str, claim: str, reopen_parent: bool = True) -> Claim:
     """RUNNING again, the same id, this process's claim; ``resume_count`` + 1. With
-    ``reopen_parent``, a parent that is not RUNNING (a single run's own) is reopened and ends
-    with the child."""
+    ``reopen_parent`` (a single run's own parent: no sweep holds it), the parent is reopened if
+    it ended and ends with the child, whether the kill ended it or left it RUNNING."""
     rid = run.info.run_id
     count = int(run.data.tags.get("resume_count", "0")) + 1
     tags = {**_live_tags(), "claim": claim, "resume_count": str(count), "resumed_from": label}
@@ -122,11 +122,12 @@ def _reopen(client, run, label: str, claim: str, reopen_parent: bool = True) -> 
         pass
     parent = run.data.tags.get("mlflow.parentRunId") if reopen_parent else None
     close_parent = None
-    if parent:  # a parent no sweep holds open (a single run's own) ends with the child again
+    if parent:  # a parent no sweep holds open (a single run's own) ends with the child again,
+        # also one the kill left RUNNING (its only child's process made it, and is gone)
         try:
             if client.get_run(parent).info.status != "RUNNING":
                 client.update_run(parent, status="RUNNING")
-                close_parent = parent
+            close_parent = parent
         except Exception:  # a deleted parent
             close_parent = None
     log.info("resuming run %s from checkpoint %s (resume %d)", rid, label, count)
