@@ -67,3 +67,23 @@ def synthetic_train(tmp_path_factory):
     ds, _ = prepare_lazy_dataset(recs, n_points=40, cache_dir=str(root / "cache"),
                                  progress=False, n_jobs=1)
     return ds.with_normalizer(ds.fit_normalizer("train")).split("train")
+
+
+def kill_group_when(proc, ready, timeout_s: float, why) -> None:
+    """SIGKILL the process group of ``proc`` (started with ``start_new_session=True``) once
+    ``ready()`` is true; fails with ``why()`` if ``proc`` ends first or ``timeout_s`` passes.
+    The group is killed on every way out, so no sweep outlives its test."""
+    import os
+    import signal
+    import time
+
+    try:
+        deadline = time.time() + timeout_s
+        while not ready():
+            assert proc.poll() is None and time.time() < deadline, why()
+            time.sleep(0.1)
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)

@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import csv
 import os
-import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
+from conftest import kill_group_when
 
 from gwcnn_repro.report.paper import ROWS
 
@@ -256,24 +256,17 @@ def test_resume_after_sigkill_redoes_only_the_killed_job(tmp_path, cache):
     proc = subprocess.Popen([*_cmd("gwcnn-run"), *args, "hydra.launcher.n_jobs=1"],
                             cwd=tmp_path, env=_env(cache), stdout=log, stderr=subprocess.STDOUT,
                             start_new_session=True)
+    first = tmp_path / "first.log"
+
+    def caught() -> bool:  # a FINISHED and a RUNNING job (the store exists once launching)
+        if "Launching jobs" not in first.read_text():
+            return False
+        status = [r.info.status for r in _children(uri)]
+        return "FINISHED" in status and "RUNNING" in status
+
     try:
-        deadline = time.time() + 300
-        while "Launching jobs" not in (tmp_path / "first.log").read_text():
-            # Only query the store once the launching process has created it.
-            assert proc.poll() is None and time.time() < deadline, "sweep ended before its jobs"
-            time.sleep(0.2)
-        while True:
-            runs = _children(uri)
-            status = [r.info.status for r in runs]
-            if "FINISHED" in status and "RUNNING" in status:
-                break
-            assert proc.poll() is None and time.time() < deadline, f"never caught: {status}"
-            time.sleep(0.1)
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=60)
+        kill_group_when(proc, caught, 300, lambda: f"never caught: {first.read_text()[-2000:]}")
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
         log.close()
     killed_at = time.time() * 1000
     before = {r.info.run_id: r for r in _children(uri)}

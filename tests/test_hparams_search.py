@@ -5,13 +5,12 @@ Optuna smoke search over 3 trials that is killed and resumed without repeating a
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+from conftest import kill_group_when
 from hydra import compose, initialize_config_dir
 
 from gwcnn_repro.cli.run import CONF_DIR, resolved
@@ -254,24 +253,20 @@ def test_smoke_search_resumes_after_a_kill_without_repeating_a_trial(tmp_path):
     log = (tmp_path / "first.log").open("w")
     proc = subprocess.Popen(_search_cmd(work), cwd=work, env=_env(cache), stdout=log,
                             stderr=subprocess.STDOUT, start_new_session=True)
+    first = tmp_path / "first.log"
+
+    def told() -> bool:  # a trial is COMPLETE in the study (once the sweep made it)
+        if "Optuna study shrec_lr" not in first.read_text():
+            return False
+        try:
+            return any(t.state == TrialState.COMPLETE for t in _study(work).trials)
+        except Exception as e:  # SQLite busy while the sweep writes: read again
+            print(f"reading the study: {e!r}")
+            return False
+
     try:  # SIGKILL the whole sweep once its first trial is told
-        deadline = time.time() + 240
-        while True:
-            assert proc.poll() is None and time.time() < deadline, \
-                (tmp_path / "first.log").read_text()[-3000:]
-            # the study is in its storage once the sweep says so (before: no table, no study)
-            if "Optuna study shrec_lr" in (tmp_path / "first.log").read_text():
-                try:
-                    if any(t.state == TrialState.COMPLETE for t in _study(work).trials):
-                        break
-                except Exception as e:  # SQLite busy while the sweep writes: read again
-                    print(f"reading the study: {e!r}")
-            time.sleep(0.2)
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=60)
+        kill_group_when(proc, told, 240, lambda: first.read_text()[-3000:])
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
         log.close()
     before = {t.number: t for t in _study(work).trials}
     done = {n for n, t in before.items() if t.state == TrialState.COMPLETE}
