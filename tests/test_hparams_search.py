@@ -200,9 +200,9 @@ def test_hparams_search_composes_with_the_optuna_sweeper():
                    hydra=True)
     sw = cfg.hydra.sweeper
     assert sw._target_.endswith("gwcnn_optuna_sweeper.optuna_sweeper.OptunaSweeper")
-    assert (sw.direction, sw.study_name, sw.storage) == ("maximize", "shrec_lr", None)
+    assert (sw.direction, sw.study_name, sw.storage) == ("minimize", "shrec_lr", None)
     assert sw.sampler.seed == 0 and set(sw.params) == {"trainer.lr", "trainer.weight_decay"}
-    assert cfg.optimized_metric == "val_accuracy" and cfg.data.val_fraction == 0.2
+    assert cfg.optimized_metric == "val_loss" and cfg.data.val_fraction == 0.2
     assert cfg.sweep.name == "hparams_search_shrec_lr"
     plain = _compose(["cell=split10_distorted"], hydra=True)  # other sweeps keep theirs
     assert plain.hydra.sweeper._target_.endswith("ResumeSweeper")
@@ -288,16 +288,25 @@ def test_smoke_search_resumes_after_a_kill_without_repeating_a_trial(tmp_path):
         assert runs[rid].info.end_time == runs_before[rid].info.end_time  # not redone
     finished = [r for r in runs.values() if r.info.status == "FINISHED"]
     assert len({r.data.tags["config_hash"] for r in finished}) == 3
-    # each trial's value is its run's validation accuracy, never the test split's
+    # each trial's value is its run's validation loss at the kept classifier epoch (the first
+    # of best validation accuracy), never a test split's figure
+    from mlflow import MlflowClient
+
+    client = MlflowClient(f"sqlite:///{work / 'mlflow.db'}")
     by_lr = {float(r.data.params["trainer.lr"]): r for r in finished}
-    val, test = [], []
     for t in trials:
-        m = by_lr[t.params["trainer.lr"]].data.metrics
-        assert t.value == pytest.approx(m["val_accuracy"], abs=0) and m["n_val"] == 3
-        val.append(m["val_accuracy"])
-        test.append(m["test_accuracy"])
-        assert by_lr[t.params["trainer.lr"]].data.tags["experiment"] == "hparams_search_shrec_lr"
-    assert val != test  # the two splits score the trials differently here
+        run = by_lr[t.params["trainer.lr"]]
+        m, tags = run.data.metrics, run.data.tags
+        assert t.value == pytest.approx(m["val_loss"], abs=0) and m["n_val"] == 3
+        curve = {h.step: h.value for h in client.get_metric_history(run.info.run_id,
+                                                                    "val/classifier_loss")}
+        acc = {h.step: h.value for h in client.get_metric_history(run.info.run_id,
+                                                                  "val/classifier_accuracy")}
+        best = int(m["classifier_best_epoch"])
+        assert curve[best] == m["val_loss"] and acc[best] == m["val_accuracy"] == max(acc.values())
+        assert min(s for s, a in acc.items() if a == m["val_accuracy"]) == best
+        assert tags["experiment"] == tags["hparams_search"] == "hparams_search_shrec_lr"
+        assert tags["optimized_metric"] == "val_loss"
 
     # A new study with the same seed draws trial 0 again: its run is FINISHED, so the job is
     # skipped and returns the metric read from that run.

@@ -227,17 +227,19 @@ def test_tuned_runs_are_listed_apart_and_never_in_the_papers_tables(tmp_path):
     client = MlflowClient(tracking_uri=uri)
     for seed, (a, m) in enumerate(zip(RUNS[0][4], RUNS[0][5], strict=True)):
         _run(client, exp, "A", SHREC, "split10_distorted", "2", seed, a, m, "")
-    trials = [("0.001", 0.70, 0.95, 0.90), ("0.0001", 0.80, 0.60, 0.55)]  # lr, val, test, mAP
-    for i, (lr, val, acc, mp) in enumerate(trials):
+    # lr, val acc., val loss, test acc., test mAP: the loss and the accuracy rank them apart
+    trials = [("0.001", 0.70, 0.40, 0.95, 0.90), ("0.0001", 0.80, 0.90, 0.60, 0.55)]
+    for i, (lr, val, loss, acc, mp) in enumerate(trials):
         end = next(_clock) * 3_600_000
         tags = {"kind": "cell", "cell": "split10_distorted", "seed": "0", "profile": "fast",
                 "tables": "2", "sweep_group": "sweeps/search", "settings_hash": f"trial{i}",
-                "hparams_search": "hparams_search_shrec_lr"}
+                "hparams_search": "hparams_search_shrec_lr", "optimized_metric": "val_loss"}
         rid = client.create_run(exp, start_time=end - 60_000, tags=tags).info.run_id
         for k, v in {**{f"data.{k}": v for k, v in SHREC.items()}, "data.val_fraction": "0.2",
                      "trainer.lr": lr, "seed": "0"}.items():
             client.log_param(rid, k, v)
-        for k, v in (("val_accuracy", val), ("test_accuracy", acc), ("test_map", mp)):
+        for k, v in (("val_accuracy", val), ("val_loss", loss), ("test_accuracy", acc),
+                     ("test_map", mp)):
             client.log_metric(rid, k, v)
         client.set_terminated(rid, "FINISHED", end_time=end)
 
@@ -256,6 +258,15 @@ def test_tuned_runs_are_listed_apart_and_never_in_the_papers_tables(tmp_path):
     assert text.startswith("# Tuned runs on `shrec11`")
     assert "`data.val_fraction` = 0.2" in text and "| `trainer.lr` |" in text
     rows = [ln for ln in text.splitlines() if ln.startswith("| `split10_distorted`")]
-    # best validation accuracy first (0.80: lr 1e-4), though its test accuracy is the lower
-    assert rows[0].startswith("| `split10_distorted` (best) | 0.0001 | 80.0 | 60.0 ± – |")
-    assert rows[1].startswith("| `split10_distorted` | 0.001 | 70.0 | 95.0 ± – |")
+    # scored by val_loss: the lowest first (0.40: lr 1e-3), though its val accuracy is lower
+    assert rows[0].startswith("| `split10_distorted` (best) | 0.001 | 0.400 | 70.0 | 95.0 ± – |")
+    assert rows[1].startswith("| `split10_distorted` | 0.0001 | 0.900 | 80.0 | 60.0 ± – |")
+    assert "best validation loss (`val_loss`) first" in text
+    # a search scored by the accuracy: the highest first
+    from gwcnn_repro.report.tables import render_search
+
+    for c in groups[SEARCH + "shrec11"].values():
+        c.optimized_metric = ""
+    rows = [ln for ln in render_search(groups[SEARCH + "shrec11"]).splitlines()
+            if ln.startswith("| `split10_distorted`")]
+    assert rows[0].startswith("| `split10_distorted` (best) | 0.0001 | 0.900 | 80.0 |")

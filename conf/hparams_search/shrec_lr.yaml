@@ -1,7 +1,10 @@
 # @package _global_
 # Optuna search of the classifier's Adam step size and weight decay on a SHREC'11 cell, scored
-# by the validation accuracy (the best classifier epoch's) on a stratified, seeded 20 % of the
-# training split (data.val_fraction); the test split never enters the score. The study is kept
+# by the validation cross-entropy at the kept classifier epoch (val_loss; the epoch is the
+# first of best validation accuracy) on a stratified, seeded 20 % of the training split
+# (data.val_fraction); the test split never enters the score. Not the validation accuracy:
+# on split 10's 60 validation shapes it saturates (1.0 in 5 of 8 trials of this search on
+# split10_distorted at profile=fast, Dec 2026: a five-way tie at the top). The study is kept
 # in optuna.db beside the SQLite MLflow store, under a fixed name, so a rerun of the same
 # command resumes it: finished trials are kept, a killed one is launched again with its own
 # params, and only the trials left run (hydra_plugins/gwcnn_optuna_sweeper).
@@ -15,7 +18,7 @@
 defaults:
   - override /sweeper: optuna
 
-optimized_metric: val_accuracy
+optimized_metric: val_loss
 
 data:
   val_fraction: 0.2
@@ -27,7 +30,7 @@ sweep:
 hydra:
   mode: MULTIRUN
   sweeper:
-    direction: maximize
+    direction: minimize
     study_name: shrec_lr
     # null: optuna.db beside the MLflow store of tracking.uri (sqlite:///...)
     storage: null

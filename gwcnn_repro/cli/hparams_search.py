@@ -3,7 +3,8 @@
 Hydra's sweepers read the return value of the ``@hydra.main`` function. With
 ``optimized_metric`` set, gwcnn-run returns that metric of the job's run as the store holds it:
 the run it just made, or the FINISHED run it skipped (a resumed search scores the trials it
-already has without running them again). The search's metric is ``val_accuracy``, on the
+already has without running them again). The search's metric is ``val_loss`` (the
+validation cross-entropy at the kept classifier epoch), on the
 validation split of ``data.val_fraction``; the test split never enters it.
 """
 
@@ -15,7 +16,7 @@ def search_value(tracking_uri: str, summary: dict, metric: str) -> float:
 
     Raises:
         RuntimeError: the run is being run by another process (no value yet).
-        KeyError: the run has no such metric (``val_accuracy`` needs data.val_fraction > 0).
+        KeyError: the run has no such metric (``val_loss`` needs data.val_fraction > 0).
     """
     from mlflow import MlflowClient
 

@@ -81,8 +81,12 @@ class CellRuns:
     dataset: str = PAPER
     data_label: str = ""
     data_root: str = "None"
-    #: per seed: the validation accuracy (tuned runs: the score a search maximised), if logged
+    #: per seed: the validation accuracy and loss at the kept classifier epoch (tuned runs:
+    #: what a search scored), if logged
     val_accuracy: list[float] = field(default_factory=list)
+    val_loss: list[float] = field(default_factory=list)
+    #: the metric a search optimised (tag ``optimized_metric``), "" outside a search
+    optimized_metric: str = ""
     #: the params of the first run (a search's report shows those its trials vary)
     params: dict = field(default_factory=dict)
 
@@ -196,6 +200,9 @@ def _cell_runs(client, cell: str, sh: str, runs: list, parent_commands: dict[str
         cr.run_ids.append(run.info.run_id)
         if "val_accuracy" in m:
             cr.val_accuracy.append(m["val_accuracy"])
+        if "val_loss" in m:
+            cr.val_loss.append(m["val_loss"])
+        cr.optimized_metric = cr.optimized_metric or t.get("optimized_metric", "")
         if not cr.params:
             cr.params = dict(par)
         if "siamese_best_epoch" in m:
@@ -447,34 +454,43 @@ _NOT_SEARCHED = ("seed", "paths.", "tracking.", "hydra.", "data.root")
 
 
 def render_search(cells: dict[str, CellRuns]) -> str:
-    """The tuned runs on one dataset (a :data:`SEARCH` group): a row per trial, best validation
-    accuracy first, with the params its trials vary, the validation accuracy it was chosen on
-    and its test accuracy / mAP (which the search never saw)."""
+    """The tuned runs on one dataset (a :data:`SEARCH` group): a row per trial, best score
+    first (the lowest ``val_loss`` where the trials were scored by it, else the highest
+    validation accuracy), with the params its trials vary, the validation figures it was
+    chosen on and its test accuracy / mAP (which the search never saw)."""
     first = next(iter(cells.values()))
     label = first.data_label.removeprefix(SEARCH)
     keys = sorted({k for c in cells.values() for k in c.params}
                   - {k for k in first.params if k.startswith(_NOT_SEARCHED)})
     varied = [k for k in keys if len({c.params.get(k) for c in cells.values()}) > 1]
     fractions = sorted({c.params.get("data.val_fraction", "?") for c in cells.values()})
+    by_loss = any(c.optimized_metric == "val_loss" for c in cells.values())
 
-    def score(c: CellRuns) -> float:
-        return max(c.val_accuracy) if c.val_accuracy else -math.inf
+    def score(c: CellRuns) -> float:  # lower is better
+        if by_loss:
+            return min(c.val_loss) if c.val_loss else math.inf
+        return -max(c.val_accuracy) if c.val_accuracy else math.inf
 
-    trials = sorted(cells.items(), key=lambda kv: (-score(kv[1]), kv[0]))
+    def fmt(values: list[float], scale: float, digits: int) -> str:
+        return f"{scale * values[0]:.{digits}f}" if values else "–"
+
+    trials = sorted(cells.items(), key=lambda kv: (score(kv[1]), kv[0]))
+    metric = "validation loss (`val_loss`)" if by_loss else "validation accuracy"
     lines = [f"# Tuned runs on `{label}`: hyper-parameter search trials", "",
              "Each run trained on the training split minus a stratified validation share "
-             f"(`data.val_fraction` = {', '.join(fractions)}); the classifier epoch and the "
-             "search's choice were made on that share's accuracy (`val`). The test split "
-             "never entered the search; its accuracy is shown for reading only. These runs "
-             "are not in the paper's tables. Accuracy in %, mAP in [0, 1]; best first.", "",
+             f"(`data.val_fraction` = {', '.join(fractions)}); the classifier epoch (the first "
+             "of best validation accuracy) and the search's choice were made on that share. "
+             "The test split never entered the search; its accuracy is shown for reading "
+             "only. These runs are not in the paper's tables. Accuracy in %, mAP in [0, 1]; "
+             f"best {metric} first.", "",
              "| cell | " + " | ".join(f"`{k}`" for k in varied)
-             + " | val acc. | test acc. | test mAP | run |",
-             "|---|" + "---|" * len(varied) + "---|---|---|---|"]
+             + " | val loss | val acc. | test acc. | test mAP | run |",
+             "|---|" + "---|" * len(varied) + "---|---|---|---|---|"]
     for i, (_, c) in enumerate(trials):
-        val = f"{100 * score(c):.1f}" if c.val_accuracy else "–"
-        lines.append(f"| `{c.cell}`{' (best)' if i == 0 and c.val_accuracy else ''} | "
-                     + " | ".join(c.params.get(k, "–") for k in varied)
-                     + f" | {val} | {_spread(c.accuracy, 100, 1)} | {_spread(c.map, 1, 2)} | "
+        best = " (best)" if i == 0 and math.isfinite(score(c)) else ""
+        lines.append(f"| `{c.cell}`{best} | " + " | ".join(c.params.get(k, "–") for k in varied)
+                     + f" | {fmt(c.val_loss, 1, 3)} | {fmt(c.val_accuracy, 100, 1)} | "
+                     f"{_spread(c.accuracy, 100, 1)} | {_spread(c.map, 1, 2)} | "
                      f"`{c.run_ids[0][:8]}` |")
     lines += ["", "## Made by", "", *_made_by([c for _, c in trials])]
     return "\n".join(lines) + "\n"

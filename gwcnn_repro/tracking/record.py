@@ -67,6 +67,7 @@ def _is_number(v) -> bool:
 CURVES = {"classifier_loss": "train/classifier_loss",
           "classifier_train_accuracy": "train/classifier_accuracy",
           "classifier_val_accuracy": "val/classifier_accuracy",
+          "classifier_val_loss": "val/classifier_loss",
           "finetune_loss": "train/finetune_loss"}
 SIAMESE_CURVES = {"train_loss_warm": "train/siamese_loss_warm",
                   "val_loss_cold": "val/siamese_loss_cold",

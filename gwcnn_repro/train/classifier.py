@@ -11,6 +11,7 @@ group D4 of every training image to the CNN (the training set becomes 8S images)
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -38,6 +39,8 @@ class ClassifierResult:
         n_train_images: images per epoch (8S with D4 augmentation).
         val_accuracy: accuracy on the validation images after each epoch (eval mode), when
             ``train_classifier`` was given some; empty otherwise.
+        val_loss: the mean cross-entropy on those images after each epoch (no penalties): a
+            score that does not saturate where a small validation split is all right.
         best_epoch: the epoch (1-based) whose weights the model holds: the first epoch with
             the highest validation accuracy, or the last epoch without validation images.
     """
@@ -48,6 +51,7 @@ class ClassifierResult:
     epoch_seconds: list[float] = field(default_factory=list)
     n_train_images: int = 0
     val_accuracy: list[float] = field(default_factory=list)
+    val_loss: list[float] = field(default_factory=list)
     best_epoch: int = 0
 
 
@@ -194,10 +198,10 @@ class ClassifierRun:
         """Validation accuracy after ``epoch``; keeps the weights of the first best epoch."""
         xv, yv = self.val
         self.model.eval()
-        pred = torch.cat([self.model(xv[s : s + 256]).argmax(1)
-                          for s in range(0, xv.shape[0], 256)])
-        acc = float((pred == yv).float().mean())
+        logits = torch.cat([self.model(xv[s : s + 256]) for s in range(0, xv.shape[0], 256)])
+        acc = float((logits.argmax(1) == yv).float().mean())
         self.res.val_accuracy.append(acc)
+        self.res.val_loss.append(float(torch.nn.functional.cross_entropy(logits, yv)))
         if acc > self.best_acc:
             self.best_acc, self.res.best_epoch = acc, epoch + 1
             self.best_state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
@@ -210,6 +214,7 @@ class ClassifierRun:
              r.train_accuracy[-1], "time/classifier_epoch_s": r.epoch_seconds[-1]}
         if r.val_accuracy:
             m["val/classifier_accuracy"] = r.val_accuracy[-1]
+            m["val/classifier_loss"] = r.val_loss[-1]
         return m
 
     def state_dict(self) -> dict:
@@ -225,7 +230,7 @@ class ClassifierRun:
             "sched": self.sched.state_dict(), "rng": rng,
             "curves": {"losses": list(r.losses), "train_accuracy": list(r.train_accuracy),
                        "epoch_seconds": list(r.epoch_seconds),
-                       "val_accuracy": list(r.val_accuracy)},
+                       "val_accuracy": list(r.val_accuracy), "val_loss": list(r.val_loss)},
             "best_epoch": r.best_epoch, "best_acc": self.best_acc, "best_state": self.best_state,
         }
 
@@ -245,6 +250,8 @@ class ClassifierRun:
         self.res.losses, self.res.train_accuracy = list(c["losses"]), list(c["train_accuracy"])
         self.res.epoch_seconds, self.res.val_accuracy = (list(c["epoch_seconds"]),
                                                          list(c["val_accuracy"]))
+        # a checkpoint written before val_loss existed: NaN for its epochs
+        self.res.val_loss = list(c.get("val_loss", [math.nan] * len(c["val_accuracy"])))
         self.res.best_epoch, self.best_acc = int(state["best_epoch"]), float(state["best_acc"])
         best = state["best_state"]
         self.best_state = None if best is None else {k: v.to(self.device)

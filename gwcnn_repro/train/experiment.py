@@ -231,6 +231,8 @@ class CellResult:
             if clf.val_accuracy:
                 m.update(val_accuracy=max(clf.val_accuracy), classifier_best_epoch=clf.best_epoch,
                          n_val=self._n_val)
+                if clf.val_loss:  # at the kept epoch: what a search minimises
+                    m["val_loss"] = clf.val_loss[clf.best_epoch - 1]
         return m
 
     @property
@@ -269,6 +271,7 @@ class CellResult:
             h["classifier_train_accuracy"] = clf.train_accuracy
             if clf.val_accuracy:
                 h["classifier_val_accuracy"] = clf.val_accuracy
+                h["classifier_val_loss"] = clf.val_loss
             if self.classification.finetune is not None:
                 h["finetune_loss"] = self.classification.finetune.losses
         return h
