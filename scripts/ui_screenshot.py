@@ -609,8 +609,12 @@ def capture(base: str, exp_id: str, out: Path, dom: Path | None = None,
                 print("model page: skipped, the experiment has no logged model")
             else:
                 png = out.with_name(out.stem + "_model" + out.suffix)
+                # ready once its id and parameters are shown and nothing is loading (skeletons
+                # are aria-busy: the metrics and the source run come in later requests)
                 shoot(model_url(base, exp_id, model.model_id),
-                      f"document.body.innerText.includes({_js(model.name)})",
+                      f"document.body.innerText.includes({_js(model.model_id)}) && "
+                      "document.body.innerText.includes('Parameters') && "
+                      "document.querySelectorAll('[aria-busy=\"true\"]').length === 0",
                       png, f"model page ({model.name}, {model.model_id})")
     return html
 

@@ -307,6 +307,7 @@ def test_smoke_search_resumes_after_a_kill_without_repeating_a_trial(tmp_path):
         assert min(s for s, a in acc.items() if a == m["val_accuracy"]) == best
         assert tags["experiment"] == tags["hparams_search"] == "hparams_search_shrec_lr"
         assert tags["optimized_metric"] == "val_loss"
+        assert run.info.run_name == f"split10_distorted/seed0 · trial {t.number}"
 
     # A new study with the same seed draws trial 0 again: its run is FINISHED, so the job is
     # skipped and returns the metric read from that run.

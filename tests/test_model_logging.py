@@ -42,8 +42,11 @@ def _log_run(client, exp: str, cfg, res, seed: int, with_model: bool = True) -> 
             "settings_hash": settings_hash(cfg)}
     run_id = client.create_run(exp, tags=tags).info.run_id
     log_config(client, run_id, dataclasses.asdict(cfg), "")  # the report reads data.* params
-    if with_model:
-        log_cell_result(client, run_id, res, cfg.paths.output_dir)
+    if with_model:  # as gwcnn-run does: the inputs first, the model links its metrics to them
+        from gwcnn_repro.tracking.inputs import log_cell_inputs
+
+        sets = log_cell_inputs(client, run_id, cfg, res.data)
+        log_cell_result(client, run_id, res, cfg.paths.output_dir, inputs=sets)
     else:  # a run made before models were logged
         client.log_metric(run_id, "test_accuracy", res.metrics["test_accuracy"])
         client.log_metric(run_id, "test_map", res.metrics["test_map"])
@@ -95,6 +98,15 @@ def test_one_logged_model_per_run_at_the_kept_epoch(cell):
         run.info.run_id
     assert model.tags["cell"] == CELL and model.tags["seed"] == "0"
     assert {m.key for m in model.metrics} >= {"test_accuracy", "train/classifier_loss"}
+    # the split metrics name the dataset they were measured on (the model page's "Datasets
+    # used"): the run's logged test / train inputs, by name and digest
+    logged = {d.dataset.name: d.dataset.digest for d in run.inputs.dataset_inputs}
+    linked = {m.key: (m.dataset_name, m.dataset_digest) for m in model.metrics
+              if m.key in ("test_accuracy", "train_accuracy")}
+    assert set(linked) == {"test_accuracy", "train_accuracy"}
+    for key, split in (("test_accuracy", "-test"), ("train_accuracy", "-train")):
+        name, digest = linked[key]
+        assert name.endswith(split) and logged[name] == digest
     # Logging again (a resumed run's second attempt) keeps the one model.
     again = log_cell_model(client, run.info.run_id, res, res.artifacts["model_spec"])
     assert again.model_id == out.model_id == run_model(client, run.info.run_id).model_id

@@ -135,6 +135,19 @@ def run(cfg: DictConfig) -> dict:
             "resumed_from": claim.resumed_from}
 
 
+def _run_name(conf: dict, job: Job) -> str:
+    """``<cell>/seed<k>``; a search's trial adds its number (the sweeper launches trial n as
+    Hydra job n), so the trials of one cell are told apart in the UI."""
+    if not conf.get("optimized_metric"):
+        return job.run_name
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return f"{job.run_name} · trial {HydraConfig.get().job.num}"
+    except (ValueError, AttributeError):  # outside a Hydra job
+        return job.run_name
+
+
 def _run_tags(conf: dict, cell_cfg, job: Job, h: str, uri: str, exp_id: str):
     """The tags of a new child and the parent to close with it (one this call created for a
     single run outside a sweep, else None)."""
@@ -159,7 +172,7 @@ def _run_tags(conf: dict, cell_cfg, job: Job, h: str, uri: str, exp_id: str):
         **common, "kind": KIND_FIGURE if job.figure else KIND_CELL, "cell": job.cell,
         "tables": ",".join(map(str, job.tables)), "seed": str(job.seed), "config_hash": h,
         "settings_hash": settings_hash(cell_cfg), "command": command, "sweep_group": group,
-        MLFLOW_PARENT_RUN_ID: parent_id, MLFLOW_RUN_NAME: job.run_name,
+        MLFLOW_PARENT_RUN_ID: parent_id, MLFLOW_RUN_NAME: _run_name(conf, job),
         **({"figure": job.figure} if job.figure else {}),
         **({"fold": str(job.fold)} if job.fold is not None else {}),
         # a trial of a hyper-parameter search (conf/hparams_search/): what it was scored on
@@ -207,8 +220,9 @@ def _execute(client, run_id: str, conf: dict, cell_cfg, job: Job, claim, hooks) 
     usage = UsageMeter.start()
     res = run_cell(cell_cfg, hooks=hooks)
     hooks.flush()
-    log_cell_result(client, run_id, res, cell_cfg.paths.output_dir, logger=hooks.log_metrics)
-    _log_inputs(client, run_id, cell_cfg, res.data)
+    inputs = _log_inputs(client, run_id, cell_cfg, res.data)  # first: the model links them
+    log_cell_result(client, run_id, res, cell_cfg.paths.output_dir, logger=hooks.log_metrics,
+                    inputs=inputs)
     hooks.log_metrics([(k, v, 0) for k, v in usage.metrics().items()])  # cpu_s, peak_rss_mb
     log.info("%s seed %d: accuracy %.3f, mAP %.3f in %.1f s (run %s%s)", job.what, job.seed,
              res.metrics["test_accuracy"], res.metrics["test_map"], time.perf_counter() - t0,
@@ -216,16 +230,20 @@ def _execute(client, run_id: str, conf: dict, cell_cfg, job: Job, claim, hooks) 
     return {k: res.metrics[k] for k in ("test_accuracy", "test_map")}
 
 
-def _log_inputs(client, run_id: str, cell_cfg, data) -> None:
+def _log_inputs(client, run_id: str, cell_cfg, data) -> list:
     """The run's train / val / test sets as MLflow inputs (gwcnn_repro/tracking/inputs.py);
-    a store that refuses them costs the run its lineage, not its result."""
+    a store that refuses them costs the run its lineage, not its result. Returns the sets
+    logged (none after a refusal)."""
     from gwcnn_repro.tracking.inputs import log_cell_inputs
 
     try:
-        for s in log_cell_inputs(client, run_id, cell_cfg, data):
-            log.debug("input %s (%s, %s): %s", s.name, s.context, s.digest, s.source)
+        sets = log_cell_inputs(client, run_id, cell_cfg, data)
     except Exception as e:
         log.warning("could not log the inputs of run %s: %s", run_id, e)
+        return []
+    for s in sets:
+        log.debug("input %s (%s, %s): %s", s.name, s.context, s.digest, s.source)
+    return sets
 
 
 def _ensure_synthetic(cell_cfg) -> None:

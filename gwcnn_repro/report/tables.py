@@ -474,6 +474,13 @@ def render_search(cells: dict[str, CellRuns]) -> str:
     def fmt(values: list[float], scale: float, digits: int) -> str:
         return f"{scale * values[0]:.{digits}f}" if values else "–"
 
+    def param(c: CellRuns, k: str) -> str:  # 3 significant digits for a number
+        v = c.params.get(k, "–")
+        try:
+            return f"{float(v):.3g}" if "." in v or "e" in v else v
+        except ValueError:
+            return v
+
     trials = sorted(cells.items(), key=lambda kv: (score(kv[1]), kv[0]))
     metric = "validation loss (`val_loss`)" if by_loss else "validation accuracy"
     lines = [f"# Tuned runs on `{label}`: hyper-parameter search trials", "",
@@ -488,11 +495,15 @@ def render_search(cells: dict[str, CellRuns]) -> str:
              "|---|" + "---|" * len(varied) + "---|---|---|---|---|"]
     for i, (_, c) in enumerate(trials):
         best = " (best)" if i == 0 and math.isfinite(score(c)) else ""
-        lines.append(f"| `{c.cell}`{best} | " + " | ".join(c.params.get(k, "–") for k in varied)
+        lines.append(f"| `{c.cell}`{best} | " + " | ".join(param(c, k) for k in varied)
                      + f" | {fmt(c.val_loss, 1, 3)} | {fmt(c.val_accuracy, 100, 1)} | "
                      f"{_spread(c.accuracy, 100, 1)} | {_spread(c.map, 1, 2)} | "
                      f"`{c.run_ids[0][:8]}` |")
-    lines += ["", "## Made by", "", *_made_by([c for _, c in trials])]
+    made = _made_by([trials[0][1]])  # the trials differ only in the searched params
+    lines += ["", "## Made by", "", f"{len(trials)} trials, one settings hash each; the best:",
+              *made]
+    others = sorted({cmd for _, c in trials for cmd in c.commands} - set(trials[0][1].commands))
+    lines += [f"- also by: `{cmd}`" for cmd in others]
     return "\n".join(lines) + "\n"
 
 

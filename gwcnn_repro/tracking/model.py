@@ -75,7 +75,7 @@ def run_model(client, run_id: str, name: str = MODEL_NAME):
     return max(ready, key=lambda m: m.creation_timestamp) if ready else None
 
 
-def log_cell_model(client, run_id: str, res, spec_path: str | Path):
+def log_cell_model(client, run_id: str, res, spec_path: str | Path, inputs=()):
     """Log the CNN of a finished GWCNN cell (``res``: its CellResult) with its D0 and spec as
     one MLflow model of run ``run_id`` (once: a run that has one, e.g. a resumed run's earlier
     attempt, keeps it). Returns the LoggedModel.
@@ -122,7 +122,7 @@ def log_cell_model(client, run_id: str, res, spec_path: str | Path):
         except BaseException:
             client.finalize_logged_model(model.model_id, LoggedModelStatus.FAILED)
             raise
-    _link_metrics(client, run_id, model.model_id, LINKED_METRICS)
+    _link_metrics(client, run_id, model.model_id, LINKED_METRICS, inputs)
     return client.finalize_logged_model(model.model_id, LoggedModelStatus.READY)
 
 
@@ -131,14 +131,33 @@ def log_cell_model(client, run_id: str, res, spec_path: str | Path):
 LINKED_METRICS = ("test_accuracy", "test_map", "train_accuracy", "val_accuracy")
 
 
-def _link_metrics(client, run_id: str, model_id: str, keys) -> None:
+#: The split a linked metric measures (its prefix), for the dataset it is linked with.
+_METRIC_SPLIT = {"test_": "test", "train_": "train", "val_": "val"}
+
+
+def _link_metrics(client, run_id: str, model_id: str, keys, inputs=()) -> None:
     """The run's values of ``keys`` again, with the model's id: the store keeps one copy in
-    the run's history (same key, step, time and value) and links it to the model."""
+    the run's history (same key, step, time and value) and links it to the model. A metric of
+    a split is also linked with that split's dataset among ``inputs``
+    (:class:`~gwcnn_repro.tracking.inputs.InputSet`: ``test_accuracy`` with the test set), so
+    the model's page lists the datasets it was measured on."""
     from mlflow.entities import Metric
 
+    from gwcnn_repro.tracking.inputs import CONTEXTS
+
+    by_split = {split: s for split, context in CONTEXTS.items() for s in inputs
+                if s.context == context}
     have = client.get_run(run_id).data.metrics
-    rows = [Metric(m.key, m.value, m.timestamp, m.step, model_id=model_id, run_id=run_id)
-            for k in keys if k in have for m in client.get_metric_history(run_id, k)]
+    rows = []
+    for k in keys:
+        if k not in have:
+            continue
+        split = next((v for p, v in _METRIC_SPLIT.items() if k.startswith(p)), None)
+        ds = by_split.get(split)
+        rows += [Metric(m.key, m.value, m.timestamp, m.step, model_id=model_id, run_id=run_id,
+                        dataset_name=ds.name if ds else None,
+                        dataset_digest=ds.digest if ds else None)
+                 for m in client.get_metric_history(run_id, k)]
     if rows:
         client.log_batch(run_id, metrics=rows)
 

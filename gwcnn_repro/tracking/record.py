@@ -123,13 +123,14 @@ class MetricLogger:
 
 
 def log_cell_result(client, run_id: str, res, out_dir: str | Path | None,
-                    logger: MetricLogger | None = None) -> None:
+                    logger: MetricLogger | None = None, inputs=()) -> None:
     """Metrics (``test_accuracy``, ``test_map``, ...), timings (``gw_initial_s``,
     ``gw_step_s``, ``gw_grad_s``, ``preprocess_s``, epoch times), per-epoch curves (those the
     live ``logger`` logged already are not logged twice), the artifacts (tSNE, mapped
     images, confusion matrix, learned D0, metrics.json), and for a GWCNN cell its model: the
     CNN with D0 and its spec as one MLflow model (:func:`~gwcnn_repro.tracking.model.
-    log_cell_model`, a LoggedModel at the kept classifier epoch)."""
+    log_cell_model`, a LoggedModel at the kept classifier epoch, its split metrics linked
+    with the run's ``inputs``: the logged :class:`~gwcnn_repro.tracking.inputs.InputSet`)."""
     (logger or MetricLogger(client, run_id))(cell_metrics(res))
     if res.confusion is not None:
         client.log_dict(run_id, {"class_names": list(res.class_names),
@@ -143,7 +144,7 @@ def log_cell_result(client, run_id: str, res, out_dir: str | Path | None,
     if "model_spec" in res.artifacts and res.classification is not None:
         from gwcnn_repro.tracking.model import log_cell_model
 
-        log_cell_model(client, run_id, res, res.artifacts["model_spec"])
+        log_cell_model(client, run_id, res, res.artifacts["model_spec"], inputs)
     if out_dir is not None:
         overrides = Path(out_dir) / ".hydra" / "overrides.yaml"
         if overrides.is_file():
