@@ -10,13 +10,15 @@ Chrome DevTools Protocol, writes the PNGs, stops the server:
     python scripts/ui_screenshot.py --tracking-uri sqlite:///mlflow.db --out ui.png \
         --run split10_learned/seed0 --columns metrics.test_accuracy,metrics.test_map,tags.cell
 
-Three pages, each a PNG (``--pages``, all by default):
+Four pages, each a PNG (``--pages``, all by default):
 
 - ``runs``: ``#/experiments/<id>/runs`` into OUT, with the metric and cell columns
   (``--columns``), every parent run expanded to show its child runs, and the assistant panel
   closed;
 - ``run``: a child run's "Model metrics" tab (its curves, ``.../runs/<run_id>/model-metrics``)
   into OUT with the suffix ``_run``; ``--run`` names the run, else the newest FINISHED child;
+- ``system``: that run's "System metrics" tab (MLflow's psutil figures while it ran:
+  ``mlflow.start_run(log_system_metrics=True)``) into OUT with the suffix ``_system``;
 - ``model``: the page of that run's logged model (else the experiment's newest) into OUT with
   the suffix ``_model``; skipped, with a message, when the store has no logged model.
 
@@ -395,6 +397,11 @@ def run_metrics_url(base: str, experiment_id: str, run: str) -> str:
     return f"{base}/#/experiments/{experiment_id}/runs/{run}/model-metrics?{VIEW_QUERY}"
 
 
+def run_system_url(base: str, experiment_id: str, run: str) -> str:
+    """A run's "System metrics" tab (CPU, memory, disk, network while it ran)."""
+    return f"{base}/#/experiments/{experiment_id}/runs/{run}/system-metrics?{VIEW_QUERY}"
+
+
 def model_url(base: str, experiment_id: str, model_id: str) -> str:
     """A logged model's page."""
     return f"{base}/#/experiments/{experiment_id}/models/{model_id}?{VIEW_QUERY}"
@@ -603,6 +610,14 @@ def capture(base: str, exp_id: str, out: Path, dom: Path | None = None,
                       then=f"[{collapse_sections(sections)}, {HIDE_CHART_TOOLBARS}]"
                       ".join('; ')", settled=CHARTS_DRAWN,
                       size=(width, max(height, run_height)))
+        if "system" in pages and chosen is not None:
+            png = out.with_name(out.stem + "_system" + out.suffix)
+            shoot(run_system_url(base, exp_id, chosen.info.run_id),
+                  "document.querySelectorAll('.js-plotly-plot').length > 0 && "
+                  "document.body.innerText.includes('cpu_utilization_percentage')",
+                  png, f"system metrics page ({chosen.info.run_name})",
+                  then=HIDE_CHART_TOOLBARS, settled=CHARTS_DRAWN,
+                  size=(width, max(height, run_height)))
         if "model" in pages:
             model = facts["model"]
             if model is None:
@@ -633,8 +648,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--columns", default=",".join(DEFAULT_COLUMNS),
                     help="the runs table's columns, comma-separated TYPE.NAME with TYPE "
                     "metrics, params, tags or attributes (default: %(default)s)")
-    ap.add_argument("--pages", default="runs,run,model",
-                    help="which of runs, run, model to screenshot (default: %(default)s)")
+    ap.add_argument("--pages", default="runs,run,system,model",
+                    help="which of runs, run, system, model to screenshot (default: "
+                    "%(default)s)")
     ap.add_argument("--run", help="the run whose metric curves (and logged model) to show: its "
                     "run name, e.g. split10_learned/seed0, or id; default the newest FINISHED "
                     "child run")
@@ -649,7 +665,7 @@ def main(argv: list[str] | None = None) -> None:
     for c in columns:
         column_key(c)  # fail early on a malformed column
     pages = tuple(p.strip() for p in args.pages.split(",") if p.strip())
-    if bad := set(pages) - {"runs", "run", "model"}:
+    if bad := set(pages) - {"runs", "run", "system", "model"}:
         ap.error(f"--pages: unknown {sorted(bad)}")
     kw = {"columns": columns, "pages": pages, "run": args.run, "timeout": args.timeout,
           "sections": [x.strip() for x in args.sections.split(",") if x.strip()]}
