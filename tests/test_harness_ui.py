@@ -87,7 +87,7 @@ def test_runs_page_shows_the_metric_columns_and_the_child_runs(tmp_path):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
     env.update(MLFLOW_TRACKING_URI=uri, GWCNN_CACHE=str(tmp_path / "cache"),
-               MLFLOW_DISABLE_TELEMETRY="true")
+               MLFLOW_DISABLE_TELEMETRY="true", MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL="1")
     p = _gwcnn_run(tmp_path, env, "-m", "cell=split10_distorted,split10_gc", "profile=smoke",
                    f"hydra.sweep.dir={tmp_path / 'sweep'}")
     assert p.returncode == 0, p.stdout[-3000:]
@@ -107,8 +107,9 @@ def test_runs_page_shows_the_metric_columns_and_the_child_runs(tmp_path):
         print(f"mlflow ui up in {srv['seconds']:.1f} s")
         t0 = time.perf_counter()
         html = ui.capture(srv["url"], exp_id, png, dom=tmp_path / "ui.html",
-                          pages=("runs", "run", "model"), log_path=tmp_path / "chromium.log")
-        print(f"chromium, three pages: {time.perf_counter() - t0:.1f} s")
+                          pages=("runs", "run", "system", "model"),
+                          log_path=tmp_path / "chromium.log")
+        print(f"chromium, four pages: {time.perf_counter() - t0:.1f} s")
     assert srv["proc"].poll() is not None  # the server is stopped
 
     # The model-training view: its sidebar switch, none of the GenAI view's items.
@@ -130,5 +131,13 @@ def test_runs_page_shows_the_metric_columns_and_the_child_runs(tmp_path):
     run_png, run_html = tmp_path / "ui_run.png", (tmp_path / "ui_run.html").read_text()
     assert _is_png(run_png)
     assert "train/classifier_loss" in run_html and "js-plotly-plot" in run_html
-    # Every GWCNN cell logs its model (gwcnn_repro.tracking.model): the model page is shown.
+    # Its "System metrics" tab: MLflow's psutil curves (mlflow.start_run(log_system_metrics=))
+    sys_html = (tmp_path / "ui_system.html").read_text()
+    assert _is_png(tmp_path / "ui_system.png")
+    assert "cpu_utilization_percentage" in sys_html and "js-plotly-plot" in sys_html
+    # Every GWCNN cell logs its model (gwcnn_repro.tracking.model): the model page is shown,
+    # loaded (no skeleton left), with the datasets its metrics were measured on.
     assert _is_png(tmp_path / "ui_model.png")
+    model_html = (tmp_path / "ui_model.html").read_text()
+    assert "Datasets used" in model_html and 'aria-busy="true"' not in model_html
+    assert re.search(r">synthetic-[^<]*-test \(#[0-9a-f]+\)", model_html), "no test set there"
