@@ -159,7 +159,13 @@ def test_sigterm_checkpoints_marks_the_run_killed_and_exits_non_zero(tmp_path, c
     assert state["label"] == "siamese:2:step1" and state["open"]["done_steps"] == 1
     arts = {a.path for a in MlflowClient(uri).list_artifacts(first.info.run_id, "logs")}
     assert arts == {"logs/gwcnn-run.log"}  # the job log went up with the KILLED run
-    _resumed(tmp_path, cache, first, "siamese:2:step1", reference)
+    # the stopped attempt left its CPU seconds and peak: the resumed run's cpu_s adds them
+    cpu0, peak0 = map(float, first.data.tags["usage.attempt0"].split())
+    assert cpu0 > 0 and peak0 > 100
+    run = _resumed(tmp_path, cache, first, "siamese:2:step1", reference)
+    cpu1, _ = map(float, run.data.tags["usage.attempt1"].split())
+    assert run.data.metrics["cpu_s"] == pytest.approx(cpu0 + cpu1, abs=0.5)
+    assert run.data.metrics["peak_rss_mb"] >= peak0 - 0.1
 
 
 def test_an_outside_sigterm_mid_run_is_resumable(tmp_path, cache, reference):

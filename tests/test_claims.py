@@ -204,6 +204,20 @@ def test_compute_per_table(results):
     assert t4.wall_h == pytest.approx(10.0) and t4.core_h == pytest.approx(20.0)
     assert by["all tables (each run once)"].runs == 7 * 3 + 1 + 5
     assert "25 h" in t4.paper
+    assert t2.last_attempt_only == 0
+
+
+def test_compute_flags_a_resumed_run_that_counted_its_last_attempt_only():
+    runs = {"split10_distorted": [
+        cl.Run("split10_distorted", 0, -1, {"cpu_s": 3600.0}, {}, {"resume_count": "1"},
+               0, 3_600_000),  # made before usage tags: its last attempt only
+        cl.Run("split10_distorted", 1, -1, {"cpu_s": 7200.0}, {},
+               {"resume_count": "1", "usage.attempt0": "3000 900"}, 0, 3_600_000)]}
+    (t2,) = [c for c in cl.compute_used(runs) if c.label == "Table 2"]
+    assert (t2.runs, t2.measured, t2.last_attempt_only) == (2, 2, 1)
+    assert t2.core_h == pytest.approx(3.0)
+    assert "| Table 2 | 2 | 2.00 | 3.00 | 2 / 2, 1 last attempt only |" in "\n".join(
+        cl._compute_table(runs))
 
 
 def test_gwcnn_report_writes_the_claims(store, tmp_path):
@@ -241,3 +255,15 @@ def test_the_usage_meter_gives_cpu_seconds_and_the_peak_since_its_start():
     del block
     if sys.platform.startswith("linux"):
         assert UsageMeter.start().metrics()["peak_rss_mb"] < m["peak_rss_mb"] - 150
+
+
+def test_earlier_attempts_sum_the_cpu_and_keep_the_largest_peak():
+    """A run resumed twice: attempts 0 and 1 left their tags; attempt 2 adds theirs only."""
+    from gwcnn_repro.tracking.usage import earlier_attempts
+
+    tags = {"usage.attempt0": "120.5 800.0", "usage.attempt1": "30.0 950.5",
+            "usage.attempt2": "7.0 100.0", "usage.attemptx": "junk", "cell": "c"}
+    assert earlier_attempts(tags, 2) == (150.5, 950.5)
+    assert earlier_attempts(tags, 0) == (0.0, 0.0)  # a first attempt adds nothing
+    with pytest.raises(ValueError, match="usage.attempt0='12'"):
+        earlier_attempts({"usage.attempt0": "12"}, 1)

@@ -213,17 +213,26 @@ def _execute(client, run_id: str, conf: dict, cell_cfg, job: Job, claim, hooks) 
             "command": command if "GWCNN_DATA=" in command else data_env + command,
             "git_commit": run_commit(claim.tags), "profile": job.profile,
             "machine": machine_summary(cell_cfg.resources.device)})
-    from gwcnn_repro.tracking.usage import UsageMeter
+    from gwcnn_repro.tracking.usage import UsageMeter, UsageRecorder, earlier_attempts
     from gwcnn_repro.train.experiment import run_cell
 
     t0 = time.perf_counter()
     usage = UsageMeter.start()
-    res = run_cell(cell_cfg, hooks=hooks)
+    recorder = UsageRecorder(client, run_id, claim.resume_count, usage)
+    recorder.start()
+    try:
+        res = run_cell(cell_cfg, hooks=hooks)
+    finally:  # a stop from outside leaves this attempt's figures for the resume to add
+        recorder.stop()
     hooks.flush()
     inputs = _log_inputs(client, run_id, cell_cfg, res.data)  # first: the model links them
     log_cell_result(client, run_id, res, cell_cfg.paths.output_dir, logger=hooks.log_metrics,
                     inputs=inputs)
-    hooks.log_metrics([(k, v, 0) for k, v in usage.metrics().items()])  # cpu_s, peak_rss_mb
+    # cpu_s, peak_rss_mb: this attempt's, plus those its killed attempts left in their tags
+    cpu0, peak0 = earlier_attempts(claim.tags, claim.resume_count)
+    now = usage.metrics()
+    hooks.log_metrics([("cpu_s", now["cpu_s"] + cpu0, 0),
+                       ("peak_rss_mb", max(now["peak_rss_mb"], peak0), 0)])
     log.info("%s seed %d: accuracy %.3f, mAP %.3f in %.1f s (run %s%s)", job.what, job.seed,
              res.metrics["test_accuracy"], res.metrics["test_map"], time.perf_counter() - t0,
              run_id, f", resumed from {claim.resumed_from}" if claim.resumed_from else "")

@@ -378,6 +378,8 @@ class Compute:
     measured: int = 0
     peak_gib: float | None = None
     paper: str = ""
+    #: measured runs whose cpu_s is their last attempt's only (resumed, no usage tags)
+    last_attempt_only: int = 0
 
     def add(self, r: Run) -> None:
         self.runs += 1
@@ -385,6 +387,8 @@ class Compute:
         if "cpu_s" in r.metrics:
             self.core_h += r.metrics["cpu_s"] / 3600
             self.measured += 1
+            if int(r.tags.get("resume_count", "0") or 0) > 0 and "usage.attempt0" not in r.tags:
+                self.last_attempt_only += 1
         else:
             threads = r.params.get("resources.torch_threads", "1")
             self.core_h += r.wall_s / 3600 * (int(threads) if threads.isdigit() else 1)
@@ -500,15 +504,19 @@ def _compute_table(runs: dict[str, list[Run]]) -> list[str]:
     lines = ["## Compute used", "",
              "Wall time: each run's end − start, summed (a resumed run's includes the time it "
              "lay stopped). Core-hours: the CPU seconds a run logged (`cpu_s`: user + system "
-             "time of the job's process and its ended children), else its wall time × "
+             "time of the job's process and its ended children, summed over a resumed run's "
+             "attempts, each killed attempt short of at most its last minute; a resumed run "
+             "without `usage.attempt<k>` tags, made before they existed, counts its last "
+             "attempt only, and the column says how many), else its wall time × "
              "`resources.torch_threads` (the cores it was given). Peak RSS: the largest "
              "`peak_rss_mb` of the table's runs. A cell in two tables counts in both.", "",
              "| | runs | wall time, h | core-hours | (measured / all) | peak RSS, GiB | "
              "the paper (one GPU) |", "|---|---|---|---|---|---|---|"]
     for c in compute_used(runs):
         peak = "–" if c.peak_gib is None else f"{c.peak_gib:.2f}"
+        partial = f", {c.last_attempt_only} last attempt only" if c.last_attempt_only else ""
         lines.append(f"| {c.label} | {c.runs} | {c.wall_h:.2f} | {c.core_h:.2f} | "
-                     f"{c.measured} / {c.runs} | {peak} | {c.paper or '–'} |")
+                     f"{c.measured} / {c.runs}{partial} | {peak} | {c.paper or '–'} |")
     return lines + [""]
 
 

@@ -9,15 +9,30 @@
                  reset: one that ended before the cell, however large, is not counted)
 
 Elsewhere than Linux the peak is the process's since it started (``ru_maxrss``). A resumed run
-logs its last attempt's figures. ``gwcnn-report --claims`` sums them per table.
+logs the sum of its attempts' CPU seconds and the largest of their peaks: while a cell runs,
+:class:`UsageRecorder` keeps its attempt's figures so far in the run's tag
+``usage.attempt<k>`` (``"<cpu_s> <peak_rss_mb>"``, every ``GWCNN_USAGE_EVERY_S`` seconds,
+default 60), so a SIGKILLed attempt loses at most that much CPU time to the count.
+``gwcnn-report --claims`` sums them per table.
 """
 
 from __future__ import annotations
 
+import logging
+import os
+import re
 import resource
 import sys
+import threading
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+#: The tag of attempt k's figures so far: "<cpu_s> <peak_rss_mb>".
+ATTEMPT_TAG = "usage.attempt{}"
+_ATTEMPT_RE = re.compile(r"usage\.attempt(\d+)$")
 
 
 def _cpu_s() -> float:
@@ -61,3 +76,50 @@ class UsageMeter:
         kids = _kids_peak()
         peak = max(own, kids) if kids > self.kids0 else own  # a larger child ended since
         return {"cpu_s": _cpu_s() - self.cpu0, "peak_rss_mb": peak * _UNIT / 2**20}
+
+
+def earlier_attempts(tags: Mapping[str, str], attempt: int) -> tuple[float, float]:
+    """(CPU seconds summed, largest peak RSS in MB) of a run's attempts before ``attempt``,
+    from their ``usage.attempt<k>`` tags; (0, 0) for a first attempt. A malformed tag raises
+    ValueError naming it."""
+    cpu, peak = 0.0, 0.0
+    for key, value in tags.items():
+        m = _ATTEMPT_RE.match(key)
+        if m and int(m.group(1)) < attempt:
+            try:
+                c, p = (float(x) for x in str(value).split())
+            except ValueError:
+                raise ValueError(f"run tag {key}={value!r}: not '<cpu_s> <peak_rss_mb>'") from None
+            cpu, peak = cpu + c, max(peak, p)
+    return cpu, peak
+
+
+class UsageRecorder(threading.Thread):
+    """Sets the run's ``usage.attempt<k>`` tag to the meter's figures every ``every_s``
+    seconds (``GWCNN_USAGE_EVERY_S``, default 60) and once more on :meth:`stop`; a store
+    hiccup skips a beat."""
+
+    def __init__(self, client, run_id: str, attempt: int, meter: UsageMeter,
+                 every_s: float | None = None):
+        super().__init__(name=f"usage-{run_id[:8]}", daemon=True)
+        self.client, self.run_id, self.meter = client, run_id, meter
+        self.key = ATTEMPT_TAG.format(attempt)
+        self.every_s = float(os.environ.get("GWCNN_USAGE_EVERY_S", 60)) if every_s is None \
+            else every_s
+        self.done = threading.Event()
+
+    def record(self) -> None:
+        m = self.meter.metrics()
+        try:
+            self.client.set_tag(self.run_id, self.key,
+                                f"{m['cpu_s']:.1f} {m['peak_rss_mb']:.1f}")
+        except Exception as e:  # the next beat may get through
+            log.debug("usage tag of %s: %s", self.run_id, e)
+
+    def run(self) -> None:
+        while not self.done.wait(self.every_s):
+            self.record()
+
+    def stop(self) -> None:
+        self.done.set()
+        self.record()
