@@ -168,6 +168,24 @@ def test_sigterm_checkpoints_marks_the_run_killed_and_exits_non_zero(tmp_path, c
     assert run.data.metrics["peak_rss_mb"] >= peak0 - 0.1
 
 
+def test_sigterm_while_the_initial_d0_is_scored_stops_at_once(tmp_path, cache, reference):
+    """A stop before the first Siamese epoch (the initial D0's margin and cold validation maps,
+    minutes at n = 1000) is carried out at the next chunk of maps: exit 143, the run KILLED,
+    nothing to resume from; the rerun redoes it and gives the uninterrupted result."""
+    p = _job(tmp_path, cache, kill="siamese:0:val0:TERM")
+    assert p.returncode == 128 + signal.SIGTERM, p.stdout[-3000:]
+    assert "stopping at siamese:0:val0 on SIGTERM" in p.stdout
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    (first,) = _children(uri)
+    assert first.info.status == "KILLED"
+    p = _job(tmp_path, cache, attempt=1)
+    assert p.returncode == 0, p.stdout[-3000:]
+    done = [r for r in _children(uri) if r.info.status == "FINISHED"]
+    assert len(done) == 1 and done[0].info.run_id != first.info.run_id  # redone anew
+    got = _result(uri, done[0])
+    assert got["final"] == reference["final"] and got["curves"] == reference["curves"]
+
+
 def test_an_outside_sigterm_mid_run_is_resumable(tmp_path, cache, reference):
     """SIGTERM from outside, as SLURM sends it, once the first checkpoint is on disk: wherever
     it lands, the run ends KILLED with exit 143, and the rerun finishes it identically."""

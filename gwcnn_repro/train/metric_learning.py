@@ -206,10 +206,14 @@ def cold_images(
     idx: Sequence[int],
     device: torch.device,
     chunk: int = 16,
+    between: Callable[[int], None] | None = None,
 ) -> Tensor:
-    """(len(idx),K,k,k) images from fresh cold solves at the layer's current D0 (no store)."""
+    """(len(idx),K,k,k) images from fresh cold solves at the layer's current D0 (no store).
+    ``between(k)`` is called before chunk k (a stop's safe point)."""
     out = []
     for s in range(0, len(idx), chunk):
+        if between is not None:
+            between(s // chunk)
         b = _batch(ds, idx[s : s + chunk], device)
         out.append(layer(b.metric, b.mu, b.features, mask=b.mask))
         del b
@@ -288,7 +292,8 @@ def learn_metric(
     warm_dir = hooks.scratch_dir("warm") if cfg.store_backing == "disk" else None
     with hooks.guarded("siamese"):
         run = SiameseRun(train, cfg, settings, D0_init, seed=seed, device=device,
-                         store_dir=store_dir, warm_dir=warm_dir, start=state is None)
+                         store_dir=store_dir, warm_dir=warm_dir, start=state is None,
+                         between_maps=lambda where: hooks.safe_point("siamese", 0, where))
         if state is not None:
             run.load_state_dict(state)
         else:
@@ -359,17 +364,21 @@ class SiameseRun:
             a :meth:`state_dict` refers to, instead of a private temporary one.
         start: score the initial D0 (the margin, epoch 0); False when :meth:`load_state_dict`
             follows.
+        between_maps: called with a label (``margin<k>``, ``val<k>``) before each chunk of
+            the initial D0's cold maps: a safe point where a stop ends the stage before its
+            first epoch (nothing to save yet; at n = 1000 these maps take minutes).
     """
 
     def __init__(self, train: ShapeDataset, cfg: MetricLearningConfig, settings: GWSettings,
                  D0_init: Tensor, *, seed: int = 0, device: str = "cpu",
                  store_dir: str | None = None, warm_dir: str | Path | None = None,
-                 start: bool = True):
+                 start: bool = True, between_maps: Callable[[str], None] | None = None):
         cfg.validate()
         if len(train) < 2:
             raise SettingError(f"metric learning needs >= 2 training shapes, got {len(train)}")
         self.train, self.cfg, self.settings, self.seed = train, cfg, settings, seed
         self.dev = torch.device(device)
+        self._between = between_maps
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self.labels = train.labels
@@ -425,14 +434,22 @@ class SiameseRun:
             return float(self.cfg.margin)
         n = len(self.train)
         pick = self.rng.choice(n, size=min(self.cfg.margin_shapes, n), replace=False)
-        return auto_margin(cold_images(self.layer, self.train, pick, self.dev), self.labels[pick])
+        return auto_margin(cold_images(self.layer, self.train, pick, self.dev,
+                                       between=self._between_at("margin")), self.labels[pick])
+
+    def _between_at(self, what: str) -> Callable[[int], None] | None:
+        """The safe point before chunk k of the initial D0's cold maps (None after start)."""
+        if self._between is None or getattr(self, "history", None):
+            return None
+        return lambda k: self._between(f"{what}{k}")
 
     def _validation(self, epoch: int) -> tuple[float, float]:
         """(cold, warm) loss of the validation pairs at the current D0; NaN under "paper"."""
         if self.cfg.protocol == "paper":
             return math.nan, math.nan
         layer, train, dev = self.layer, self.train, self.dev
-        cold = cold_images(layer, train, self.val_idx, dev)
+        cold = cold_images(layer, train, self.val_idx, dev,
+                           between=self._between_at("val") if epoch == 0 else None)
         warm = _warm_images(layer, train, self.val_idx, dev) if epoch > 0 else cold
         val_labels = self.labels[self.val_idx]
         return (_pair_loss(cold, self.val_local, val_labels, self.margin),
