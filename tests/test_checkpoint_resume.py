@@ -143,17 +143,25 @@ def test_sigkill_then_rerun_gives_the_uninterrupted_result(tmp_path, cache, refe
     _resumed(tmp_path, cache, first, label, reference)
 
 
+def _stopped_by_sigterm(work: Path, cache: Path, point: str, says: str):
+    """The job's first attempt SIGTERMed at ``point`` by the test hook: exit 143, ``says`` in
+    its output, its one run KILLED. Returns (store URI, that run)."""
+    p = _job(work, cache, kill=f"{point}:TERM")
+    assert p.returncode == 128 + signal.SIGTERM, p.stdout[-3000:]
+    assert says in p.stdout
+    uri = f"sqlite:///{work / 'mlflow.db'}"
+    (first,) = _children(uri)
+    assert first.info.status == "KILLED"
+    return uri, first
+
+
 def test_sigterm_checkpoints_marks_the_run_killed_and_exits_non_zero(tmp_path, cache,
                                                                      reference):
     import torch
     from mlflow import MlflowClient
 
-    p = _job(tmp_path, cache, kill="siamese:2:step1:TERM")
-    assert p.returncode == 128 + signal.SIGTERM, p.stdout[-3000:]
-    assert "stopped by SIGTERM at siamese:2:step1" in p.stdout
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    (first,) = _children(uri)
-    assert first.info.status == "KILLED"
+    uri, first = _stopped_by_sigterm(tmp_path, cache, "siamese:2:step1",
+                                     "stopped by SIGTERM at siamese:2:step1")
     (ck,) = {p.parent for p in _checkpoints(cache)}
     state = torch.load(ck / "siamese.pt", weights_only=True)
     assert state["label"] == "siamese:2:step1" and state["open"]["done_steps"] == 1
@@ -172,12 +180,8 @@ def test_sigterm_while_the_initial_d0_is_scored_stops_at_once(tmp_path, cache, r
     """A stop before the first Siamese epoch (the initial D0's margin and cold validation maps,
     minutes at n = 1000) is carried out at the next chunk of maps: exit 143, the run KILLED,
     nothing to resume from; the rerun redoes it and gives the uninterrupted result."""
-    p = _job(tmp_path, cache, kill="siamese:0:val0:TERM")
-    assert p.returncode == 128 + signal.SIGTERM, p.stdout[-3000:]
-    assert "stopping at siamese:0:val0 on SIGTERM" in p.stdout
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    (first,) = _children(uri)
-    assert first.info.status == "KILLED"
+    uri, first = _stopped_by_sigterm(tmp_path, cache, "siamese:0:val0",
+                                     "stopping at siamese:0:val0 on SIGTERM")
     p = _job(tmp_path, cache, attempt=1)
     assert p.returncode == 0, p.stdout[-3000:]
     done = [r for r in _children(uri) if r.info.status == "FINISHED"]
