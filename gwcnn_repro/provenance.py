@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import platform
+import re
 import shlex
 import subprocess
 import sys
@@ -69,12 +70,14 @@ def machine_summary(device: str = "cpu") -> str:
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
-def portable_path(path: str | os.PathLike) -> str:
-    """A path as another machine can read it: ``$GWCNN_DATA/...`` under the data root, relative
-    to the repository under it (``reports/x.md``, ``../shared/data``), else unchanged."""
+def portable_path(path: str | os.PathLike, data_dir: str | os.PathLike | None = None) -> str:
+    """A path as another machine can read it: ``$GWCNN_DATA/...`` under the data root
+    (``data_dir`` if given, then the ``GWCNN_DATA`` variable), relative to the repository under
+    it (``reports/x.md``, ``../shared/data``), else unchanged."""
     p = Path(os.path.abspath(os.fspath(path)))
-    data = os.environ.get("GWCNN_DATA")
-    if data:
+    for data in (data_dir, os.environ.get("GWCNN_DATA")):
+        if not data:
+            continue
         d = Path(os.path.abspath(data))
         if p == d or d in p.parents:
             rel = p.relative_to(d).as_posix()
@@ -91,9 +94,22 @@ def _repo_relative(p: Path) -> str | None:
     return None
 
 
+#: An absolute SQLite store URI inside a text (a Hydra override may escape its colon).
+_SQLITE_ABS = re.compile(r"(sqlite\\?:///)(/[^\s`'\"]+)")
+
+
+def portable_uris(text: str) -> str:
+    """``text`` with every absolute SQLite URI (``sqlite:////abs/mlflow.db``) made portable:
+    ``sqlite:///<portable_path>``, e.g. ``sqlite:///../runs/x/mlflow.db`` beside the checkout
+    (a relative SQLite path, read from the repository root)."""
+    return _SQLITE_ABS.sub(lambda m: m.group(1) + portable_path(m.group(2)), text)
+
+
 def portable_arg(arg: str) -> str:
-    """A command-line argument with its absolute path (``key=/abs/path`` or ``/abs/path``)
-    made portable."""
+    """A command-line argument with its absolute path (``key=/abs/path`` or ``/abs/path``, or
+    an absolute SQLite URI) made portable."""
+    if _SQLITE_ABS.search(arg):
+        return portable_uris(arg)
     key, eq, value = arg.partition("=")
     if eq and value.startswith("/"):
         return f"{key}={portable_path(value)}"

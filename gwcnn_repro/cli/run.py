@@ -213,12 +213,12 @@ def _execute(client, run_id: str, conf: dict, cell_cfg, job: Job, claim, hooks) 
             "command": command if "GWCNN_DATA=" in command else data_env + command,
             "git_commit": run_commit(claim.tags), "profile": job.profile,
             "machine": machine_summary(cell_cfg.resources.device)})
-    from gwcnn_repro.tracking.usage import UsageMeter, UsageRecorder, earlier_attempts
+    from gwcnn_repro.tracking.usage import UsageMeter, earlier_attempts, usage_recorder
     from gwcnn_repro.train.experiment import run_cell
 
     t0 = time.perf_counter()
     usage = UsageMeter.start()
-    recorder = UsageRecorder(client, run_id, claim.resume_count, usage)
+    recorder = usage_recorder(client, run_id, claim.resume_count, usage)
     recorder.start()
     try:
         res = run_cell(cell_cfg, hooks=hooks)

@@ -35,9 +35,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from gwcnn_repro.provenance import portable_uris
 from gwcnn_repro.report.compare import paired_difference
 from gwcnn_repro.report.paper import ROWS, TITLES
 from gwcnn_repro.tracking.context import run_commit
+from gwcnn_repro.tracking.usage import ATTEMPT_TAG
 
 REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE = "reproduced", "not reproduced", "inconclusive"
 #: Shared (seed, fold) keys needed to pair two cells' runs (a t-interval needs 2 differences).
@@ -387,7 +389,8 @@ class Compute:
         if "cpu_s" in r.metrics:
             self.core_h += r.metrics["cpu_s"] / 3600
             self.measured += 1
-            if int(r.tags.get("resume_count", "0") or 0) > 0 and "usage.attempt0" not in r.tags:
+            if int(r.tags.get("resume_count", "0") or 0) > 0 and \
+                    ATTEMPT_TAG.format(0) not in r.tags:
                 self.last_attempt_only += 1
         else:
             threads = r.params.get("resources.torch_threads", "1")
@@ -536,7 +539,7 @@ def _made_by(runs: dict[str, list[Run]]) -> list[str]:
                      + (f", protocol {', '.join(protocol)}" if protocol else "")
                      + f", settings hash `{rs[0].tags.get('settings_hash', '?')}`, commit "
                      + ", ".join(f"`{c}`" for c in commits))
-        lines += [f"  - command: `{c}`" for c in commands]
+        lines += [f"  - command: `{portable_uris(c)}`" for c in commands]
     return lines + [""]
 
 
@@ -568,5 +571,5 @@ def write_claims(uri: str, out, experiment: str = "gwcnn", profile: str | None =
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(render_claims(paper_claims(), runs, profile, provenance,
-                                 f"`{uri}`, experiment `{experiment}`"))
+                                 f"`{portable_uris(uri)}`, experiment `{experiment}`"))
     return out

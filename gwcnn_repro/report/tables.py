@@ -27,6 +27,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from gwcnn_repro.provenance import portable_uris
 from gwcnn_repro.report.paper import (
     ROWS,
     TITLES,
@@ -289,7 +290,7 @@ def _row(pr: PaperRow, method: str, acc, mp, cr: CellRuns | None, measured: bool
         n_seeds=len(cr.seeds), seeds=" ".join(map(str, cr.seeds)), profile=cr.profile,
         folds=" ".join(map(str, cr.folds)) or None,
         settings_hash=cr.settings_hash, git_commits=" ".join(cr.git_commits),
-        commands=" | ".join(cr.commands),
+        commands=" | ".join(portable_uris(c) for c in cr.commands),
     )
     return r
 
@@ -350,7 +351,7 @@ def _made_by(used: list[CellRuns]) -> list[str]:
         if c.solver_forms:
             lines.append(f"  - solver: {'; '.join(c.solver_forms)}")
         for cmd in c.commands:
-            lines.append(f"  - command: `{cmd}`")
+            lines.append(f"  - command: `{portable_uris(cmd)}`")
         how = _how_it_ran(c)
         if how:
             lines.append(f"  - {how}")
@@ -609,7 +610,7 @@ def write_reports(uri: str, out: str | Path, experiment: str = "gwcnn",
     cells = groups.get(PAPER, {})
     written = []
     index = ["# GWCNN reproduction: tables from the MLflow store", "",
-             f"- store: `{uri}`, experiment `{experiment}`"
+             f"- store: `{portable_uris(uri)}`, experiment `{experiment}`"
              + (f", profile `{profile}`" if profile else ""), provenance.rstrip(), "",
              "| table | cells run | seeds | profiles |", "|---|---|---|---|"]
     for t in sorted(TITLES):

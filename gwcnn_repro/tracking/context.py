@@ -17,6 +17,7 @@ MLflow records no dirty tree; ``git_dirty=true`` says the tracked files differed
 
 from __future__ import annotations
 
+import functools
 import sys
 from collections.abc import Mapping
 from pathlib import Path
@@ -38,9 +39,10 @@ def source_name() -> str:
     return str(entry) if entry.is_file() else "gwcnn-run"
 
 
-def run_context_tags(tags: Mapping[str, str] | None = None) -> dict[str, str]:
-    """``tags`` over MLflow's run-context tags for a new run (module doc)."""
-    from mlflow.tracking.context.registry import resolve_tags
+@functools.cache
+def _repo_tags() -> tuple[tuple[str, str], ...]:
+    """The source and git tags of this process's runs, looked up once per process (a sweep's
+    parents and a job's claim each make runs, under the store lock)."""
     from mlflow.utils.git_utils import get_git_branch, get_git_commit, get_git_repo_url
     from mlflow.utils.mlflow_tags import (
         MLFLOW_GIT_BRANCH,
@@ -58,7 +60,14 @@ def run_context_tags(tags: Mapping[str, str] | None = None) -> dict[str, str]:
             own[key] = value
     if git_commit(cwd=repo).endswith("+dirty"):
         own[DIRTY_TAG] = "true"
-    return resolve_tags({**own, **(tags or {})})
+    return tuple(own.items())
+
+
+def run_context_tags(tags: Mapping[str, str] | None = None) -> dict[str, str]:
+    """``tags`` over MLflow's run-context tags for a new run (module doc)."""
+    from mlflow.tracking.context.registry import resolve_tags
+
+    return resolve_tags({**dict(_repo_tags()), **(tags or {})})
 
 
 def run_commit(tags: Mapping[str, str]) -> str:

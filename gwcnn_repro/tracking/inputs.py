@@ -89,13 +89,7 @@ def source_path(root: str | os.PathLike, data_dir: str | os.PathLike | None) -> 
     run was given), else :func:`~gwcnn_repro.provenance.portable_path`."""
     from gwcnn_repro.provenance import portable_path
 
-    p = Path(os.path.abspath(root))
-    if data_dir:
-        d = Path(os.path.abspath(data_dir))
-        if p == d or d in p.parents:
-            rel = p.relative_to(d).as_posix()
-            return "$GWCNN_DATA" + ("" if rel == "." else f"/{rel}")
-    return portable_path(p)
+    return portable_path(root, data_dir)
 
 
 @dataclass(frozen=True)

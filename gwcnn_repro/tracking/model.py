@@ -145,15 +145,14 @@ def _link_metrics(client, run_id: str, model_id: str, keys, inputs=()) -> None:
 
     from gwcnn_repro.tracking.inputs import CONTEXTS
 
-    by_split = {split: s for split, context in CONTEXTS.items() for s in inputs
-                if s.context == context}
+    by_context = {s.context: s for s in inputs}
     have = client.get_run(run_id).data.metrics
     rows = []
     for k in keys:
         if k not in have:
             continue
         split = next((v for p, v in _METRIC_SPLIT.items() if k.startswith(p)), None)
-        ds = by_split.get(split)
+        ds = by_context.get(CONTEXTS.get(split))
         rows += [Metric(m.key, m.value, m.timestamp, m.step, model_id=model_id, run_id=run_id,
                         dataset_name=ds.name if ds else None,
                         dataset_digest=ds.digest if ds else None)

@@ -266,19 +266,35 @@ def _upload_log(client, run_id: str, suffix: str, error: str | None) -> None:
         log.warning("could not upload the job log to run %s: %s", run_id, e)
 
 
-class _Heartbeat(threading.Thread):
-    """Renews the run's ``heartbeat`` tag every HEARTBEAT_S until stopped."""
+class PeriodicTag(threading.Thread):
+    """Sets a run's tag ``key`` to ``value()`` every ``every_s`` seconds until :meth:`stop`
+    (which, with ``final``, sets it once more); a store hiccup skips a beat."""
 
-    def __init__(self, client, run_id: str):
-        super().__init__(name=f"heartbeat-{run_id[:8]}", daemon=True)
-        self.client, self.run_id, self.done = client, run_id, threading.Event()
+    def __init__(self, client, run_id: str, key: str, value: Callable[[], str],
+                 every_s: float = HEARTBEAT_S, final: bool = False):
+        super().__init__(name=f"{key}-{run_id[:8]}", daemon=True)
+        self.client, self.run_id, self.key, self.value = client, run_id, key, value
+        self.every_s, self.final, self.done = every_s, final, threading.Event()
+
+    def beat(self) -> None:
+        try:
+            self.client.set_tag(self.run_id, self.key, self.value())
+        except Exception as e:  # the next beat may get through
+            log.debug("%s of %s: %s", self.key, self.run_id, e)
 
     def run(self) -> None:
-        while not self.done.wait(HEARTBEAT_S):
-            try:
-                self.client.set_tag(self.run_id, "heartbeat", f"{time.time():.0f}")
-            except Exception as e:  # a store hiccup: the next beat may get through
-                log.debug("heartbeat of %s: %s", self.run_id, e)
+        while not self.done.wait(self.every_s):
+            self.beat()
+
+    def stop(self) -> None:
+        self.done.set()
+        if self.final:
+            self.beat()
+
+
+def _heartbeat(client, run_id: str) -> PeriodicTag:
+    """Renews the run's ``heartbeat`` tag (unix seconds) every HEARTBEAT_S."""
+    return PeriodicTag(client, run_id, "heartbeat", lambda: f"{time.time():.0f}")
 
 
 def _killed(e: BaseException) -> bool:
@@ -306,7 +322,7 @@ def tracked_run(client, run_id: str, close_parent: str | None = None,
     status, error = "FAILED", None
     mlflow.set_tracking_uri(client.tracking_uri)
     active = mlflow.start_run(run_id=run_id, nested=True, log_system_metrics=system_metrics)
-    beat = _Heartbeat(client, run_id)
+    beat = _heartbeat(client, run_id)
     beat.start()
     try:
         yield run_id
@@ -320,7 +336,7 @@ def tracked_run(client, run_id: str, close_parent: str | None = None,
             error = traceback.format_exc()
         raise
     finally:
-        beat.done.set()
+        beat.stop()
         _upload_log(client, run_id, f".resume{attempt}" if attempt else "", error)
         run = mlflow.active_run()
         if run is not None and run.info.run_id == active.info.run_id:

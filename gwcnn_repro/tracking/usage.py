@@ -10,25 +10,20 @@
 
 Elsewhere than Linux the peak is the process's since it started (``ru_maxrss``). A resumed run
 logs the sum of its attempts' CPU seconds and the largest of their peaks: while a cell runs,
-:class:`UsageRecorder` keeps its attempt's figures so far in the run's tag
-``usage.attempt<k>`` (``"<cpu_s> <peak_rss_mb>"``, every ``GWCNN_USAGE_EVERY_S`` seconds,
-default 60), so a SIGKILLed attempt loses at most that much CPU time to the count.
+:func:`usage_recorder` keeps its attempt's figures so far in the run's tag
+``usage.attempt<k>`` (``"<cpu_s> <peak_rss_mb>"``, every 60 s and when the attempt stops), so
+a SIGKILLed attempt loses at most a minute of CPU time to the count.
 ``gwcnn-report --claims`` sums them per table.
 """
 
 from __future__ import annotations
 
-import logging
-import os
 import re
 import resource
 import sys
-import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-
-log = logging.getLogger(__name__)
 
 #: The tag of attempt k's figures so far: "<cpu_s> <peak_rss_mb>".
 ATTEMPT_TAG = "usage.attempt{}"
@@ -94,32 +89,14 @@ def earlier_attempts(tags: Mapping[str, str], attempt: int) -> tuple[float, floa
     return cpu, peak
 
 
-class UsageRecorder(threading.Thread):
-    """Sets the run's ``usage.attempt<k>`` tag to the meter's figures every ``every_s``
-    seconds (``GWCNN_USAGE_EVERY_S``, default 60) and once more on :meth:`stop`; a store
-    hiccup skips a beat."""
+def usage_recorder(client, run_id: str, attempt: int, meter: UsageMeter):
+    """A thread that keeps attempt ``attempt``'s figures so far in the run's tag
+    ``usage.attempt<k>`` (``"<cpu_s> <peak_rss_mb>"``): every HEARTBEAT_S seconds, and once
+    more when it is stopped. Start it, and ``stop()`` it when the cell ends or is stopped."""
+    from gwcnn_repro.tracking.runs import PeriodicTag
 
-    def __init__(self, client, run_id: str, attempt: int, meter: UsageMeter,
-                 every_s: float | None = None):
-        super().__init__(name=f"usage-{run_id[:8]}", daemon=True)
-        self.client, self.run_id, self.meter = client, run_id, meter
-        self.key = ATTEMPT_TAG.format(attempt)
-        self.every_s = float(os.environ.get("GWCNN_USAGE_EVERY_S", 60)) if every_s is None \
-            else every_s
-        self.done = threading.Event()
+    def value() -> str:
+        m = meter.metrics()
+        return f"{m['cpu_s']:.1f} {m['peak_rss_mb']:.1f}"
 
-    def record(self) -> None:
-        m = self.meter.metrics()
-        try:
-            self.client.set_tag(self.run_id, self.key,
-                                f"{m['cpu_s']:.1f} {m['peak_rss_mb']:.1f}")
-        except Exception as e:  # the next beat may get through
-            log.debug("usage tag of %s: %s", self.run_id, e)
-
-    def run(self) -> None:
-        while not self.done.wait(self.every_s):
-            self.record()
-
-    def stop(self) -> None:
-        self.done.set()
-        self.record()
+    return PeriodicTag(client, run_id, ATTEMPT_TAG.format(attempt), value, final=True)

@@ -1,0 +1,33 @@
+"""Paths and store URIs in recorded commands and reports are written as another machine reads
+them: under the checkout or beside it relative to the repository, elsewhere unchanged."""
+
+from __future__ import annotations
+
+from gwcnn_repro.provenance import REPO_ROOT, portable_arg, portable_path, portable_uris
+
+
+def test_a_sibling_sqlite_store_becomes_relative_to_the_repository():
+    store = REPO_ROOT.parent / "runs" / "x" / "mlflow.db"
+    assert portable_uris(f"gwcnn-report --tracking-uri sqlite:///{store} --out r") == \
+        "gwcnn-report --tracking-uri sqlite:///../runs/x/mlflow.db --out r"
+    # a Hydra override escapes the colon; the escape is kept
+    assert portable_arg(f"tracking.uri=sqlite\\:///{store}") == \
+        "tracking.uri=sqlite\\:///../runs/x/mlflow.db"
+    assert portable_arg(f"tracking.uri=sqlite:///{REPO_ROOT / 'mlflow.db'}") == \
+        "tracking.uri=sqlite:///mlflow.db"
+
+
+def test_relative_and_foreign_uris_are_left_alone(tmp_path):
+    assert portable_uris("sqlite:///mlflow.db") == "sqlite:///mlflow.db"
+    assert portable_uris("postgresql+psycopg://u@h/db") == "postgresql+psycopg://u@h/db"
+    if REPO_ROOT.parent not in tmp_path.parents:  # a temp folder outside the checkout's
+        assert portable_uris(f"sqlite:///{tmp_path}/m.db") == f"sqlite:///{tmp_path}/m.db"
+
+
+def test_a_path_under_the_given_data_root_is_written_from_gwcnn_data(tmp_path, monkeypatch):
+    monkeypatch.delenv("GWCNN_DATA", raising=False)
+    root = tmp_path / "data"
+    assert portable_path(root / "shrec_16", data_dir=root) == "$GWCNN_DATA/shrec_16"
+    assert portable_path(root, data_dir=root) == "$GWCNN_DATA"
+    monkeypatch.setenv("GWCNN_DATA", str(tmp_path / "other"))  # the variable as a fallback
+    assert portable_path(tmp_path / "other" / "m", data_dir=root) == "$GWCNN_DATA/m"
