@@ -10,6 +10,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+#: What a generated report's numbers depend on: a report rewritten over itself (a tracked
+#: file under reports/) does not make its own commit "+dirty".
+CODE_PATHS = ("gwcnn_repro", "conf", "hydra_plugins", "scripts", "pyproject.toml")
+
 
 def git_commit(cwd: str | os.PathLike | None = None, paths: tuple[str, ...] = ()) -> str:
     """HEAD's hash, with "+dirty" when tracked files (under ``paths``, if given) differ from it;

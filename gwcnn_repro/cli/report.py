@@ -24,7 +24,7 @@ os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 def main(argv: list[str] | None = None) -> int:
     from pathlib import Path
 
-    from gwcnn_repro.provenance import command_line, git_commit, machine_summary
+    from gwcnn_repro.provenance import CODE_PATHS, command_line, git_commit, machine_summary
     from gwcnn_repro.report import write_reports
 
     p = argparse.ArgumentParser(prog="gwcnn-report", description=__doc__)
@@ -58,7 +58,8 @@ def main(argv: list[str] | None = None) -> int:
         print(render_registrations(register_table(args.tracking_uri, args.table,
                                                   args.experiment, args.profile)))
     code_dir = Path(__file__).resolve().parents[2]
-    prov = (f"- report made by: `{command_line()}` at commit `{git_commit(cwd=code_dir)}`\n"
+    commit = git_commit(cwd=code_dir, paths=CODE_PATHS)
+    prov = (f"- report made by: `{command_line()}` at commit `{commit}`\n"
             f"- machine: {machine_summary()}\n")
     if args.compare:
         from gwcnn_repro.report.compare import collect_groups, render_comparison
