@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Issue 18: Tables 1-4 at profile=paper, in the order the issue asks, resumable across sessions.
+# Issue 18: Tables 1-4 at profile=paper, in the order of the plan (scripts/paper_plan.yaml),
+# resumable across sessions.
 #
 #   GWCNN_DATA=../shared/data bash scripts/paper_runs.sh            # all groups, in order
 #   GWCNN_DATA=../shared/data bash scripts/paper_runs.sh 1 3        # only groups 1 and 3
@@ -9,58 +10,64 @@
 # epoch checkpoint. Run it from a clone at a fixed commit, so edits cannot change a running job:
 #   git clone . ../paper && cd ../paper && bash scripts/setup.sh
 #   STORE=/abs/path/mlflow.db GWCNN_CACHE=/abs/cache nohup bash scripts/paper_runs.sh &
-# Tables go to $REPORTS (default reports/; the fast profile's are in reports/fast/) after each
-# group, the claims report (reports/claims.md) too.
 #
-# Groups (issue 18, "Runs at profile=paper"):
-#   1. Tables 1 and 2 on SHREC'11: split 16 and split 10 learned under both protocols, distorted,
-#      D4-augmented, the no-map baselines. 3 seeds for split 10's learned (paper protocol),
-#      distorted and baseline cells; 1 for the rest. Cheap cells first.
-#   2. Table 4, ModelNet10: the full official split that $GWCNN_DATA has, 5 folds, + no-map.
-#   3. Table 3 on SHREC'11: Euclidean, GC+CF, GC (one seed; GC+CF+WKS geodesic is split10_learned).
-#   4. Table 4, ModelNet40: the full official split, folds 0.. as many as fit, + no-map.
+# Lanes: the plan's `parallel` (or $LANES) copies of this script go through the same sweeps in
+# the same order, each one job at a time (hydra.launcher.n_jobs=1). A job that another lane is
+# running is skipped at once (its claim in the store), so the lanes work as one queue: a lane
+# that ends a job starts the next one nobody runs, and no core idles at the end of a sweep or a
+# group. Lane k logs to $LOGS/lane<k>.log (default: beside the store).
+# Lane 0 writes the tables and the claims to $REPORTS (default reports/; the fast profile's are
+# in reports/fast/) after each group, and the campaign's progress page
+# ($REPORTS/paper_progress.md), then once more when every lane is done.
+#
+# Env: PLAN (default scripts/paper_plan.yaml), STORE, REPORTS, LOGS, LANES.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 . .venv/bin/activate
 export GWCNN_DATA="${GWCNN_DATA:-../shared/data}"
-store="${STORE:-$PWD/outputs/paper/mlflow.db}"
+plan="${PLAN:-scripts/paper_plan.yaml}"
+progress() { python -m gwcnn_repro.report.progress --plan "$plan" "$@"; }
+profile="$(progress profile)" || exit 2
+store="${STORE:-$PWD/outputs/$profile/mlflow.db}"
 mkdir -p "$(dirname "$store")"
 export MLFLOW_TRACKING_URI="sqlite:///$store"
 reports="${REPORTS:-reports}"
 sweeps="$(dirname "$store")/sweeps"
+logs="${LOGS:-$(dirname "$store")}"
 groups=("$@")
-[ ${#groups[@]} -eq 0 ] && groups=(1 2 3 4)
-
-sweep() {  # name, overrides...
-  local name=$1; shift
-  echo "=== $(date -u +%FT%TZ) sweep $name: $*"
-  gwcnn-run -m profile=paper "$@" "hydra.sweep.dir=$sweeps/$name" || echo "sweep $name: rc=$?"
-}
+if [ ${#groups[@]} -eq 0 ]; then
+  all="$(progress groups)" || exit 2
+  read -r -a groups <<< "$all"
+fi
+lanes="${LANES:-$(progress parallel)}" || exit 2
 
 report() {
-  gwcnn-report --tracking-uri "$MLFLOW_TRACKING_URI" --profile paper --out "$reports" \
-    --claims "$reports/claims.md" || echo "report: rc=$?"
+  gwcnn-report --tracking-uri "$MLFLOW_TRACKING_URI" --profile "$profile" --out "$reports" \
+    --claims "$reports/claims.md" --progress "$reports/${profile}_progress.md" --plan "$plan" \
+    || echo "report: rc=$?"
 }
 
-for g in "${groups[@]}"; do
-  case $g in
-    1)
-      sweep g1_cheap 'cell=split10_baseline,split10_distorted' 'seed=0,1,2'
-      sweep g1_cheap1 'cell=split16_baseline,split10_augmented' seed=0
-      sweep g1_learned 'cell=split10_learned_paper,split16_learned,split10_learned' seed=0
-      sweep g1_seeds cell=split10_learned_paper 'seed=1,2'
-      ;;
-    2)
-      sweep g2_mn10 'cell=modelnet10_baseline,modelnet10' 'data.fold=range(5)' seed=0
-      ;;
-    3)
-      sweep g3_t3 'cell=split10_euclidean,split10_gc_cf,split10_gc' seed=0
-      ;;
-    4)
-      sweep g4_mn40 'cell=modelnet40_baseline,modelnet40' 'data.fold=range(5)' seed=0
-      ;;
-    *) echo "unknown group $g (1-4)"; exit 2 ;;
-  esac
-  report
+lane() {  # k: every sweep of the groups, in order, one job at a time
+  local k=$1 g name
+  for g in "${groups[@]}"; do
+    while IFS=$'\t' read -r -a line; do
+      name=${line[1]}
+      echo "=== $(date -u +%FT%TZ) lane $k, group $g, sweep $name: ${line[*]:2}"
+      gwcnn-run -m "profile=$profile" "${line[@]:2}" hydra.launcher.n_jobs=1 \
+        "hydra.sweep.dir=$sweeps/$name/lane$k" || echo "sweep $name: rc=$?"
+    done < <(progress sweeps "$g")
+    [ "$k" = 0 ] && report
+  done
+  echo "=== $(date -u +%FT%TZ) lane $k: groups ${groups[*]} done"
+}
+
+pids=()
+for ((k = 1; k < lanes; k++)); do
+  lane "$k" >> "$logs/lane$k.log" 2>&1 &
+  pids+=($!)
+  sleep 2  # the lanes start apart (were their first claims to race, one would still win)
 done
+lane 0
+for p in "${pids[@]}"; do wait "$p"; done
+report
 echo "=== $(date -u +%FT%TZ) paper runs: groups ${groups[*]} done"

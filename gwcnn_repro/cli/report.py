@@ -7,6 +7,10 @@ each value of one setting, side by side (gwcnn_repro/report/compare.py).
 their 95 % intervals and verdicts, and the compute per table, from the runs of one profile
 (gwcnn_repro/report/claims.py); with ``--out DIR`` too, the tables and the claims at once.
 
+``gwcnn-report --progress reports/paper_progress.md``: where each job of the paper-size
+campaign (scripts/paper_plan.yaml) stands and what is left, estimated from the runs' own pace
+(gwcnn_repro/report/progress.py), with a figure beside it.
+
 ``gwcnn-report --register --table 2 --profile fast``: the runs that table reports, one
 registered model version each (``gwcnn-<cell>``; a rerun adds none;
 gwcnn_repro/report/register.py)."""
@@ -42,14 +46,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--experiment", default="gwcnn", help="MLflow experiment name")
     p.add_argument("--profile", default=None,
                    help="only runs of this profile (default: each cell's latest settings)")
+    p.add_argument("--progress", default=None, metavar="FILE",
+                   help="write the campaign's progress here (and FILE's stem .png)")
+    p.add_argument("--plan", default=None, metavar="YAML",
+                   help="the campaign's plan of --progress (default: scripts/paper_plan.yaml)")
     p.add_argument("--register", action="store_true",
                    help="register the logged models of the reported runs (one registered "
                         "model gwcnn-<cell>, a version per run)")
     p.add_argument("--table", type=int, default=None, choices=(1, 2, 3, 4),
                    help="with --register: only the cells of this table (default: all)")
     args = p.parse_args(argv)
-    if not (args.out or args.claims or args.register):
-        p.error("give --out DIR (the tables), --claims FILE, --register, or several")
+    if not (args.out or args.claims or args.register or args.progress):
+        p.error("give --out DIR (the tables), --claims FILE, --progress FILE, --register, "
+                "or several")
+    if args.plan and not args.progress:
+        p.error("--plan goes with --progress")
     if args.table is not None and not args.register:
         p.error("--table goes with --register")
     if args.register:
@@ -84,6 +95,14 @@ def main(argv: list[str] | None = None) -> int:
 
         print(write_claims(args.tracking_uri, args.claims, args.experiment, args.profile,
                            provenance=prov))
+    if args.progress:
+        from gwcnn_repro.report.progress import PLAN_FILE, PlanError, write_progress
+
+        try:
+            print(write_progress(args.tracking_uri, args.progress, args.plan or PLAN_FILE,
+                                 args.experiment, provenance=prov))
+        except PlanError as e:
+            p.error(str(e))
     return 0
 
 

@@ -1,0 +1,621 @@
+"""The paper-size campaign (issue 18): its plan, the sweeps that carry it out, how far it has got.
+
+The plan (``scripts/paper_plan.yaml``) lists groups of sweeps, each a set of cells × seeds (×
+ModelNet folds) at one profile; ``scripts/paper_runs.sh`` runs them in order
+(:func:`sweep_lines`), and ``gwcnn-report --progress FILE`` writes where each planned job stands
+(:func:`collect_progress`, :func:`render_progress`): FINISHED (with its test accuracy and mAP),
+running (with its stage and epoch), stopped (KILLED, or RUNNING without a heartbeat for
+``STALE_S``: the next ``paper_runs.sh`` resumes it from its checkpoint), failed, or not started.
+
+What is left is an **estimate** in wall-clock seconds at the campaign's own pace, from a cost
+model with three units, each priced by what the store's runs of the plan's profile measured:
+
+- a Siamese shape-epoch: a run's ``time/siamese_epoch_s`` over its training shapes (the median
+  of its last ``PACE_EPOCHS`` epochs; epoch 0, the initial D0's scoring, and epoch 1, the cold
+  first maps, left out); a job uses its own pace once it has ``PACE_EPOCHS`` epochs, else the
+  median over the plan's runs;
+- a cold map (the final maps of every shape at the kept D0): ``maps_s`` over the maps a
+  FINISHED run solved (``n_train + n_test − maps_cached``), or, where every run read its maps
+  from the Γ cache, the runs' timed cold solve per shape (``gw_initial_s``); a fixed grid's
+  maps are counted once per cell (its seeds share them through the Γ cache);
+- a classifier image-epoch: ``classifier_epoch_s`` over the run's training images.
+
+A unit no run has measured yet is priced "unknown" and the job's estimate says so. Not counted:
+preprocessing (the shape cache is shared by the whole campaign; a new dataset's first job fills
+it), the initial D0's scoring, and the test maps' share of a learned cell's epochs. The
+campaign's remaining wall time is the jobs' remaining seconds over ``parallel`` (the lanes
+``paper_runs.sh`` runs): a lower bound when the last jobs cannot be split between the lanes.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import statistics
+import time
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from gwcnn_repro.errors import SettingError
+
+#: The plan of issue 18's campaign.
+PLAN_FILE = Path(__file__).resolve().parents[2] / "scripts" / "paper_plan.yaml"
+#: Siamese epochs a job's own pace is the median of (its latest, epochs >= 2).
+PACE_EPOCHS = 5
+#: Statuses of a planned job, in the order the report sorts them.
+STATUSES = ("finished", "running", "stopped", "failed", "not started")
+
+
+class PlanError(SettingError):
+    """The campaign's plan file is unreadable or malformed (the message names the file)."""
+
+
+# --- the plan -----------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Job:
+    """One planned cell × seed (× fold): one run of the store once it has started."""
+
+    group: int
+    sweep: str
+    cell: str
+    seed: int
+    fold: int | None = None
+
+    @property
+    def key(self) -> tuple[str, int, int]:
+        """(cell, seed, fold) as the store tags a run (fold −1 without folds)."""
+        return self.cell, self.seed, -1 if self.fold is None else self.fold
+
+    @property
+    def label(self) -> str:
+        fold = "" if self.fold is None else f"/fold{self.fold}"
+        return f"{self.cell}/seed{self.seed}{fold}"
+
+    def overrides(self, profile: str) -> list[str]:
+        """The Hydra overrides of this job alone (as ``gwcnn-run`` would be given them)."""
+        out = [f"profile={profile}", f"cell={self.cell}", f"seed={self.seed}"]
+        return out + ([] if self.fold is None else [f"data.fold={self.fold}"])
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """One ``gwcnn-run -m`` of the plan: its cells × seeds × folds."""
+
+    name: str
+    group: int
+    cells: tuple[str, ...]
+    seeds: tuple[int, ...]
+    folds: tuple[int, ...] | None = None
+
+    def overrides(self) -> list[str]:
+        """The sweep's Hydra overrides (the profile and sweep dir are the caller's)."""
+        out = [f"cell={','.join(self.cells)}", f"seed={','.join(map(str, self.seeds))}"]
+        if self.folds is not None:
+            out.append(f"data.fold={','.join(map(str, self.folds))}")
+        return out
+
+    def jobs(self) -> list[Job]:
+        folds: tuple[int | None, ...] = self.folds if self.folds is not None else (None,)
+        return [Job(self.group, self.name, c, s, f)
+                for c, s, f in itertools.product(self.cells, self.seeds, folds)]
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The campaign: its profile, the jobs at a time, its groups of sweeps in order."""
+
+    path: Path
+    profile: str
+    parallel: int
+    groups: dict[int, tuple[Sweep, ...]]
+
+    def sweeps(self, groups: Iterable[int] | None = None) -> list[Sweep]:
+        wanted = list(self.groups) if groups is None else list(groups)
+        for g in wanted:
+            if g not in self.groups:
+                raise PlanError(f"{self.path}: no group {g} (groups: "
+                                f"{', '.join(map(str, self.groups))})")
+        return [s for g in wanted for s in self.groups[g]]
+
+    def jobs(self) -> list[Job]:
+        """Every planned job once, in plan order (a job listed twice keeps its first place)."""
+        seen: dict[tuple[str, int, int], Job] = {}
+        for s in self.sweeps():
+            for j in s.jobs():
+                seen.setdefault(j.key, j)
+        return list(seen.values())
+
+
+def _ints(value, where: str) -> tuple[int, ...]:
+    if not isinstance(value, list) or not value or not all(
+            isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in value):
+        raise PlanError(f"{where}: want a non-empty list of integers >= 0, got {value!r}")
+    return tuple(value)
+
+
+def load_plan(path: str | Path = PLAN_FILE) -> Plan:
+    """Read and check a plan file.
+
+    Raises:
+        PlanError: the file is missing, not YAML, or a field is missing or of the wrong type;
+            the message names the file and the field.
+    """
+    import yaml
+
+    path = Path(path)
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except OSError as e:
+        raise PlanError(f"{path}: cannot read the plan ({e.strerror})") from e
+    except yaml.YAMLError as e:
+        raise PlanError(f"{path}: not YAML ({e})") from e
+    if not isinstance(raw, dict):
+        raise PlanError(f"{path}: want a mapping with profile, parallel and groups")
+    missing = [k for k in ("profile", "parallel", "groups") if k not in raw]
+    if missing:
+        raise PlanError(f"{path}: missing {', '.join(missing)}")
+    unknown = sorted(set(raw) - {"profile", "parallel", "groups"})
+    if unknown:
+        raise PlanError(f"{path}: unknown key(s) {', '.join(unknown)}")
+    parallel = raw["parallel"]
+    if not isinstance(parallel, int) or isinstance(parallel, bool) or parallel < 1:
+        raise PlanError(f"{path}: parallel must be an integer >= 1, got {parallel!r}")
+    if not isinstance(raw["profile"], str) or not raw["profile"]:
+        raise PlanError(f"{path}: profile must be a profile's name, got {raw['profile']!r}")
+    if not isinstance(raw["groups"], dict) or not raw["groups"]:
+        raise PlanError(f"{path}: groups must map group numbers to lists of sweeps")
+    groups: dict[int, tuple[Sweep, ...]] = {}
+    names: set[str] = set()
+    for g, sweeps in raw["groups"].items():
+        if not isinstance(g, int) or isinstance(g, bool):
+            raise PlanError(f"{path}: group {g!r} is not a number")
+        if not isinstance(sweeps, list) or not sweeps:
+            raise PlanError(f"{path}: group {g} must be a non-empty list of sweeps")
+        out = []
+        for i, s in enumerate(sweeps):
+            where = f"{path}: group {g}, sweep {i + 1}"
+            if not isinstance(s, dict):
+                raise PlanError(f"{where}: want a mapping (name, cells, seeds[, folds])")
+            bad = sorted(set(s) - {"name", "cells", "seeds", "folds"})
+            if bad or not {"name", "cells", "seeds"} <= set(s):
+                raise PlanError(f"{where}: keys must be name, cells, seeds and optionally "
+                                f"folds, got {', '.join(map(str, s))}")
+            name = s["name"]
+            if not isinstance(name, str) or not name.replace("_", "").isalnum():
+                raise PlanError(f"{where}: name must be a word (a sweep folder), got {name!r}")
+            if name in names:
+                raise PlanError(f"{where}: sweep name {name!r} used twice")
+            names.add(name)
+            cells = s["cells"]
+            if not isinstance(cells, list) or not cells or not all(
+                    isinstance(c, str) and c for c in cells):
+                raise PlanError(f"{where} ({name}): cells must be a non-empty list of cell "
+                                f"names, got {cells!r}")
+            folds = _ints(s["folds"], f"{where} ({name}): folds") if "folds" in s else None
+            out.append(Sweep(name, g, tuple(cells), _ints(s["seeds"], f"{where} ({name}): "
+                                                                      "seeds"), folds))
+        groups[g] = tuple(out)
+    return Plan(path, raw["profile"], parallel, groups)
+
+
+def sweep_lines(plan: Plan, groups: Iterable[int] | None = None) -> list[str]:
+    """One tab-separated line per sweep of ``groups`` (default: all), in order: the group, the
+    sweep's name, its overrides; what ``scripts/paper_runs.sh`` reads."""
+    return ["\t".join([str(s.group), s.name, *s.overrides()]) for s in plan.sweeps(groups)]
+
+
+# --- the store ----------------------------------------------------------------------------------
+
+@dataclass
+class RunState:
+    """What a started job's run has logged (its latest run of the plan's profile)."""
+
+    run_id: str
+    status: str  # MLflow's: FINISHED, RUNNING, KILLED, FAILED
+    start_ms: int
+    end_ms: int | None
+    heartbeat: float | None
+    metrics: dict[str, float]
+    siamese_epoch_s: dict[int, float] = field(default_factory=dict)  # epoch -> seconds
+    classifier_epochs: int = 0
+
+
+def _latest(runs: list[RunState]) -> RunState:
+    """A FINISHED run if there is one (the latest to end), else the latest to start."""
+    done = [r for r in runs if r.status == "FINISHED"]
+    if done:
+        return max(done, key=lambda r: r.end_ms or 0)
+    return max(runs, key=lambda r: r.start_ms)
+
+
+def read_run_states(uri: str, profile: str, experiment: str = "gwcnn"
+                    ) -> dict[tuple[str, int, int], RunState]:
+    """(cell, seed, fold) -> its run of ``profile`` (:func:`_latest`), with the Siamese epochs'
+    times and the classifier's epochs for an unfinished run. Runs of a validation split (the
+    trials of a search) are not the campaign's."""
+    from mlflow import MlflowClient
+
+    from gwcnn_repro.report.tables import is_tuned
+    from gwcnn_repro.tracking.runs import KIND_CELL, search_all
+
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        return {}
+    flt = f"tags.kind = '{KIND_CELL}' and tags.profile = '{profile}'"
+    by_key: dict[tuple[str, int, int], list] = {}
+    for r in search_all(client, exp.experiment_id, flt):
+        t = r.data.tags
+        if is_tuned(dict(r.data.params)):
+            continue
+        key = (t.get("cell", "?"), int(t.get("seed", -1)), int(t.get("fold", -1)))
+        by_key.setdefault(key, []).append(r)
+    out = {}
+    for key, runs in by_key.items():
+        states = {r.info.run_id: RunState(
+            run_id=r.info.run_id, status=r.info.status, start_ms=r.info.start_time or 0,
+            end_ms=r.info.end_time, heartbeat=_float(r.data.tags.get("heartbeat")),
+            metrics=dict(r.data.metrics)) for r in runs}
+        best = _latest(list(states.values()))
+        # The epochs' times price the cost model's units, a finished run's too.
+        best.siamese_epoch_s = {int(m.step): float(m.value) for m in
+                                client.get_metric_history(best.run_id, "time/siamese_epoch_s")}
+        best.classifier_epochs = max((int(m.step) for m in client.get_metric_history(
+            best.run_id, "time/classifier_epoch_s")), default=0)
+        out[key] = best
+    return out
+
+
+def _float(v: str | None) -> float | None:
+    try:
+        return float(v) if v is not None else None
+    except ValueError:
+        return None
+
+
+# --- the cost model -----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class JobShape:
+    """What a job must compute, from its composed config: ``learned`` / ``fixed`` / ``none``
+    (no map: a baseline), its Siamese and classifier epochs, its training and test shapes."""
+
+    maps: str
+    siamese_epochs: int
+    classifier_epochs: int
+    n_train: int
+    n_test: int
+
+
+def job_shape(job: Job, profile: str) -> JobShape:
+    """Compose the job's config as ``gwcnn-run`` would and count its shapes (the dataset's
+    index only: nothing is read or prepared)."""
+    from gwcnn_repro.cli.prepare import cell_config
+    from gwcnn_repro.train import experiment
+
+    _, cfg = cell_config(job.overrides(profile), jobs=1, threads=1, progress=False)
+    records = experiment.index_records(cfg)
+    n_train = sum(r.split == "train" for r in records)
+    n_test = sum(r.split == "test" for r in records)
+    if cfg.model.kind != "gwcnn":
+        maps = "none"
+    else:
+        maps = "learned" if cfg.grid.kind == "learned" else "fixed"
+    return JobShape(maps, cfg.metric_learning.epochs if maps == "learned" else 0,
+                    cfg.trainer.epochs, n_train, n_test)
+
+
+@dataclass(frozen=True)
+class Paces:
+    """Seconds per unit (NaN: not measured yet): a Siamese shape-epoch, a cold map, a classifier
+    image-epoch; and how many runs each is the median of."""
+
+    siamese: float
+    cold_map: float
+    classifier: float
+    n_siamese: int = 0
+    n_cold: int = 0
+    n_classifier: int = 0
+
+
+def _median(values: list[float]) -> float:
+    return statistics.median(values) if values else math.nan
+
+
+def run_siamese_pace(state: RunState, n_train: int) -> float:
+    """A run's seconds per Siamese shape-epoch: the median of its last PACE_EPOCHS warm epochs
+    (epoch >= 2) over its training shapes; NaN before it has PACE_EPOCHS of them."""
+    warm = [v for e, v in sorted(state.siamese_epoch_s.items()) if e >= 2]
+    if len(warm) < PACE_EPOCHS or n_train <= 0:
+        return math.nan
+    return statistics.median(warm[-PACE_EPOCHS:]) / n_train
+
+
+def measure_paces(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape]) -> Paces:
+    """The plan's paces: medians over its runs (:class:`Paces`)."""
+    siamese, cold, timed, clf = [], [], [], []
+    for job, st in states.items():
+        sh = shapes[job]
+        p = run_siamese_pace(st, sh.n_train)
+        if not math.isnan(p):
+            siamese.append(p)
+        m = st.metrics
+        if st.status == "FINISHED":
+            solved = sh.n_train + sh.n_test - m.get("maps_cached", 0.0)
+            if sh.maps != "none" and solved > 0 and m.get("maps_s", 0.0) > 0:
+                cold.append(m["maps_s"] / solved)
+            if m.get("classifier_epoch_s", 0.0) > 0 and sh.n_train > 0:
+                clf.append(m["classifier_epoch_s"] / sh.n_train)
+        if m.get("gw_initial_s", 0.0) > 0:
+            timed.append(m["gw_initial_s"])
+    if not cold:  # every map came from the Γ cache: the runs' timed cold solves instead
+        cold = timed
+    return Paces(_median(siamese), _median(cold), _median(clf), len(siamese), len(cold),
+                 len(clf))
+
+
+@dataclass
+class JobProgress:
+    """A planned job: its status, how far it has got, what is left (estimated)."""
+
+    job: Job
+    shape: JobShape
+    status: str
+    state: RunState | None
+    stage: str  # what it does now / did last
+    elapsed_s: float  # wall time so far (a finished run's whole)
+    remaining_s: float  # NaN: a unit it needs is not measured yet
+    pace_note: str = ""
+
+    @property
+    def done_fraction(self) -> float:
+        if self.status == "finished":
+            return 1.0
+        if math.isnan(self.remaining_s) or self.elapsed_s + self.remaining_s <= 0:
+            return math.nan
+        return self.elapsed_s / (self.elapsed_s + self.remaining_s)
+
+
+def _status(state: RunState | None, now: float, stale_s: float) -> str:
+    if state is None:
+        return "not started"
+    if state.status == "FINISHED":
+        return "finished"
+    if state.status == "FAILED":
+        return "failed"
+    if state.status == "RUNNING" and state.heartbeat is not None and \
+            now - state.heartbeat < stale_s:
+        return "running"
+    return "stopped"  # KILLED, or RUNNING without a fresh heartbeat: resumable
+
+
+def estimate(job: Job, shape: JobShape, state: RunState | None, paces: Paces,
+             fixed_maps_done: bool, now: float, stale_s: float) -> JobProgress:
+    """One job's progress and its remaining seconds under the cost model (module docstring)."""
+    status = _status(state, now, stale_s)
+    if state is None:
+        elapsed = 0.0
+    else:
+        end = state.end_ms if state.end_ms else now * 1000
+        elapsed = max(0.0, (end - state.start_ms) / 1000)
+    if status == "finished":
+        m = state.metrics
+        stage = (f"test accuracy {100 * m.get('test_accuracy', math.nan):.1f} %, "
+                 f"mAP {m.get('test_map', math.nan):.3f}")
+        return JobProgress(job, shape, status, state, stage, elapsed, 0.0)
+    sia_done = max(state.siamese_epoch_s, default=0) if state else 0
+    clf_done = state.classifier_epochs if state else 0
+    own = run_siamese_pace(state, shape.n_train) if state else math.nan
+    sia_pace = own if not math.isnan(own) else paces.siamese
+    note = "own pace" if not math.isnan(own) else "the plan's median pace"
+    left = 0.0
+    if shape.maps == "learned":
+        left += max(0, shape.siamese_epochs - sia_done) * shape.n_train * sia_pace
+    maps_pending = shape.maps == "learned" or (shape.maps == "fixed" and not fixed_maps_done)
+    if maps_pending and clf_done == 0:
+        left += (shape.n_train + shape.n_test) * paces.cold_map
+    left += max(0, shape.classifier_epochs - clf_done) * shape.n_train * paces.classifier
+    if clf_done:
+        stage = f"classifier epoch {clf_done} of {shape.classifier_epochs}"
+    elif sia_done and shape.maps == "learned":
+        stage = f"Siamese epoch {sia_done} of {shape.siamese_epochs}"
+        if not math.isnan(own):
+            stage += f", {own * shape.n_train:.0f} s per epoch"
+        if sia_done >= shape.siamese_epochs:
+            stage = "cold maps at the kept D0"
+    elif state is not None:
+        stage = "preparing / cold maps"
+    else:
+        stage = "–"
+    return JobProgress(job, shape, status, state, stage, elapsed, left, note)
+
+
+@dataclass
+class Progress:
+    """The whole campaign's progress (:func:`collect_progress`)."""
+
+    plan: Plan
+    jobs: list[JobProgress]
+    paces: Paces
+    now: float
+
+    def remaining_s(self, jobs: Iterable[JobProgress] | None = None) -> float:
+        return sum(j.remaining_s for j in (self.jobs if jobs is None else jobs))
+
+    def by_group(self) -> dict[int, list[JobProgress]]:
+        out: dict[int, list[JobProgress]] = {}
+        for j in self.jobs:
+            out.setdefault(j.job.group, []).append(j)
+        return out
+
+
+def collect_progress(uri: str, plan: Plan, experiment: str = "gwcnn",
+                     shape_of: Callable[[Job, str], JobShape] = job_shape,
+                     now: float | None = None, stale_s: float | None = None) -> Progress:
+    """Every planned job's progress from the store at ``uri`` (``shape_of``: how a job's work
+    is counted, by default from its composed config; ``now`` / ``stale_s``: the clock and the
+    heartbeat's age after which a RUNNING run counts as stopped, for tests)."""
+    from gwcnn_repro.tracking.runs import STALE_S
+
+    now = time.time() if now is None else now
+    stale_s = STALE_S if stale_s is None else stale_s
+    jobs = plan.jobs()
+    found = read_run_states(uri, plan.profile, experiment)
+    shapes: dict[Job, JobShape] = {}
+    cache: dict[tuple, JobShape] = {}
+    for j in jobs:  # seeds of one cell and fold have the same counts
+        k = (j.cell, j.fold)
+        if k not in cache:
+            cache[k] = shape_of(j, plan.profile)
+        shapes[j] = cache[k]
+    states = {j: found[j.key] for j in jobs if j.key in found}
+    paces = measure_paces(states, shapes)
+    fixed_done = {j.cell for j, s in states.items() if s.status == "FINISHED"}
+    out = [estimate(j, shapes[j], states.get(j), paces, j.cell in fixed_done, now, stale_s)
+           for j in jobs]
+    return Progress(plan, out, paces, now)
+
+
+# --- the report ---------------------------------------------------------------------------------
+
+def _hours(s: float) -> str:
+    if math.isnan(s):
+        return "unknown"
+    return f"{s / 3600:.1f}"
+
+
+def _pace_line(name: str, value: float, n: int, unit: str) -> str:
+    if math.isnan(value):
+        return f"- {name}: not measured yet"
+    return f"- {name}: {value:.3g} {unit} (median of {n} run{'s' * (n != 1)})"
+
+
+def render_progress(p: Progress, provenance: str = "", resume: str = "") -> str:
+    """The markdown page: the totals, a row per planned job by group, the paces used."""
+    counts = {s: sum(j.status == s for j in p.jobs) for s in STATUSES}
+    left = p.remaining_s()
+    stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(p.now))
+    lines = [
+        f"# Progress of the {p.plan.profile}-profile campaign (issue 18)",
+        "",
+        f"- plan: `{_rel(p.plan.path)}`, {len(p.jobs)} jobs in {len(p.plan.groups)} groups, "
+        f"{p.plan.parallel} at a time",
+        f"- as of {stamp}: " + ", ".join(f"{counts[s]} {s}" for s in STATUSES if counts[s]),
+        f"- left, estimated: **{_hours(left)} job-hours**, "
+        f"**{_hours(left / p.plan.parallel)} h of wall time** at {p.plan.parallel} jobs at a "
+        "time (a lower bound: the last jobs of the plan may not split evenly)",
+    ]
+    if provenance:
+        lines.append(provenance.rstrip("\n"))
+    if resume:
+        lines.append(f"- resume (skips what is FINISHED, resumes what stopped): `{resume}`")
+    lines += ["", "The estimate prices three units by what this store's runs measured (the "
+              "module docstring of `gwcnn_repro/report/progress.py` says how); preprocessing "
+              "and the initial D0's scoring are not counted. Wall time so far includes the "
+              "time a run lay stopped between sessions.", "", "Paces:",
+              _pace_line("Siamese shape-epoch", p.paces.siamese, p.paces.n_siamese, "s"),
+              _pace_line("cold map", p.paces.cold_map, p.paces.n_cold, "s"),
+              _pace_line("classifier image-epoch", p.paces.classifier, p.paces.n_classifier,
+                         "s"), ""]
+    for g, jobs in p.by_group().items():
+        gl = p.remaining_s(jobs)
+        done = sum(j.status == "finished" for j in jobs)
+        lines += [f"## Group {g}: {done} of {len(jobs)} finished, {_hours(gl)} job-hours left",
+                  "", "| job | sweep | status | where it is | train / test shapes | "
+                  "wall so far, h | left, h |", "|---|---|---|---|---|---|---|"]
+        for j in jobs:
+            s = j.shape
+            lines.append(f"| `{j.job.label}` | {j.job.sweep} | {j.status} | {j.stage} | "
+                         f"{s.n_train} / {s.n_test} | {_hours(j.elapsed_s)} | "
+                         f"{_hours(j.remaining_s)} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _rel(path: Path) -> str:
+    root = PLAN_FILE.parents[1]
+    try:
+        return str(path.resolve().relative_to(root))
+    except ValueError:
+        return str(path)
+
+
+def plot_progress(p: Progress, out: str | Path) -> Path:
+    """A bar per job: its wall time so far and, hatched, what is left (estimated)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colours = {"finished": "#2a9d8f", "running": "#e9c46a", "stopped": "#f4a261",
+               "failed": "#e76f51", "not started": "#bbbbbb"}
+    jobs = p.jobs
+    fig, ax = plt.subplots(figsize=(9, 0.28 * len(jobs) + 1.4))
+    for i, j in enumerate(jobs):
+        done_h = j.elapsed_s / 3600
+        left_h = 0.0 if math.isnan(j.remaining_s) else j.remaining_s / 3600
+        ax.barh(i, done_h, color=colours[j.status])
+        ax.barh(i, left_h, left=done_h, color="none", edgecolor=colours[j.status],
+                hatch="///")
+        if math.isnan(j.remaining_s):
+            ax.text(done_h, i, "  ?", va="center", fontsize=7)
+    ax.set_yticks(range(len(jobs)), [f"{j.job.group}: {j.job.label}" for j in jobs],
+                  fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xlabel("hours of wall time (solid: so far; hatched: left, estimated)")
+    handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in colours.values()]
+    ax.legend(handles, list(colours), fontsize=7, loc="lower right")
+    ax.set_title(f"{p.plan.profile}-profile campaign: {_hours(p.remaining_s())} job-hours left",
+                 fontsize=9)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def write_progress(uri: str, out: str | Path, plan_path: str | Path = PLAN_FILE,
+                   experiment: str = "gwcnn", provenance: str = "",
+                   shape_of: Callable[[Job, str], JobShape] = job_shape) -> Path:
+    """Write the progress page at ``out`` and its figure beside it (``<stem>.png``)."""
+    plan = load_plan(plan_path)
+    p = collect_progress(uri, plan, experiment, shape_of=shape_of)
+    out = Path(out)
+    fig = plot_progress(p, out.with_suffix(".png"))
+    text = render_progress(p, provenance, resume="bash scripts/paper_runs.sh")
+    text += f"\n![progress]({fig.name})\n"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m gwcnn_repro.report.progress sweeps [GROUP ...]``: the plan's sweep lines
+    (:func:`sweep_lines`), for ``scripts/paper_runs.sh``; ``--plan FILE`` another plan."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m gwcnn_repro.report.progress")
+    ap.add_argument("what", choices=("sweeps", "groups", "profile", "parallel"))
+    ap.add_argument("groups", nargs="*", type=int)
+    ap.add_argument("--plan", default=str(PLAN_FILE))
+    args = ap.parse_args(argv)
+    try:
+        plan = load_plan(args.plan)
+        if args.what == "sweeps":
+            print("\n".join(sweep_lines(plan, args.groups or None)))
+        elif args.what == "groups":
+            print(" ".join(map(str, plan.groups)))
+        elif args.what == "profile":
+            print(plan.profile)
+        else:
+            print(plan.parallel)
+    except PlanError as e:
+        ap.exit(2, f"error: {e}\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

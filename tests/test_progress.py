@@ -1,0 +1,277 @@
+"""The paper-size campaign's plan, its sweeps, and its progress page
+(gwcnn_repro/report/progress.py, scripts/paper_plan.yaml, scripts/paper_runs.sh)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from gwcnn_repro.report.progress import (
+    Job,
+    JobShape,
+    PlanError,
+    collect_progress,
+    load_plan,
+    render_progress,
+    sweep_lines,
+    write_progress,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+CELLS = sorted(p.stem for p in (REPO / "conf" / "cell").glob("*.yaml"))
+THREE_SEEDS = {"split10_learned_paper", "split10_distorted", "split10_baseline"}  # issue 18
+
+
+def test_the_campaign_runs_every_cell_once_at_the_issues_seeds_and_folds():
+    plan = load_plan()
+    assert plan.profile == "paper" and plan.parallel == 2
+    jobs = plan.jobs()
+    assert len({j.key for j in jobs}) == len(jobs) == sum(len(s.jobs()) for s in plan.sweeps())
+    assert sorted({j.cell for j in jobs}) == CELLS
+    for cell in CELLS:
+        mine = [j for j in jobs if j.cell == cell]
+        seeds = {j.seed for j in mine}
+        assert seeds == ({0, 1, 2} if cell in THREE_SEEDS else {0}), cell
+        folds = {j.fold for j in mine}
+        assert folds == ({0, 1, 2, 3, 4} if cell.startswith("modelnet") else {None}), cell
+    # Issue 18's order: SHREC'11 Tables 1-2, ModelNet10, Table 3, ModelNet40
+    first = {}
+    for i, j in enumerate(jobs):
+        first.setdefault(j.group, i)
+    assert list(first) == [1, 2, 3, 4]
+    assert {j.cell for j in jobs if j.group == 3} == {"split10_euclidean", "split10_gc_cf",
+                                                      "split10_gc"}
+    # fold 0 of each ModelNet cell comes before any other fold of it
+    for cell in ("modelnet10", "modelnet10_baseline", "modelnet40", "modelnet40_baseline"):
+        order = [j.fold for j in jobs if j.cell == cell]
+        assert order[0] == 0
+
+
+def test_sweep_lines_are_what_paper_runs_reads():
+    plan = load_plan()
+    lines = sweep_lines(plan, [2])
+    assert lines == ["2\tg2_mn10\tcell=modelnet10_baseline,modelnet10\tseed=0\tdata.fold=0",
+                     "2\tg2_mn10_folds\tcell=modelnet10_baseline,modelnet10\tseed=0\t"
+                     "data.fold=1,2,3,4"]
+    assert len(sweep_lines(plan)) == len(plan.sweeps())
+    with pytest.raises(PlanError, match="no group 7"):
+        sweep_lines(plan, [7])
+    p = subprocess.run([sys.executable, "-m", "gwcnn_repro.report.progress", "sweeps", "3"],
+                       capture_output=True, text=True, check=True)
+    assert p.stdout.splitlines() == sweep_lines(plan, [3])
+
+
+GOOD = """profile: p
+parallel: 2
+groups:
+  1:
+    - {name: a, cells: [x], seeds: [0]}
+"""
+
+
+@pytest.mark.parametrize("text, message", [
+    ("profile: p\nparallel: 2\n", "missing groups"),
+    (GOOD.replace("parallel: 2", "parallel: 0"), "parallel must be an integer >= 1"),
+    (GOOD.replace("seeds: [0]", "seeds: []"), "seeds: want a non-empty list of integers"),
+    (GOOD.replace("seeds: [0]", "seeds: [0], fold: [1]"), "keys must be name, cells, seeds"),
+    (GOOD.replace("cells: [x]", "cells: x"), "cells must be a non-empty list"),
+    (GOOD + "    - {name: a, cells: [y], seeds: [0]}\n", "sweep name 'a' used twice"),
+    (GOOD + "extra: 1\n", "unknown key"),
+    ("groups: [\n", "not YAML"),
+])
+def test_a_bad_plan_names_its_file_and_the_problem(tmp_path, text, message):
+    path = tmp_path / "plan.yaml"
+    path.write_text(text)
+    with pytest.raises(PlanError, match=message) as e:
+        load_plan(path)
+    assert str(path) in str(e.value) and isinstance(e.value, ValueError)
+
+
+def test_a_missing_plan_is_a_plan_error(tmp_path):
+    with pytest.raises(PlanError, match="cannot read the plan"):
+        load_plan(tmp_path / "nope.yaml")
+
+
+# --- the progress page on a hand-made store -------------------------------------------------
+
+PLAN = """profile: p
+parallel: 2
+groups:
+  1:
+    - {name: learn, cells: [learned], seeds: [0, 1, 2]}
+    - {name: fixed, cells: [fixed, base], seeds: [0]}
+  2:
+    - {name: more, cells: [broken], seeds: [0]}
+"""
+SHAPES = {"learned": JobShape("learned", 10, 20, 100, 50),
+          "fixed": JobShape("fixed", 0, 20, 100, 50),
+          "base": JobShape("none", 0, 20, 100, 50),
+          "broken": JobShape("none", 0, 20, 100, 50)}
+NOW = 2_000_000_000.0  # the clock of the page
+
+
+def _shape_of(job: Job, profile: str) -> JobShape:
+    assert profile == "p"
+    return SHAPES[job.cell]
+
+
+def _store(tmp_path: Path) -> str:
+    """Runs of every state the page knows, with hand-chosen times (module docstring's model):
+
+    - learned/0 FINISHED: Siamese epochs 1 (cold) 500 s, 2..10 200 s each (2.0 s a shape-epoch),
+      maps_s 300 for 150 solved maps (2.0 s a map), classifier_epoch_s 1.0 (0.01 s an image);
+      an older KILLED run of it is ignored;
+    - learned/1 RUNNING, heartbeat 10 s old, 6 epochs, epochs 2..6 100..140 s (own pace 1.2 s);
+    - learned/2: only a tuned run (data.val_fraction) and a run of another profile: not started;
+    - fixed/0 KILLED in its classifier (5 of 20 epochs); base/0 RUNNING, heartbeat 1000 s old;
+    - broken/0 FAILED.
+    """
+    from mlflow import MlflowClient
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    c = MlflowClient(tracking_uri=uri)
+    exp = c.create_experiment("gwcnn")
+
+    def run(cell, seed, status, start_s, end_s=None, profile="p", params=(), beat=None,
+            metrics=(), history=()):
+        tags = {"kind": "cell", "cell": cell, "seed": str(seed), "profile": profile}
+        if beat is not None:
+            tags["heartbeat"] = f"{beat:.0f}"
+        r = c.create_run(exp, start_time=int(start_s * 1000), tags=tags)
+        rid = r.info.run_id
+        for k, v in params:
+            c.log_param(rid, k, v)
+        for k, v in metrics:
+            c.log_metric(rid, k, v)
+        for k, step, v in history:
+            c.log_metric(rid, k, v, step=step)
+        if status != "RUNNING":
+            c.set_terminated(rid, status, end_time=int(end_s * 1000))
+        return rid
+
+    sia = [("time/siamese_epoch_s", 0, 50.0), ("time/siamese_epoch_s", 1, 500.0)]
+    run("learned", 0, "KILLED", NOW - 9000, NOW - 8000)
+    run("learned", 0, "FINISHED", NOW - 7200, NOW - 3600,
+        metrics=[("maps_s", 300.0), ("maps_cached", 0.0), ("classifier_epoch_s", 1.0),
+                 ("test_accuracy", 0.9), ("test_map", 0.8), ("gw_initial_s", 9.0)],
+        history=sia + [("time/siamese_epoch_s", e, 200.0) for e in range(2, 11)]
+        + [("time/classifier_epoch_s", e, 1.0) for e in range(1, 21)])
+    run("learned", 1, "RUNNING", NOW - 3600, beat=NOW - 10,
+        history=sia + [("time/siamese_epoch_s", e, 100.0 + 10 * (e - 2)) for e in range(2, 7)])
+    run("learned", 2, "FINISHED", NOW - 500, NOW - 100, params=[("data.val_fraction", "0.2")],
+        metrics=[("test_accuracy", 0.5)])
+    run("learned", 2, "FINISHED", NOW - 500, NOW - 100, profile="other",
+        metrics=[("test_accuracy", 0.5)])
+    run("fixed", 0, "KILLED", NOW - 1000, NOW - 900,
+        history=[("time/classifier_epoch_s", e, 1.0) for e in range(1, 6)])
+    run("base", 0, "RUNNING", NOW - 2000, beat=NOW - 1000)
+    run("broken", 0, "FAILED", NOW - 300, NOW - 200)
+    return uri
+
+
+def test_progress_states_and_estimates_match_a_hand_computed_store(tmp_path):
+    plan_path = tmp_path / "plan.yaml"
+    plan_path.write_text(PLAN)
+    p = collect_progress(_store(tmp_path), load_plan(plan_path), shape_of=_shape_of, now=NOW,
+                         stale_s=300)
+    by = {j.job.label: j for j in p.jobs}
+    assert list(by) == ["learned/seed0", "learned/seed1", "learned/seed2", "fixed/seed0",
+                        "base/seed0", "broken/seed0"]
+    assert {k: j.status for k, j in by.items()} == {
+        "learned/seed0": "finished", "learned/seed1": "running",
+        "learned/seed2": "not started", "fixed/seed0": "stopped", "base/seed0": "stopped",
+        "broken/seed0": "failed"}
+    # paces: Siamese the median of 2.0 (seed 0) and 1.2 (seed 1's own); maps 300/150;
+    # classifier 1.0 / 100 images (the FINISHED run's; the gw_initial_s fallback is not used)
+    assert p.paces.siamese == pytest.approx(1.6) and p.paces.n_siamese == 2
+    assert p.paces.cold_map == pytest.approx(2.0) and p.paces.classifier == pytest.approx(0.01)
+    left = {k: j.remaining_s for k, j in by.items()}
+    assert left["learned/seed0"] == 0
+    # 4 epochs x 100 shapes x 1.2 s + 150 maps x 2 s + 20 epochs x 100 images x 0.01 s
+    assert left["learned/seed1"] == pytest.approx(480 + 300 + 20)
+    assert left["learned/seed2"] == pytest.approx(10 * 100 * 1.6 + 300 + 20)
+    assert left["fixed/seed0"] == pytest.approx(15 * 100 * 0.01)  # its maps were done
+    assert left["base/seed0"] == pytest.approx(20) and left["broken/seed0"] == pytest.approx(20)
+    assert p.remaining_s() == pytest.approx(800 + 1920 + 15 + 20 + 20)
+    assert by["learned/seed1"].elapsed_s == pytest.approx(3600)
+    assert by["learned/seed1"].done_fraction == pytest.approx(3600 / 4400)
+    assert by["learned/seed1"].stage == "Siamese epoch 6 of 10, 120 s per epoch"
+    assert by["fixed/seed0"].stage == "classifier epoch 5 of 20"
+    assert by["learned/seed0"].stage == "test accuracy 90.0 %, mAP 0.800"
+    text = render_progress(p)
+    assert "1 finished" in text and "1 running" in text and "2 stopped" in text
+    assert f"**{2775 / 3600:.1f} job-hours**" in text
+    assert f"**{2775 / 7200:.1f} h of wall time** at 2 jobs" in text
+    assert "## Group 2: 0 of 1 finished" in text
+
+
+def test_an_unmeasured_unit_is_unknown_not_zero(tmp_path):
+    plan_path = tmp_path / "plan.yaml"
+    plan_path.write_text(PLAN)
+    from mlflow import MlflowClient
+
+    uri = f"sqlite:///{tmp_path / 'empty.db'}"
+    MlflowClient(tracking_uri=uri).create_experiment("gwcnn")
+    p = collect_progress(uri, load_plan(plan_path), shape_of=_shape_of, now=NOW)
+    assert all(j.status == "not started" for j in p.jobs)
+    text = render_progress(p)
+    assert "**unknown job-hours**" in text and "Siamese shape-epoch: not measured yet" in text
+
+
+def test_write_progress_writes_the_page_and_its_figure(tmp_path):
+    plan_path = tmp_path / "plan.yaml"
+    plan_path.write_text(PLAN)
+    out = write_progress(_store(tmp_path), tmp_path / "rep" / "prog.md", plan_path,
+                         shape_of=_shape_of)
+    assert out.read_text().endswith("![progress](prog.png)\n")
+    png = out.with_suffix(".png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+
+
+# --- scripts/paper_runs.sh: lanes as one queue --------------------------------------------------
+
+SMOKE_PLAN = """profile: smoke
+parallel: 2
+groups:
+  1:
+    - {name: s1, cells: [split10_baseline, split16_baseline], seeds: [0]}
+  2:
+    - {name: s2, cells: [split10_baseline], seeds: [1]}
+"""
+
+
+@pytest.mark.slow
+def test_paper_runs_lanes_run_every_job_of_the_plan_once(tmp_path):
+    from mlflow import MlflowClient
+
+    plan = tmp_path / "plan.yaml"
+    plan.write_text(SMOKE_PLAN)
+    store, reports = tmp_path / "store" / "mlflow.db", tmp_path / "reports"
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
+    env.update(PLAN=str(plan), STORE=str(store), REPORTS=str(reports),
+               GWCNN_CACHE=str(tmp_path / "cache"), MLFLOW_DISABLE_TELEMETRY="true")
+    t0 = time.time()
+    p = subprocess.run(["bash", str(REPO / "scripts" / "paper_runs.sh")], env=env,
+                       capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    lane1 = (store.parent / "lane1.log").read_text()
+    assert "lane 1, group 1, sweep s1" in lane1 and "lane 1: groups 1 2 done" in lane1
+    assert "lane 0: groups 1 2 done" in p.stdout
+    c = MlflowClient(tracking_uri=f"sqlite:///{store}")
+    runs = c.search_runs([c.get_experiment_by_name("gwcnn").experiment_id],
+                         "tags.kind = 'cell'")
+    keys = sorted((r.data.tags["cell"], r.data.tags["seed"], r.info.status) for r in runs)
+    assert keys == [("split10_baseline", "0", "FINISHED"), ("split10_baseline", "1", "FINISHED"),
+                    ("split16_baseline", "0", "FINISHED")]
+    # both lanes ran jobs (the queue was shared), and the progress page says all are done
+    hosts = {r.data.tags.get("process") for r in runs}
+    assert len(hosts) >= 2, hosts
+    page = (reports / "smoke_progress.md").read_text()
+    assert "3 finished" in page and "**0.0 job-hours**" in page
+    assert (reports / "claims.md").exists() and (reports / "table1.md").exists()
+    assert time.time() - t0 < 900
