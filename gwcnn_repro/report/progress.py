@@ -566,7 +566,7 @@ def plot_progress(p: Progress, out: str | Path) -> Path:
     ax.invert_yaxis()
     ax.set_xlabel("hours of wall time (solid: so far; hatched: left, estimated)")
     handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in colours.values()]
-    ax.legend(handles, list(colours), fontsize=7, loc="lower right")
+    ax.legend(handles, list(colours), fontsize=7, loc="upper right")
     ax.set_title(f"{p.plan.profile}-profile campaign: {_hours(p.remaining_s())} job-hours left",
                  fontsize=9)
     fig.tight_layout()
