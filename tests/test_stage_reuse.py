@@ -186,3 +186,17 @@ def test_the_modelnet_benchmark_runs_the_stages(tmp_path, calls, monkeypatch):
     maps = next(c for c in calls if c[0] == "map_shapes")
     assert maps[1][1] is calls[1][3].D0  # the maps are at the D0 stage 2 kept
     assert "9 shapes (12 indexed)" in out.read_text()
+
+
+def test_prepare_cells_turns_a_dataset_it_cannot_use_into_a_usage_error(cache, capsys,
+                                                                         tmp_path):
+    from gwcnn_repro.cli import prepare
+
+    missing = tmp_path / "no_shrec_here"
+    argv = ["--jobs", "1", "--threads", "1", "--no-progress", "profile=fast",
+            "cell=split10_baseline", f"data.root={missing}", f"paths.cache_dir={cache}"]
+    with pytest.raises(SystemExit) as e:  # a DatasetError, not a traceback
+        prepare.main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert str(missing) in err and "Traceback" not in err

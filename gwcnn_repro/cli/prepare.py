@@ -53,14 +53,14 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from gwcnn_repro.errors import SettingError
+    from gwcnn_repro.errors import GWCNNError
 
     try:
         name, cfg = cell_config(args.overrides, args.jobs, args.threads, not args.no_progress)
-    except SettingError as e:
+        torch.set_num_threads(args.threads)
+        data = experiment.prepare_cell_data(cfg)
+    except GWCNNError as e:  # a bad setting, or a dataset it cannot use (names the problem)
         p.error(str(e).splitlines()[0])
-    torch.set_num_threads(args.threads)
-    data = experiment.prepare_cell_data(cfg)
     print(f"{name}: {len(data.data)} shapes prepared in {data.preprocess_s:.1f} s "
           f"({len(data.skipped)} skipped)")
     for path, reason in data.skipped:
