@@ -47,6 +47,7 @@ from tqdm.auto import tqdm
 
 from gwcnn_repro.data.cache import ShapeCache, _meta_roundtrip, _with_meta, with_eigen_factors
 from gwcnn_repro.data.records import ShapeRecord
+from gwcnn_repro.diskspace import require_space, shape_entry_bytes
 from gwcnn_repro.errors import DatasetError, MeshError
 from gwcnn_repro.geometry.types import PreparedShape
 
@@ -328,6 +329,8 @@ def _prepare_all(
         if cache is not None:
             todo = _read_hits(cache, todo, st, keep_shapes, n_jobs, bar)
             todo = _recorded_failures(cache, todo, st, honour_after, bar)
+            require_space(cache.root, len(todo) * shape_entry_bytes(n_points),
+                          f"preparing {len(todo)} shapes at n = {n_points} (shape cache)")
         busy = st.take(_run(jobs(todo, wait=False), n_jobs, len(todo)), bar)
         if busy:  # held by other jobs: wait for them now that everything else is done
             log.info("waiting for %d shapes that other jobs are preparing", len(busy))

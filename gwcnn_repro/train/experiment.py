@@ -450,11 +450,11 @@ def fit_d0(data: CellData, cfg: CellConfig, out_dir: Path | None = None,
 
 
 def map_shapes(data: CellData, D0: Tensor, cfg: CellConfig, timings: bool = True,
-               hooks=None) -> MappedShapes:
-    """Stage 3: cold maps of every shape (train and test alike) at D0, through the Γ cache;
-    with ``timings``, also the paper's three per-shape GW timings on a few training shapes.
-    With ``hooks``, every shape read is a safe point: a stop there loses nothing (each solved
-    Γ is in the cache already)."""
+               hooks=None, gamma_dir: str | Path | None = None) -> MappedShapes:
+    """Stage 3: cold maps of every shape (train and test alike) at D0, through the Γ cache
+    (``gamma_dir``, default the shared ``paths.gamma``); with ``timings``, also the paper's three
+    per-shape GW timings on a few training shapes. With ``hooks``, every shape read is a safe
+    point: a stop there loses nothing (each solved Γ is in the cache already)."""
     r = cfg.resources
     t0 = time.perf_counter()
     ds = data.data
@@ -462,13 +462,24 @@ def map_shapes(data: CellData, D0: Tensor, cfg: CellConfig, timings: bool = True
         ds = _Watched(ds, lambda k: hooks.safe_point("maps", 0, f"item{k}"))
     with hooks.guarded("maps") if hooks is not None else contextlib.nullcontext():
         images, info = map_images(ds, D0, cfg.solver, device=r.device,
-                                  cache_dir=cfg.paths.gamma, progress=r.progress)
+                                  cache_dir=gamma_dir or cfg.paths.gamma, progress=r.progress)
     maps = MappedShapes(images=images, D0=D0, hits=info["hits"], solved=info["solved"],
                         seconds=time.perf_counter() - t0,
                         seconds_per_solve=info["seconds_per_solve"])
     if timings:
         maps.gw_timings = gw_timings(data.train, D0, cfg)
     return maps
+
+
+def run_gamma_dir(d0: D0Fit, hooks) -> Path | None:
+    """Where a run keeps its maps' Γ: a learned D0 is the run's own (no other run has it), so
+    with a checkpoint folder its Γ stay there, a resume reads them, and they go when the run
+    FINISHES with the folder; None (the shared Γ cache) for a fixed grid, which every seed and
+    cell on it shares. At paper size the shared cache would otherwise keep 2 MB a shape per
+    learned run for good: 21 GB per ModelNet40 fold."""
+    if d0.learned is None or hooks is None:
+        return None
+    return hooks.scratch_dir("gamma")
 
 
 class _Watched:
@@ -620,7 +631,7 @@ def run_cell(cfg: CellConfig, hooks=None) -> CellResult:
         res = CellResult(data=data, evaluation=ev, baseline_s=seconds)
     else:
         d0 = fit_d0(data, cfg, hooks=hooks)
-        maps = map_shapes(data, d0.D0, cfg, hooks=hooks)
+        maps = map_shapes(data, d0.D0, cfg, hooks=hooks, gamma_dir=run_gamma_dir(d0, hooks))
         clf = classify(data, maps, cfg, hooks=hooks)
         res = CellResult(data=data, evaluation=evaluate(data, clf, cfg), d0=d0,
                          classification=clf, _first_maps=maps,

@@ -32,6 +32,7 @@ from tqdm.auto import tqdm
 
 from gwcnn_repro.atomic import EntryLock, atomic_write, entry_lock
 from gwcnn_repro.data.dataset import ShapeDataset, collate_shapes
+from gwcnn_repro.diskspace import gamma_bytes, require_space
 from gwcnn_repro.gw import MetricAlignment
 from gwcnn_repro.gw.grid import LearnableMetric, images_from_cells
 from gwcnn_repro.gw.settings import GWSettings
@@ -42,6 +43,10 @@ log = logging.getLogger(__name__)
 
 #: Bump when the stored layout or the meaning of a key changes.
 MAP_FORMAT = 2
+
+
+def _itemsize(dtype_name: str) -> int:
+    return torch.empty((), dtype=getattr(torch, dtype_name)).element_size()
 
 
 def map_key(shape_key: str, D0_hash: str, settings: GWSettings) -> str:
@@ -125,6 +130,10 @@ def map_images(
     fill = _Filler(ds, layer, GammaCache(cache_dir), settings, D0_hash, M, device, batch_size)
     bar = tqdm(total=len(ds), desc="fixed-D0 maps", unit="shape", disable=not progress)
     todo = fill.read_hits(bar)
+    if todo:
+        n = int(ds[todo[0]].mu.shape[-1])
+        require_space(cache_dir, len(todo) * gamma_bytes(M, n, _itemsize(settings.store_dtype)),
+                      f"storing {len(todo)} maps of {M} x {n} (Γ cache)")
     with torch.no_grad():
         busy = fill.solve(todo, bar, wait=False)  # the entries no other job is solving
         fill.solve(busy, bar, wait=True)  # then wait for those others, solve what they left

@@ -43,6 +43,7 @@ import dataclasses
 import logging
 import math
 import random
+import tempfile
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -290,6 +291,14 @@ def learn_metric(
     hooks = or_default(hooks)
     state = hooks.load("siamese")
     warm_dir = hooks.scratch_dir("warm") if cfg.store_backing == "disk" else None
+    if cfg.store_backing == "disk" and state is None and len(train):
+        from gwcnn_repro.diskspace import gamma_bytes, require_space
+
+        n = int(train[0].mu.shape[-1])
+        item = torch.empty((), dtype=getattr(torch, settings.store_dtype)).element_size()
+        require_space(warm_dir or store_dir or tempfile.gettempdir(),
+                      len(train) * gamma_bytes(D0_init.shape[0], n, item),
+                      f"the warm-start store of {len(train)} training shapes")
     with hooks.guarded("siamese"):
         run = SiameseRun(train, cfg, settings, D0_init, seed=seed, device=device,
                          store_dir=store_dir, warm_dir=warm_dir, start=state is None,
