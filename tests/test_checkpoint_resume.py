@@ -120,7 +120,7 @@ def _resumed(work: Path, cache: Path, first, label: str, reference: dict):
 
 @pytest.mark.parametrize("kill,label", [
     ("siamese:2:step1", "siamese:1"),      # mid-Siamese epoch: epoch 2 is redone
-    ("maps:0:item27", "siamese:2"),         # mid cold maps (8 of 18 Γ solved and cached)
+    ("maps:0:item27", "siamese:2"),         # mid cold maps (8 of 18 Γ solved and kept)
     ("classifier:5:batch1", "classifier:4"),  # mid classifier epoch
     ("ckpt:siamese:2", "siamese:1"),        # while siamese.pt of epoch 2 is being written
 ], ids=["mid-siamese", "mid-maps", "mid-classifier", "mid-checkpoint-write"])
@@ -138,8 +138,9 @@ def test_sigkill_then_rerun_gives_the_uninterrupted_result(tmp_path, cache, refe
         assert list(ck.glob(".siamese.pt.*.tmp"))
         state = torch.load(ck / "siamese.pt", weights_only=True)
         assert state["label"] == "siamese:1" and state["epochs_done"] == 1
-    if kill == "maps:0:item27":
-        assert len(list((tmp_path / "gamma").rglob("*.npy"))) == 8
+    if kill == "maps:0:item27":  # a learned D0's Γ are the run's own: in its checkpoint folder
+        assert len(list((ck / "gamma").rglob("*.npy"))) == 8
+        assert not list((tmp_path / "gamma").rglob("*.npy"))
     _resumed(tmp_path, cache, first, label, reference)
 
 
