@@ -126,9 +126,12 @@ def _store(tmp_path: Path) -> str:
     - learned/0 FINISHED: Siamese epochs 1 (cold) 500 s, 2..10 200 s each (2.0 s a shape-epoch),
       maps_s 300 for 150 solved maps (2.0 s a map), classifier_epoch_s 1.0 (0.01 s an image);
       an older KILLED run of it is ignored;
-    - learned/1 RUNNING, heartbeat 10 s old, 6 epochs, epochs 2..6 100..140 s (own pace 1.2 s);
+    - learned/1 resumed (KILLED, then RUNNING again, its end_time the first attempt's),
+      heartbeat 10 s old, 6 epochs, epochs 2..6 100..140 s (own pace 1.2 s); an older KILLED
+      run of it started before it;
     - learned/2: only a tuned run (data.val_fraction) and a run of another profile: not started;
-    - fixed/0 KILLED in its classifier (5 of 20 epochs); base/0 RUNNING, heartbeat 1000 s old;
+    - fixed/0 KILLED in its classifier (5 of 20 epochs); base/0 RUNNING, heartbeat 1000 s old
+      (it died then: its wall time ends at the heartbeat);
     - broken/0 FAILED.
     """
     from mlflow import MlflowClient
@@ -161,8 +164,13 @@ def _store(tmp_path: Path) -> str:
                  ("test_accuracy", 0.9), ("test_map", 0.8), ("gw_initial_s", 9.0)],
         history=sia + [("time/siamese_epoch_s", e, 200.0) for e in range(2, 11)]
         + [("time/classifier_epoch_s", e, 1.0) for e in range(1, 21)])
-    run("learned", 1, "RUNNING", NOW - 3600, beat=NOW - 10,
-        history=sia + [("time/siamese_epoch_s", e, 100.0 + 10 * (e - 2)) for e in range(2, 7)])
+    rid = run("learned", 1, "KILLED", NOW - 3600, NOW - 3000)  # resumed: RUNNING again
+    c.update_run(rid, "RUNNING")
+    c.set_tag(rid, "heartbeat", f"{NOW - 10:.0f}")
+    for k, step, v in sia + [("time/siamese_epoch_s", e, 100.0 + 10 * (e - 2))
+                             for e in range(2, 7)]:
+        c.log_metric(rid, k, v, step=step)
+    run("learned", 1, "KILLED", NOW - 3700, NOW - 3650)
     run("learned", 2, "FINISHED", NOW - 500, NOW - 100, params=[("data.val_fraction", "0.2")],
         metrics=[("test_accuracy", 0.5)])
     run("learned", 2, "FINISHED", NOW - 500, NOW - 100, profile="other",
@@ -198,7 +206,9 @@ def test_progress_states_and_estimates_match_a_hand_computed_store(tmp_path):
     assert left["fixed/seed0"] == pytest.approx(15 * 100 * 0.01)  # its maps were done
     assert left["base/seed0"] == pytest.approx(20) and left["broken/seed0"] == pytest.approx(20)
     assert p.remaining_s() == pytest.approx(800 + 1920 + 15 + 20 + 20)
-    assert by["learned/seed1"].elapsed_s == pytest.approx(3600)
+    assert by["learned/seed1"].elapsed_s == pytest.approx(3600)  # until now, not its end_time
+    assert by["base/seed0"].elapsed_s == pytest.approx(1000)  # start to its last heartbeat
+    assert by["fixed/seed0"].elapsed_s == pytest.approx(100)
     assert by["learned/seed1"].done_fraction == pytest.approx(3600 / 4400)
     assert by["learned/seed1"].stage == "Siamese epoch 6 of 10, 120 s per epoch"
     assert by["fixed/seed0"].stage == "classifier epoch 5 of 20"

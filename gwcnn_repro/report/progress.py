@@ -391,15 +391,21 @@ def _status(state: RunState | None, now: float, stale_s: float) -> str:
     return "stopped"  # KILLED, or RUNNING without a fresh heartbeat: resumable
 
 
+def _end_s(state: RunState, status: str, now: float) -> float:
+    """Until when a run's wall time counts: now while it runs; its last heartbeat when it died
+    RUNNING; else its end (a resumed run's end_time is its earlier attempt's while it runs)."""
+    if status == "running":
+        return now
+    if state.status == "RUNNING":
+        return state.heartbeat if state.heartbeat is not None else state.start_ms / 1000
+    return (state.end_ms or state.start_ms) / 1000
+
+
 def estimate(job: Job, shape: JobShape, state: RunState | None, paces: Paces,
              fixed_maps_done: bool, now: float, stale_s: float) -> JobProgress:
     """One job's progress and its remaining seconds under the cost model (module docstring)."""
     status = _status(state, now, stale_s)
-    if state is None:
-        elapsed = 0.0
-    else:
-        end = state.end_ms if state.end_ms else now * 1000
-        elapsed = max(0.0, (end - state.start_ms) / 1000)
+    elapsed = 0.0 if state is None else max(0.0, _end_s(state, status, now) - state.start_ms / 1000)
     if status == "finished":
         m = state.metrics
         stage = (f"test accuracy {100 * m.get('test_accuracy', math.nan):.1f} %, "
