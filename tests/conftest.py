@@ -12,7 +12,7 @@ from gwcnn_repro.settings import data_root
 
 def _data_dir(name: str) -> Path:
     # absolute: the README's GWCNN_DATA=../shared/data is relative, and tests link to its files
-    path = (data_root() / name).resolve()
+    path = (data_root() / name).absolute()
     if not path.is_dir():
         pytest.skip(f"real data folder {path} absent (set GWCNN_DATA)")
     return path
