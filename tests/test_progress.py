@@ -233,6 +233,31 @@ def test_an_unmeasured_unit_is_unknown_not_zero(tmp_path):
     assert "**unknown job-hours**" in text and "Siamese shape-epoch: not measured yet" in text
 
 
+def test_the_disk_section_counts_the_datasets_not_started_against_the_free_space(
+        tmp_path, monkeypatch):
+    import collections
+    import shutil
+
+    from gwcnn_repro.diskspace import gamma_bytes, shape_entry_bytes
+    from gwcnn_repro.report.progress import disk_lines
+
+    plan_path = tmp_path / "plan.yaml"
+    plan_path.write_text(PLAN.replace("cells: [broken]", "cells: [broken, fresh]"))
+    shapes = {**SHAPES, "learned": JobShape("learned", 10, 20, 100, 50, "old", 150, 1000, 1024),
+              "fresh": JobShape("learned", 10, 20, 8, 2, "big", 10, 1000, 1024)}
+    p = collect_progress(_store(tmp_path), load_plan(plan_path),
+                         shape_of=lambda j, prof: shapes[j.cell], now=NOW, stale_s=300)
+    need = 10 * shape_entry_bytes(1000) + 2 * 10 * gamma_bytes(1024, 1000)
+    Usage = collections.namedtuple("Usage", "total used free")
+    for free, verdict in ((need - 1, "**does not fit**"), (need + 1, ": fits.")):
+        monkeypatch.setattr(shutil, "disk_usage", lambda path, f=free: Usage(f, 0, f))
+        text = "\n".join(disk_lines(p, tmp_path))
+        assert f"Not started yet: {need / 1e9:.1f} GB" in text and verdict in text
+        # the started dataset is listed, not counted
+        assert "| old | 150 | 1000 |" in text and "| yes |" in text
+        assert f"| big | 10 | 1000 | {10 * shape_entry_bytes(1000) / 1e9:.1f} GB |" in text
+
+
 def test_write_progress_writes_the_page_and_its_figure(tmp_path):
     plan_path = tmp_path / "plan.yaml"
     plan_path.write_text(PLAN)

@@ -287,6 +287,10 @@ class JobShape:
     classifier_epochs: int
     n_train: int
     n_test: int
+    dataset: str = ""  # data.name: the shapes the job shares the shape cache with
+    n_shapes: int = 0  # every indexed shape it prepares (train, val and test)
+    n_points: int = 0
+    n_cells: int = 0  # the grid's M
 
 
 def job_shape(job: Job, profile: str) -> JobShape:
@@ -304,7 +308,9 @@ def job_shape(job: Job, profile: str) -> JobShape:
     else:
         maps = "learned" if cfg.grid.kind == "learned" else "fixed"
     return JobShape(maps, cfg.metric_learning.epochs if maps == "learned" else 0,
-                    cfg.trainer.epochs, n_train, n_test)
+                    cfg.trainer.epochs, n_train, n_test, dataset=cfg.data.name,
+                    n_shapes=len(records), n_points=cfg.data.n_points,
+                    n_cells=cfg.grid.size ** 2)
 
 
 @dataclass(frozen=True)
@@ -498,7 +504,8 @@ def _pace_line(name: str, value: float, n: int, unit: str) -> str:
     return f"- {name}: {value:.3g} {unit} (median of {n} run{'s' * (n != 1)})"
 
 
-def render_progress(p: Progress, provenance: str = "", resume: str = "") -> str:
+def render_progress(p: Progress, provenance: str = "", resume: str = "",
+                    cache_dir: str | Path | None = None) -> str:
     """The markdown page: the totals, a row per planned job by group, the paces used."""
     counts = {s: sum(j.status == s for j in p.jobs) for s in STATUSES}
     left = p.remaining_s()
@@ -537,7 +544,53 @@ def render_progress(p: Progress, provenance: str = "", resume: str = "") -> str:
                          f"{s.n_train} / {s.n_test} | {_hours(j.elapsed_s)} | "
                          f"{_hours(j.remaining_s)} |")
         lines.append("")
+    if cache_dir is not None:
+        lines += disk_lines(p, cache_dir)
     return "\n".join(lines)
+
+
+def disk_lines(p: Progress, cache_dir: str | Path) -> list[str]:
+    """The disk the plan's datasets need (:mod:`gwcnn_repro.diskspace`'s estimates) against the
+    free space of the cache: each dataset's shape cache (dense D), and the largest learned job's
+    own Γ (its warm-start store, then its maps, in its checkpoint folder) times ``parallel``.
+    A dataset with a started job is taken as cached already."""
+    import shutil
+
+    from gwcnn_repro.diskspace import _existing, gamma_bytes, gb, shape_entry_bytes
+
+    data: dict[str, dict] = {}
+    for j in p.jobs:
+        s = j.shape
+        if not s.dataset:
+            continue
+        d = data.setdefault(s.dataset, {"shapes": 0, "n": s.n_points, "gamma": 0,
+                                        "started": False})
+        d["shapes"] = max(d["shapes"], s.n_shapes)
+        if s.maps == "learned":
+            own = s.n_shapes * gamma_bytes(s.n_cells, s.n_points)  # its maps, val included
+            d["gamma"] = max(d["gamma"], own)
+        d["started"] |= j.status != "not started"
+    if not data:
+        return []
+    free = shutil.disk_usage(_existing(Path(cache_dir))).free
+    lines = ["## Disk", "", f"Free at the cache (`{cache_dir}`): **{gb(free)}**. A shape-cache "
+             "entry holds the dense float64 D (8 MB at n = 1000); a stored Γ is 2 bytes a cell "
+             "and point.", "",
+             "| dataset | shapes | n | shape cache | a learned job's own Γ (peak) | started |",
+             "|---|---|---|---|---|---|"]
+    need = 0.0
+    for name, d in data.items():
+        cache = d["shapes"] * shape_entry_bytes(d["n"])
+        lines.append(f"| {name} | {d['shapes']} | {d['n']} | {gb(cache)} | "
+                     f"{gb(d['gamma']) if d['gamma'] else '–'} | "
+                     f"{'yes' if d['started'] else 'no'} |")
+        if not d["started"]:
+            need += cache + p.plan.parallel * d["gamma"]
+    verdict = ("fits" if need < free else "**does not fit**: the stages refuse to start "
+               "(DiskSpaceError) until entries are made smaller or the cache moves")
+    lines += ["", f"Not started yet: {gb(need)} (their shape caches, and {p.plan.parallel} "
+              f"learned jobs' own Γ at once): {verdict}.", ""]
+    return lines
 
 
 def _rel(path: Path) -> str:
@@ -591,7 +644,10 @@ def write_progress(uri: str, out: str | Path, plan_path: str | Path = PLAN_FILE,
     p = collect_progress(uri, plan, experiment, shape_of=shape_of)
     out = Path(out)
     fig = plot_progress(p, out.with_suffix(".png"))
-    text = render_progress(p, provenance, resume="bash scripts/paper_runs.sh")
+    from gwcnn_repro.settings import cache_root
+
+    text = render_progress(p, provenance, resume="bash scripts/paper_runs.sh",
+                           cache_dir=cache_root())
     text += f"\n![progress]({fig.name})\n"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text)
