@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
 import statistics
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -573,7 +574,8 @@ def disk_lines(p: Progress, cache_dir: str | Path) -> list[str]:
     if not data:
         return []
     free = shutil.disk_usage(_existing(Path(cache_dir))).free
-    lines = ["## Disk", "", f"Free at the cache (`{cache_dir}`): **{gb(free)}**. A shape-cache "
+    shown = os.path.relpath(Path(cache_dir).absolute(), PLAN_FILE.parents[1])
+    lines = ["## Disk", "", f"Free at the cache (`{shown}`): **{gb(free)}**. A shape-cache "
              "entry holds the dense float64 D (8 MB at n = 1000); a stored Γ is 2 bytes a cell "
              "and point.", "",
              "| dataset | shapes | n | shape cache | a learned job's own Γ (peak) | started |",
