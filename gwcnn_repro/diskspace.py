@@ -57,12 +57,12 @@ def require_space(path: str | os.PathLike, nbytes: float, what: str) -> None:
             f"({SKIP_ENV}=1 skips this check)")
 
 
-def shape_entry_bytes(n_points: int, eig_rank: int = 128) -> int:
+def shape_entry_bytes(n_points: int, eig_rank: int = 128, dense_d: bool = True) -> int:
     """A shape-cache entry at ``n_points``: the dense float64 D, the float32 eigenvectors up to
     ``eig_rank``, and the small arrays: 8,580,096 bytes at n = 1000 (the measured entries with
-    3 features: 8,584,076)."""
+    3 features: 8,584,076); without D (``dense_d`` False, a lean entry) 580,096."""
     n = int(n_points)
-    return 8 * n * n + 4 * n * min(eig_rank, n) + 8 * n * 8 + 4096
+    return 8 * n * n * dense_d + 4 * n * min(eig_rank, n) + 8 * n * 8 + 4096
 
 
 def gamma_bytes(n_cells: int, n_points: int, itemsize: int = 2) -> int:

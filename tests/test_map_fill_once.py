@@ -102,3 +102,20 @@ def test_an_entry_whose_holder_dies_is_solved_by_the_waiting_job(ds, counted, tm
     assert sum(per_job.values()) == len(ds)
     assert cache.get(key, (GRID * GRID, ds[3].mu.shape[0])) is not None
     assert torch.isfinite(images).all()
+
+
+def test_keeping_images_gives_the_images_of_keeping_gamma_and_serves_a_rerun(ds, tmp_path):
+    """A run's own maps (keep="images", a learned D0) keep the images computed from the same
+    rounded Γ: bit-identical to the shared Γ cache's, and a rerun reads every one of them."""
+    D0 = make_grid_metric(4, "distorted")
+    ref, _ = map_images(ds, D0, SOLVER, cache_dir=tmp_path / "g", progress=False)
+    own, info = map_images(ds, D0, SOLVER, cache_dir=tmp_path / "i", progress=False,
+                           keep="images")
+    assert torch.equal(own, ref) and info["solved"] == len(ds)
+    files = list((tmp_path / "i").rglob("*.npy"))
+    assert len(files) == len(ds) and all(p.name.endswith(".img.npy") for p in files)
+    again, info2 = map_images(ds, D0, SOLVER, cache_dir=tmp_path / "i", progress=False,
+                              keep="images")
+    assert info2["hits"] == len(ds) and info2["solved"] == 0 and torch.equal(again, ref)
+    with pytest.raises(ValueError, match="keep must be"):
+        map_images(ds, D0, SOLVER, cache_dir=tmp_path / "x", progress=False, keep="both")

@@ -247,7 +247,7 @@ def test_the_disk_section_counts_the_datasets_not_started_against_the_free_space
               "fresh": JobShape("learned", 10, 20, 8, 2, "big", 10, 1000, 1024)}
     p = collect_progress(_store(tmp_path), load_plan(plan_path),
                          shape_of=lambda j, prof: shapes[j.cell], now=NOW, stale_s=300)
-    need = 10 * shape_entry_bytes(1000) + 2 * 10 * gamma_bytes(1024, 1000)
+    need = 10 * shape_entry_bytes(1000) + 2 * 8 * gamma_bytes(1024, 1000)  # 8 training shapes
     Usage = collections.namedtuple("Usage", "total used free")
     for free, verdict in ((need - 1, "**does not fit**"), (need + 1, ": fits.")):
         monkeypatch.setattr(shutil, "disk_usage", lambda path, f=free: Usage(f, 0, f))

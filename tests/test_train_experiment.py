@@ -206,9 +206,9 @@ def test_per_class_subsets_are_fixed_across_folds_and_seeds(modelnet10_dir):
 
 
 def test_a_learned_d0s_maps_stay_in_the_runs_checkpoint_folder(cache, tmp_path):
-    """A learned D0 is the run's own: its maps' Γ go to the checkpoint folder (a resume reads
-    them there; they go when the run finishes), not to the shared Γ cache, which would keep
-    2 MB a shape per run at paper size. A fixed grid's maps stay shared (the test above)."""
+    """A learned D0 is the run's own: its maps' images go to the checkpoint folder (a resume
+    reads them there; they go when the run finishes), not the Γ to the shared cache, which would
+    keep 2 MB a shape per run at paper size. A fixed grid's maps stay shared (the test above)."""
     import numpy as np
 
     from gwcnn_repro.train.checkpoint import CellHooks, Checkpointer
@@ -218,13 +218,14 @@ def test_a_learned_d0s_maps_stay_in_the_runs_checkpoint_folder(cache, tmp_path):
     shared = Path(cfg.paths.gamma)
     before = set(shared.rglob("*.npy")) if shared.exists() else set()
     res = run_cell(cfg, hooks=CellHooks(ck, every_s=0, attempt=1))
-    own = sorted((ck.dir / "gamma").rglob("*.npy"))
+    own = sorted((ck.dir / "gamma").rglob("*.img.npy"))  # images only, 12 KB a shape at paper size
     n = res.metrics["n_train"] + res.metrics["n_test"]
     assert len(own) == n and res.metrics["maps_cached"] == 0
     after = set(shared.rglob("*.npy")) if shared.exists() else set()
     assert after == before  # nothing of this run's D0 in the shared cache
-    M = cfg.grid.size ** 2
-    assert np.load(own[0]).shape[0] == M
+    k = cfg.grid.size
+    imgs = {p.name.split(".")[0]: np.load(p) for p in own}
+    assert all(a.shape == (len(cfg.features.channels), k, k) for a in imgs.values())
     # without hooks (a figure, a notebook) the shared cache is used, as before
     res2 = run_cell(smoke(cache, seed=1))
     assert res2.metrics["maps_cached"] == 0 and len(set(shared.rglob("*.npy")) - after) == n

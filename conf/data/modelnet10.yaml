@@ -15,6 +15,8 @@ n_folds: ${profile.n_folds_modelnet}
 train_per_class: ${profile.modelnet10_train_per_class}
 test_per_class: ${profile.modelnet10_test_per_class}
 n_points: ${profile.n_points_modelnet}
+# the dense D in the shape cache (false at profile=paper: lean entries, D from its eigenpairs)
+dense_d: ${profile.dense_d_modelnet}
 # Used only when dataset is "synthetic" (the smoke profile): the synthetic shapes in ModelNet's
 # layout (<class>/{train,test}/<class>_NNNN.off; some with the fused "OFF<V> <F> 0" header),
 # indexed by index_modelnet like the real data, folds included (4 train shapes per class: the

@@ -48,6 +48,8 @@ profile:
   # epoch (paper 10; with cold_refresh_every = 1 it is cold: 50 iterations, the last 5
   # differentiated).
   n_points_modelnet: 256
+  # ModelNet shape-cache entries keep the dense D (n = 256: 0.5 MB each)
+  dense_d_modelnet: true
   n_folds_modelnet: 5
   modelnet10_train_per_class: 30
   modelnet10_test_per_class: 15

@@ -20,6 +20,10 @@ profile:
   d0_rank: auto
   siamese_epochs: 100
   n_points_modelnet: 1000
+  # ModelNet shape-cache entries without the dense D (data.dense_d): 0.58 MB instead of
+  # 8.6 MB at n = 1000, so ModelNet10 + 40 take ~10 GB of cache, not ~147 GB (the disk has
+  # ~58 GB); D, where needed, from the stored eigenpairs. SHREC'11 keeps it (its runs did).
+  dense_d_modelnet: false
   n_folds_modelnet: 5
   # ModelNet per-class subsets of the official train / test splits (0: all of them)
   modelnet10_train_per_class: 0

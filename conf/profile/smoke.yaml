@@ -20,6 +20,8 @@ profile:
   d0_rank: null
   siamese_epochs: 2
   n_points_modelnet: ${profile.n_points}
+  # ModelNet shape-cache entries keep the dense D
+  dense_d_modelnet: true
   n_folds_modelnet: 2
   # ModelNet per-class subsets of the official train / test splits (0: all of them)
   modelnet10_train_per_class: 0

@@ -176,8 +176,12 @@ class ShapeCache:
     def entry_path(self, key: str) -> Path:
         return self.root / key[:2] / f"{key}.npz"
 
-    def get(self, key: str) -> PreparedShape | None:
-        """The cached shape, or ``None`` on a miss or a corrupt entry (which is deleted)."""
+    def get(self, key: str, dense_d: bool = True) -> PreparedShape | None:
+        """The cached shape, or ``None`` on a miss or a corrupt entry (which is deleted).
+
+        ``dense_d`` False: the shape's D is :func:`factored_D` of the stored eigenpairs, whether
+        or not the entry stores D (``data.dense_d``). True: a lean entry (no D) is a miss, kept
+        on disk for the caller to replace by a full one."""
         p = self.entry_path(key)
         try:
             z = _read_npz(p)
@@ -190,13 +194,15 @@ class ShapeCache:
             except FileNotFoundError:
                 pass  # another worker deleted or replaced it first
             return None
+        if dense_d and "D" not in z and "eig_U" in z and str(z.get("key", "")) == key:
+            return None  # lean: a miss for a reader of the stored D (not corrupt)
         try:
             if str(z["key"]) != key:
                 raise CorruptEntryError(f"entry holds key {str(z['key'])[:12]}...")
             return PreparedShape(
                 points=z["points"],
                 mu=z["mu"],
-                D=z["D"],
+                D=z["D"] if dense_d else factored_D(z["eig_U"], z["eig_s"]),
                 features=z["features"],
                 feature_names=tuple(str(s) for s in z["feature_names"]),
                 meta=json.loads(str(z["meta"])),
@@ -208,16 +214,18 @@ class ShapeCache:
             p.unlink(missing_ok=True)
             return None
 
-    def put(self, key: str, shape: PreparedShape) -> Path:
+    def put(self, key: str, shape: PreparedShape, dense_d: bool = True) -> Path:
         """Store ``shape`` under ``key`` atomically; returns the entry's path.
 
         Computes D's eigenpairs first when ``shape`` has none (:func:`with_eigen_factors`), and
-        removes a failure record of ``key`` (a retry that succeeded).
+        removes a failure record of ``key`` (a retry that succeeded). ``dense_d`` False: a lean
+        entry, without the dense D (0.58 MB instead of 8.6 MB at n = 1000).
         """
         shape = with_eigen_factors(shape)
         p = self.entry_path(key)
         p.parent.mkdir(parents=True, exist_ok=True)
-        arrays = {name: np.ascontiguousarray(getattr(shape, name)) for name in _ARRAYS}
+        arrays = {name: np.ascontiguousarray(getattr(shape, name)) for name in _ARRAYS
+                  if dense_d or name != "D"}
         for name, a in arrays.items():
             if a.dtype.hasobject:
                 raise TypeError(f"PreparedShape.{name} has object dtype; cannot cache it")
@@ -311,6 +319,16 @@ class ShapeCache:
                             text=True, prefix=f".{key[:12]}.")
 
 
+def factored_D(eig_U: np.ndarray, eig_s: np.ndarray) -> np.ndarray:
+    """(N,N) float64 U·diag(s)·Uᵀ from every stored eigenpair (rank R = U's columns): the D of
+    a lean entry (``data.dense_d`` false), symmetric, its diagonal set to 0 as D's is."""
+    U = eig_U.astype(np.float64)
+    D = (U * eig_s[: U.shape[1]]) @ U.T
+    D = 0.5 * (D + D.T)
+    np.fill_diagonal(D, 0.0)
+    return D
+
+
 def with_eigen_factors(shape: PreparedShape, max_rank: int = EIG_MAX_RANK) -> PreparedShape:
     """``shape`` with ``eig_U`` (N,R) float32 and ``eig_s`` (N,) float64 of its D.
 
@@ -378,14 +396,18 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
             infos = {i.filename.removesuffix(".npy"): i for i in zipfile.ZipFile(f).infolist()}
         except zipfile.BadZipFile as e:
             raise CorruptEntryError(f"bad zip directory: {e}") from e
-        missing = [m for m in _MEMBERS if m not in infos]
+        lean = "D" not in infos  # a lean entry (data.dense_d false): no dense D
+        members = [m for m in _MEMBERS if not (lean and m == "D")]
+        missing = [m for m in members if m not in infos]
         if missing:
             raise CorruptEntryError(f"missing members {missing}")
         try:
             manifest = json.loads(str(_read_member(f, infos["manifest"], None)))
         except json.JSONDecodeError as e:
             raise CorruptEntryError(f"bad manifest: {e}") from e
-        for name in _MEMBERS[:-1]:
+        if lean and "D" in manifest:
+            raise CorruptEntryError("member D is listed but missing")
+        for name in members[:-1]:
             if name not in manifest:
                 raise CorruptEntryError(f"manifest lacks {name}")
             out[name] = _read_member(f, infos[name], manifest[name])

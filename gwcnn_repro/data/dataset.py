@@ -36,7 +36,13 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
-from gwcnn_repro.data.cache import EIG_MAX_RANK, CorruptEntryError, ShapeCache, _read_member
+from gwcnn_repro.data.cache import (
+    EIG_MAX_RANK,
+    CorruptEntryError,
+    ShapeCache,
+    _read_member,
+    factored_D,
+)
 from gwcnn_repro.data.records import SPLITS, ShapeRecord
 from gwcnn_repro.errors import DatasetError
 from gwcnn_repro.gw.lowrank import LowRankMetric, rank_for_tolerance
@@ -171,6 +177,9 @@ class ShapeDataset(Dataset):
         factor_rank: the items' factor rank (see :meth:`with_factors`); None: no factors.
         factor_tol: the tolerance of ``factor_rank="auto"``.
         keep_D: read the dense D too; False (only with factors): items and batches have D None.
+        dense_d: the items' D is the entry's stored D; False: always U·diag(s)·Uᵀ from every
+            eigenpair the entry stores (rank <= ``EIG_MAX_RANK``), whether or not it stores D
+            (``data.dense_d``: lean entries, the same D from any cache).
 
     Raises:
         ValueError: records and keys of different lengths, a non-floating dtype, or bad factor
@@ -187,6 +196,7 @@ class ShapeDataset(Dataset):
         factor_rank: FactorRank = None,
         factor_tol: float = FACTOR_TOL,
         keep_D: bool = True,
+        dense_d: bool = True,
     ):
         if len(records) != len(keys):
             raise ValueError(f"{len(records)} records but {len(keys)} keys")
@@ -203,16 +213,20 @@ class ShapeDataset(Dataset):
         self.factor_rank = factor_rank if factor_rank in (None, "auto") else int(factor_rank)
         self.factor_tol = float(factor_tol)
         self.keep_D = bool(keep_D)
+        self.dense_d = bool(dense_d)
 
     def __len__(self) -> int:
         return len(self.records)
 
     def __getitem__(self, i: int) -> ShapeItem:
         r = self.records[i]
-        names = _ITEM_MEMBERS if self.keep_D else tuple(n for n in _ITEM_MEMBERS if n != "D")
-        if self.factor_rank is not None:
+        stored_D = self.keep_D and self.dense_d
+        names = _ITEM_MEMBERS if stored_D else tuple(n for n in _ITEM_MEMBERS if n != "D")
+        if self.factor_rank is not None or (self.keep_D and not self.dense_d):
             names = (*names, *_FACTOR_MEMBERS)
         z = self._load(i, names)
+        if self.keep_D and not self.dense_d:
+            z = {**z, "D": factored_D(z["eig_U"], z["eig_s"])}
         f = z["features"]
         if self.normalizer is not None:
             f = self.normalizer.transform(f)
@@ -327,7 +341,7 @@ class ShapeDataset(Dataset):
         self, idx: Sequence[int], normalizer: FeatureNormalizer | None, **factor_kw: object
     ) -> ShapeDataset:
         kw = {"factor_rank": self.factor_rank, "factor_tol": self.factor_tol,
-              "keep_D": self.keep_D, **factor_kw}
+              "keep_D": self.keep_D, "dense_d": self.dense_d, **factor_kw}
         return type(self)(
             [self.records[i] for i in idx],
             [self.keys[i] for i in idx],

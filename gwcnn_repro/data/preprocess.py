@@ -197,6 +197,7 @@ def prepare_lazy_dataset(
     normalizer: FeatureNormalizer | None = None,
     dtype: torch.dtype | None = None,
     retry_failed: bool = False,
+    dense_d: bool = True,
 ) -> tuple[ShapeDataset, list[SkippedShape]]:
     """Make sure every record is in the cache, and return a lazy dataset over the entries.
 
@@ -211,6 +212,9 @@ def prepare_lazy_dataset(
             ``ShapeDataset.with_normalizer(ds.fit_normalizer("train"))``.
         dtype: dtype of the items' tensors; default float32.
         retry_failed: as in :func:`preprocess_dataset`.
+        dense_d: keep each entry's dense D (``data.dense_d``); False: new entries are lean (D's
+            eigenpairs only), any entry serves, and the items' D is rebuilt from the eigenpairs
+            (``ShapeDataset(dense_d=False)``). True: a lean entry is prepared again, in full.
 
     Returns:
         ``(dataset, skipped)``: the records that succeeded in index order, and the failures.
@@ -223,7 +227,7 @@ def prepare_lazy_dataset(
     out = _prepare_all(
         records, n_points, distance, features, seed, n_jobs, cache_dir, True, progress,
         prepare_fn, prepare_kwargs, cache_code, strict, keep_shapes=False,
-        retry_failed=retry_failed,
+        retry_failed=retry_failed, dense_d=dense_d,
     )
     ds = ShapeDataset(
         [records[i] for i in out.ok],
@@ -231,6 +235,7 @@ def prepare_lazy_dataset(
         cache_dir=out.cache_root,
         normalizer=normalizer,
         dtype=torch.float32 if dtype is None else dtype,
+        dense_d=dense_d,
     )
     log.info("lazy dataset: %d shapes (%d cache hits, %d prepared here), %d skipped", len(ds),
              out.n_hits, out.n_prepared, len(out.skipped))
@@ -298,6 +303,7 @@ def _prepare_all(
     strict: bool,
     keep_shapes: bool,
     retry_failed: bool = False,
+    dense_d: bool = True,
 ) -> _Outcome:
     started = time.time()  # failures recorded from now on are honoured even by retry_failed
     fn = _resolve(prepare_fn)
@@ -320,16 +326,16 @@ def _prepare_all(
         root = None if cache is None else str(cache.root)
         return (
             delayed(_fill_one)(i, records[i].path, fn, settings, st.keys[i], root, cache_code,
-                               strict, keep_shapes, wait, honour_after)
+                               strict, keep_shapes, wait, honour_after, dense_d)
             for i in ids
         )
 
     with tqdm(total=len(records), desc="preprocess", unit="shape", disable=not progress) as bar:
         todo = _compute_keys(records, keyer, key_settings, st, bar)
         if cache is not None:
-            todo = _read_hits(cache, todo, st, keep_shapes, n_jobs, bar)
+            todo = _read_hits(cache, todo, st, keep_shapes, n_jobs, bar, dense_d)
             todo = _recorded_failures(cache, todo, st, honour_after, bar)
-            require_space(cache.root, len(todo) * shape_entry_bytes(n_points),
+            require_space(cache.root, len(todo) * shape_entry_bytes(n_points, dense_d=dense_d),
                           f"preparing {len(todo)} shapes at n = {n_points} (shape cache)")
         busy = st.take(_run(jobs(todo, wait=False), n_jobs, len(todo)), bar)
         if busy:  # held by other jobs: wait for them now that everything else is done
@@ -370,7 +376,8 @@ def _compute_keys(
 
 
 def _read_hits(
-    cache: ShapeCache, ids: list[int], st: _Pass, keep_shapes: bool, n_jobs: int, bar: tqdm
+    cache: ShapeCache, ids: list[int], st: _Pass, keep_shapes: bool, n_jobs: int, bar: tqdm,
+    dense_d: bool = True,
 ) -> list[int]:
     """Read the cached shapes among ``ids`` (threads); returns the misses.
 
@@ -378,12 +385,15 @@ def _read_hits(
     found (and recomputed) now, and drops it.
     """
 
+    def get(key: str):
+        return cache.get(key, dense_d)
+
     def check(key: str) -> bool:
-        return cache.get(key) is not None
+        return get(key) is not None
 
     todo = []
     with ThreadPoolExecutor(max(1, n_jobs)) as ex:
-        loaded = ex.map(cache.get if keep_shapes else check, [st.keys[i] for i in ids])
+        loaded = ex.map(get if keep_shapes else check, [st.keys[i] for i in ids])
         for i, got in zip(ids, loaded, strict=True):
             if got is None or got is False:
                 todo.append(i)
@@ -442,6 +452,7 @@ def _fill_one(
     return_shape: bool,
     wait: bool,
     honour_after: float | None,
+    dense_d: bool = True,
 ) -> tuple[int, PreparedShape | None, str | None, str]:
     """Worker: prepare shape ``i`` under its entry's lock, unless another job has or holds it.
 
@@ -453,7 +464,7 @@ def _fill_one(
     """
     if cache_dir is None or key is None:  # no cache: nothing to share with other jobs
         i, shape, reason = _prepare_one(i, path, fn, settings, None, None, cache_code, strict,
-                                        return_shape)
+                                        return_shape, dense_d)
         return i, shape, reason, "prepared" if reason is None else "failed"
     cache = ShapeCache(cache_dir, code=cache_code)
     lock = cache.lock(key, wait=wait)
@@ -461,14 +472,14 @@ def _fill_one(
         return i, None, None, "busy"
     with lock:
         # Look again under the lock: the job that held it may have just stored (or failed) it.
-        got = cache.get(key)
+        got = cache.get(key, dense_d)
         if got is not None:
             return i, got if return_shape else None, None, "filled"
         rec = _honoured_failure(cache, key, honour_after)
         if rec is not None:
             return i, None, rec["reason"], "recorded"
         i, shape, reason = _prepare_one(i, path, fn, settings, key, cache_dir, cache_code, strict,
-                                        return_shape)
+                                        return_shape, dense_d)
     return i, shape, reason, "prepared" if reason is None else "failed"
 
 
@@ -482,6 +493,7 @@ def _prepare_one(
     cache_code: str | None,
     strict: bool,
     return_shape: bool = True,
+    dense_d: bool = True,
 ) -> tuple[int, PreparedShape | None, str | None]:
     """Worker: prepare one shape on one BLAS/OpenMP thread and store it; raise only if strict.
 
@@ -499,7 +511,7 @@ def _prepare_one(
         with threadpool_limits(limits=1):
             shape = with_eigen_factors(fn(path, **settings))
         if cache is not None:
-            cache.put(key, shape)  # type: ignore[arg-type]
+            cache.put(key, shape, dense_d)  # type: ignore[arg-type]
         if not return_shape:
             return i, None, None
         return i, _with_meta(shape, _meta_roundtrip(shape.meta)), None

@@ -292,6 +292,7 @@ class JobShape:
     n_shapes: int = 0  # every indexed shape it prepares (train, val and test)
     n_points: int = 0
     n_cells: int = 0  # the grid's M
+    dense_d: bool = True  # data.dense_d: shape-cache entries with the dense D
 
 
 def job_shape(job: Job, profile: str) -> JobShape:
@@ -311,7 +312,7 @@ def job_shape(job: Job, profile: str) -> JobShape:
     return JobShape(maps, cfg.metric_learning.epochs if maps == "learned" else 0,
                     cfg.trainer.epochs, n_train, n_test, dataset=cfg.data.name,
                     n_shapes=len(records), n_points=cfg.data.n_points,
-                    n_cells=cfg.grid.size ** 2)
+                    n_cells=cfg.grid.size ** 2, dense_d=cfg.data.dense_d)
 
 
 @dataclass(frozen=True)
@@ -552,8 +553,9 @@ def render_progress(p: Progress, provenance: str = "", resume: str = "",
 
 def disk_lines(p: Progress, cache_dir: str | Path) -> list[str]:
     """The disk the plan's datasets need (:mod:`gwcnn_repro.diskspace`'s estimates) against the
-    free space of the cache: each dataset's shape cache (dense D), and the largest learned job's
-    own Γ (its warm-start store, then its maps, in its checkpoint folder) times ``parallel``.
+    free space of the cache: each dataset's shape cache (with or without the dense D, as its
+    jobs' ``data.dense_d``), and the largest learned job's warm-start store (a Γ per training
+    shape, in its checkpoint folder; its maps keep only images) times ``parallel``.
     A dataset with a started job is taken as cached already."""
     import shutil
 
@@ -565,10 +567,10 @@ def disk_lines(p: Progress, cache_dir: str | Path) -> list[str]:
         if not s.dataset:
             continue
         d = data.setdefault(s.dataset, {"shapes": 0, "n": s.n_points, "gamma": 0,
-                                        "started": False})
+                                        "started": False, "dense": s.dense_d})
         d["shapes"] = max(d["shapes"], s.n_shapes)
         if s.maps == "learned":
-            own = s.n_shapes * gamma_bytes(s.n_cells, s.n_points)  # its maps, val included
+            own = s.n_train * gamma_bytes(s.n_cells, s.n_points)  # its warm-start store
             d["gamma"] = max(d["gamma"], own)
         d["started"] |= j.status != "not started"
     if not data:
@@ -576,22 +578,25 @@ def disk_lines(p: Progress, cache_dir: str | Path) -> list[str]:
     free = shutil.disk_usage(_existing(Path(cache_dir))).free
     shown = os.path.relpath(Path(cache_dir).absolute(), PLAN_FILE.parents[1])
     lines = ["## Disk", "", f"Free at the cache (`{shown}`): **{gb(free)}**. A shape-cache "
-             "entry holds the dense float64 D (8 MB at n = 1000); a stored Γ is 2 bytes a cell "
-             "and point.", "",
-             "| dataset | shapes | n | shape cache | a learned job's own Γ (peak) | started |",
+             "entry holds the dense float64 D (8 MB at n = 1000) unless `data.dense_d` is false "
+             "(0.58 MB: D's eigenpairs only); a stored Γ is 2 bytes a cell and point.", "",
+             "| dataset | shapes | n | shape cache | a learned job's warm-start store | started |",
              "|---|---|---|---|---|---|"]
-    need = 0.0
+    caches, peak = 0.0, 0.0
     for name, d in data.items():
-        cache = d["shapes"] * shape_entry_bytes(d["n"])
-        lines.append(f"| {name} | {d['shapes']} | {d['n']} | {gb(cache)} | "
+        cache = d["shapes"] * shape_entry_bytes(d["n"], dense_d=d["dense"])
+        lines.append(f"| {name} | {d['shapes']} | {d['n']} | {gb(cache)}"
+                     f"{'' if d['dense'] else ' (lean: no dense D)'} | "
                      f"{gb(d['gamma']) if d['gamma'] else '–'} | "
                      f"{'yes' if d['started'] else 'no'} |")
         if not d["started"]:
-            need += cache + p.plan.parallel * d["gamma"]
+            caches += cache
+            peak = max(peak, d["gamma"])
+    need = caches + p.plan.parallel * peak
     verdict = ("fits" if need < free else "**does not fit**: the stages refuse to start "
                "(DiskSpaceError) until entries are made smaller or the cache moves")
     lines += ["", f"Not started yet: {gb(need)} (their shape caches, and {p.plan.parallel} "
-              f"learned jobs' own Γ at once): {verdict}.", ""]
+              f"learned jobs' warm-start stores at once): {verdict}.", ""]
     return lines
 
 

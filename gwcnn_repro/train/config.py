@@ -116,6 +116,12 @@ class DataConfig:
             what a hyper-parameter search scores (conf/hparams_search/); the test split stays
             as it is. 0: no validation split. Not with a ModelNet fold (the fold is its "val").
         synthetic: the synthetic set (dataset "synthetic").
+        dense_d: keep each shape's dense D in the shape cache and use it; False: the entries
+            hold only D's eigenpairs (0.58 MB instead of 8.6 MB at n = 1000: ModelNet40's
+            12,311 shapes need 7 GB, not 106) and whatever needs D (the no-map baseline's
+            histogram of D, a figure) gets U·diag(s)·Uᵀ of every stored eigenpair (rank <= 128),
+            from any entry, lean or not. A GWCNN cell then needs the factored solve
+            (``solver.d_rank`` set).
     """
 
     name: str = "shrec"
@@ -130,6 +136,7 @@ class DataConfig:
     test_per_class: int = 0
     val_fraction: float = 0.0
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
+    dense_d: bool = True
 
     def validate(self, prefix: str = "data") -> None:
         _check_choice(f"{prefix}.dataset", self.dataset, DATASETS)
@@ -152,6 +159,8 @@ class DataConfig:
             raise _fail(f"{prefix}.val_fraction", self.val_fraction,
                         f"0 with {prefix}.fold={self.fold} (the held-out fold is the validation "
                         "split)")
+        if not isinstance(self.dense_d, bool):
+            raise _fail(f"{prefix}.dense_d", self.dense_d, "true or false")
         self.synthetic.validate(f"{prefix}.synthetic")
 
     @property
@@ -460,6 +469,9 @@ class CellConfig:
         for name in ("data", "features", "distance", "grid", "solver", "metric_learning",
                      "model", "trainer", "resources"):
             getattr(self, name).validate(name)
+        if not self.data.dense_d and self.model.kind == "gwcnn" and self.solver.d_rank is None:
+            raise _fail("data.dense_d", False, "true with the exact solve (solver.d_rank=null "
+                        "needs the dense D), or set solver.d_rank")
 
     # -- what the cell does ------------------------------------------------------------------
 
@@ -489,6 +501,8 @@ class CellConfig:
         d["data"].pop("root")
         if not self.data.val_fraction:  # as every run made before the setting existed
             d["data"].pop("val_fraction")
+        if self.data.dense_d:  # the same
+            d["data"].pop("dense_d")
         if self.data.dataset != "synthetic":
             d["data"].pop("synthetic")
         if not self.learned:

@@ -399,7 +399,7 @@ def prepare_cell_data(cfg: CellConfig) -> CellData:
     ds, skipped = prepare_lazy_dataset(
         records, n_points=cfg.data.n_points, distance=cfg.distance.kind,
         features=cfg.features.prepare, n_jobs=res.n_jobs, progress=res.progress,
-        cache_dir=cfg.paths.shapes,
+        cache_dir=cfg.paths.shapes, dense_d=cfg.data.dense_d,
     )
     seconds = time.perf_counter() - t0
     names = class_names_of(records)
@@ -410,7 +410,8 @@ def prepare_cell_data(cfg: CellConfig) -> CellData:
     if cfg.solver.d_rank is not None and cfg.model.kind == "gwcnn":
         # D in factored form from the cache's eigenpairs (solver.d_rank); batches then carry
         # both, and the layer is handed the factors (ShapeBatch.metric).
-        ds = ds.with_factors(cfg.solver.d_rank, cfg.solver.d_rank_tol)
+        # Without the dense D (data.dense_d false) the items carry the factors alone.
+        ds = ds.with_factors(cfg.solver.d_rank, cfg.solver.d_rank_tol, keep_D=cfg.data.dense_d)
     return CellData(
         data=ChannelSubset(ds, cfg.features.channels), class_names=names,
         skipped=[(s.path, s.reason) for s in skipped],
@@ -452,7 +453,8 @@ def fit_d0(data: CellData, cfg: CellConfig, out_dir: Path | None = None,
 def map_shapes(data: CellData, D0: Tensor, cfg: CellConfig, timings: bool = True,
                hooks=None, gamma_dir: str | Path | None = None) -> MappedShapes:
     """Stage 3: cold maps of every shape (train and test alike) at D0, through the Γ cache
-    (``gamma_dir``, default the shared ``paths.gamma``); with ``timings``, also the paper's three
+    (``gamma_dir``: the run's own folder, which keeps only the images; default the shared
+    ``paths.gamma``, which keeps each Γ); with ``timings``, also the paper's three
     per-shape GW timings on a few training shapes. With ``hooks``, every shape read is a safe
     point: a stop there loses nothing (each solved Γ is in the cache already)."""
     r = cfg.resources
@@ -462,7 +464,8 @@ def map_shapes(data: CellData, D0: Tensor, cfg: CellConfig, timings: bool = True
         ds = _Watched(ds, lambda k: hooks.safe_point("maps", 0, f"item{k}"))
     with hooks.guarded("maps") if hooks is not None else contextlib.nullcontext():
         images, info = map_images(ds, D0, cfg.solver, device=r.device,
-                                  cache_dir=gamma_dir or cfg.paths.gamma, progress=r.progress)
+                                  cache_dir=gamma_dir or cfg.paths.gamma, progress=r.progress,
+                                  keep="gamma" if gamma_dir is None else "images")
     maps = MappedShapes(images=images, D0=D0, hits=info["hits"], solved=info["solved"],
                         seconds=time.perf_counter() - t0,
                         seconds_per_solve=info["seconds_per_solve"])
@@ -472,11 +475,11 @@ def map_shapes(data: CellData, D0: Tensor, cfg: CellConfig, timings: bool = True
 
 
 def run_gamma_dir(d0: D0Fit, hooks) -> Path | None:
-    """Where a run keeps its maps' Γ: a learned D0 is the run's own (no other run has it), so
-    with a checkpoint folder its Γ stay there, a resume reads them, and they go when the run
-    FINISHES with the folder; None (the shared Γ cache) for a fixed grid, which every seed and
-    cell on it shares. At paper size the shared cache would otherwise keep 2 MB a shape per
-    learned run for good: 21 GB per ModelNet40 fold."""
+    """Where a run keeps its maps: a learned D0 is the run's own (no other run has it), so with
+    a checkpoint folder its maps' images stay there (12 KB a shape), a resume reads them, and
+    they go when the run FINISHES with the folder; None (the shared Γ cache) for a fixed grid,
+    which every seed and cell on it shares. At paper size the shared cache would otherwise keep
+    a 2 MB Γ a shape per learned run for good: 25 GB per ModelNet40 fold."""
     if d0.learned is None or hooks is None:
         return None
     return hooks.scratch_dir("gamma")

@@ -96,6 +96,15 @@ class GammaCache:
                      prefix=f".{key[:12]}.")
 
 
+class ImageCache(GammaCache):
+    """The images Γ·diag(μ)·f (K,k,k) float32 instead of Γ, as ``<key>.img.npy``: what a run
+    keeps of the maps at its own (learned) D0, for a resume (12 KB a shape against 2 MB a Γ
+    at n = 1000; its features are fixed within the run, so the images are all it needs)."""
+
+    def path(self, key: str) -> Path:
+        return self.root / key[:2] / f"{key}.img.npy"
+
+
 def map_images(
     ds: ShapeDataset,
     D0: Tensor,
@@ -105,6 +114,7 @@ def map_images(
     device: str = "cpu",
     batch_size: int = 8,
     progress: bool = True,
+    keep: str = "gamma",
 ) -> tuple[Tensor, dict]:
     """Cold images of every shape of ``ds`` at the fixed metric D0, through the Γ cache.
 
@@ -116,6 +126,9 @@ def map_images(
         device: where the solves run.
         batch_size: shapes per solve.
         progress: show a tqdm bar.
+        keep: ``"gamma"``: store each solved Γ (a cache any dataset with other features or
+            channels shares); ``"images"``: store only its image (:class:`ImageCache`, a run's
+            own maps: the same images, from the same rounded Γ).
 
     Returns:
         ``(images, info)``: (S,K,k,k) float32 images in dataset order, and ``{"hits": h,
@@ -127,10 +140,13 @@ def map_images(
         settings, warm_start=False,
         metric=LearnableMetric(D0.detach().float().cpu(), learnable=False),
     ).to(device)
-    fill = _Filler(ds, layer, GammaCache(cache_dir), settings, D0_hash, M, device, batch_size)
+    if keep not in ("gamma", "images"):
+        raise ValueError(f"keep must be 'gamma' or 'images', got {keep!r}")
+    cache = GammaCache(cache_dir) if keep == "gamma" else ImageCache(cache_dir)
+    fill = _Filler(ds, layer, cache, settings, D0_hash, M, device, batch_size)
     bar = tqdm(total=len(ds), desc="fixed-D0 maps", unit="shape", disable=not progress)
     todo = fill.read_hits(bar)
-    if todo:
+    if todo and keep == "gamma":
         n = int(ds[todo[0]].mu.shape[-1])
         require_space(cache_dir, len(todo) * gamma_bytes(M, n, _itemsize(settings.store_dtype)),
                       f"storing {len(todo)} maps of {M} x {n} (Γ cache)")
@@ -162,7 +178,16 @@ class _Filler:
         self.hits = self.solved = self.filled = 0
         self.t_solve = 0.0
 
+    @property
+    def _keeps_images(self) -> bool:
+        return isinstance(self.cache, ImageCache)
+
     def _lookup(self, i: int, item) -> bool:
+        if self._keeps_images:
+            img = self.cache.get(self.key(item), (item.features.shape[1], self.k, self.k))
+            if img is not None:
+                self.images[i] = torch.as_tensor(img)
+            return img is not None
         g = self.cache.get(self.key(item), (self.M, item.mu.shape[0]))
         if g is not None:
             self.images[i] = _image(g, item, self.k)
@@ -216,10 +241,11 @@ class _Filler:
         self.t_solve += time.perf_counter() - t0
         for j, (i, item, lock) in enumerate(held):
             g = sol.gamma[j, :, : item.mu.shape[0]].cpu().numpy().astype(self.dtype)
-            self.cache.put(self.key(item), g)
-            lock.release()
             # Images from the stored (rounded) Γ, so a rerun's cache hit gives these exactly.
             self.images[i] = _image(g, item, self.k)
+            kept = self.images[i].numpy() if self._keeps_images else g
+            self.cache.put(self.key(item), kept)
+            lock.release()
         self.solved += len(held)
         bar.update(len(held))
         del b, sol
