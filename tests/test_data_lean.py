@@ -68,6 +68,9 @@ def test_a_dense_reader_prepares_a_lean_entry_again_in_full_and_lean_readers_tak
     assert cache.entry_path(key).exists()  # ...but not deleted as corrupt
     got = cache.get(key, dense_d=False)
     assert got is not None and got.D.shape == (N, N)
+    # the preprocessing pass's check: the same answers, without building the shape
+    assert cache.valid(key, dense_d=False) and not cache.valid(key, dense_d=True)
+    assert cache.entry_path(key).exists()
     dense, _ = prepare_lazy_dataset(records, cache_dir=str(cache_dir), **KW)
     assert all("D" in np.load(p).files for p in _entries(cache_dir))  # rewritten in full
     # a lean reader of a full entry still rebuilds D from the eigenpairs: the same D either way

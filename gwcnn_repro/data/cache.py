@@ -182,6 +182,14 @@ class ShapeCache:
         ``dense_d`` False: the shape's D is :func:`factored_D` of the stored eigenpairs, whether
         or not the entry stores D (``data.dense_d``). True: a lean entry (no D) is a miss, kept
         on disk for the caller to replace by a full one."""
+        return self._read(key, dense_d, build=True)
+
+    def valid(self, key: str, dense_d: bool = True) -> bool:
+        """Whether :meth:`get` would return a shape: the entry read and checked in full (a
+        corrupt one is deleted), without building the shape (nor a lean entry's D)."""
+        return self._read(key, dense_d, build=False) is not None
+
+    def _read(self, key: str, dense_d: bool, build: bool) -> PreparedShape | bool | None:
         p = self.entry_path(key)
         try:
             z = _read_npz(p)
@@ -199,6 +207,9 @@ class ShapeCache:
         try:
             if str(z["key"]) != key:
                 raise CorruptEntryError(f"entry holds key {str(z['key'])[:12]}...")
+            if not build:
+                json.loads(str(z["meta"]))
+                return True
             return PreparedShape(
                 points=z["points"],
                 mu=z["mu"],

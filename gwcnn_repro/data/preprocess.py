@@ -389,7 +389,7 @@ def _read_hits(
         return cache.get(key, dense_d)
 
     def check(key: str) -> bool:
-        return get(key) is not None
+        return cache.valid(key, dense_d)  # read and checked in full, not built (no lean D)
 
     todo = []
     with ThreadPoolExecutor(max(1, n_jobs)) as ex:
