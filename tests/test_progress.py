@@ -185,8 +185,7 @@ def _store(tmp_path: Path) -> str:
 def test_progress_states_and_estimates_match_a_hand_computed_store(tmp_path):
     plan_path = tmp_path / "plan.yaml"
     plan_path.write_text(PLAN)
-    p = collect_progress(_store(tmp_path), load_plan(plan_path), shape_of=_shape_of, now=NOW,
-                         stale_s=300)
+    p = collect_progress(_store(tmp_path), load_plan(plan_path), shape_of=_shape_of, now=NOW)
     by = {j.job.label: j for j in p.jobs}
     assert list(by) == ["learned/seed0", "learned/seed1", "learned/seed2", "fixed/seed0",
                         "base/seed0", "broken/seed0"]
@@ -246,7 +245,7 @@ def test_the_disk_section_counts_the_datasets_not_started_against_the_free_space
     shapes = {**SHAPES, "learned": JobShape("learned", 10, 20, 100, 50, "old", 150, 1000, 1024),
               "fresh": JobShape("learned", 10, 20, 8, 2, "big", 10, 1000, 1024)}
     p = collect_progress(_store(tmp_path), load_plan(plan_path),
-                         shape_of=lambda j, prof: shapes[j.cell], now=NOW, stale_s=300)
+                         shape_of=lambda j, prof: shapes[j.cell], now=NOW)
     need = 10 * shape_entry_bytes(1000) + 2 * 8 * gamma_bytes(1024, 1000)  # 8 training shapes
     Usage = collections.namedtuple("Usage", "total used free")
     for free, verdict in ((need - 1, "**does not fit**"), (need + 1, ": fits.")):

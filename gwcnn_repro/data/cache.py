@@ -202,7 +202,7 @@ class ShapeCache:
             except FileNotFoundError:
                 pass  # another worker deleted or replaced it first
             return None
-        if dense_d and "D" not in z and "eig_U" in z and str(z.get("key", "")) == key:
+        if dense_d and "D" not in z and str(z["key"]) == key:
             return None  # lean: a miss for a reader of the stored D (not corrupt)
         try:
             if str(z["key"]) != key:

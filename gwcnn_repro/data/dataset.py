@@ -220,12 +220,13 @@ class ShapeDataset(Dataset):
 
     def __getitem__(self, i: int) -> ShapeItem:
         r = self.records[i]
+        rebuilt_D = self.keep_D and not self.dense_d  # D from the eigenpairs, not the entry
         stored_D = self.keep_D and self.dense_d
         names = _ITEM_MEMBERS if stored_D else tuple(n for n in _ITEM_MEMBERS if n != "D")
-        if self.factor_rank is not None or (self.keep_D and not self.dense_d):
+        if self.factor_rank is not None or rebuilt_D:
             names = (*names, *_FACTOR_MEMBERS)
         z = self._load(i, names)
-        if self.keep_D and not self.dense_d:
+        if rebuilt_D:
             z = {**z, "D": factored_D(z["eig_U"], z["eig_s"])}
         f = z["features"]
         if self.normalizer is not None:

@@ -472,9 +472,9 @@ def _fill_one(
         return i, None, None, "busy"
     with lock:
         # Look again under the lock: the job that held it may have just stored (or failed) it.
-        got = cache.get(key, dense_d)
-        if got is not None:
-            return i, got if return_shape else None, None, "filled"
+        got = cache.get(key, dense_d) if return_shape else None
+        if got is not None or (not return_shape and cache.valid(key, dense_d)):
+            return i, got, None, "filled"
         rec = _honoured_failure(cache, key, honour_after)
         if rec is not None:
             return i, None, rec["reason"], "recorded"

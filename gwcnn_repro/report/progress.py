@@ -4,8 +4,9 @@ The plan (``scripts/paper_plan.yaml``) lists groups of sweeps, each a set of cel
 ModelNet folds) at one profile; ``scripts/paper_runs.sh`` runs them in order
 (:func:`sweep_lines`), and ``gwcnn-report --progress FILE`` writes where each planned job stands
 (:func:`collect_progress`, :func:`render_progress`): FINISHED (with its test accuracy and mAP),
-running (with its stage and epoch), stopped (KILLED, or RUNNING without a heartbeat for
-``STALE_S``: the next ``paper_runs.sh`` resumes it from its checkpoint), failed, or not started.
+running (with its stage and epoch), stopped (KILLED, or RUNNING but dead by
+:func:`~gwcnn_repro.tracking.runs.run_alive`: the next ``paper_runs.sh`` resumes it from its
+checkpoint), failed, or not started.
 
 What is left is an **estimate** in wall-clock seconds at the campaign's own pace, from a cost
 model with three units, each priced by what the store's runs of the plan's profile measured:
@@ -218,6 +219,7 @@ class RunState:
     start_ms: int
     end_ms: int | None
     heartbeat: float | None
+    alive: bool  # RUNNING and its process alive (tracking.runs.run_alive)
     metrics: dict[str, float]
     siamese_epoch_s: dict[int, float] = field(default_factory=dict)  # epoch -> seconds
     classifier_epochs: int = 0
@@ -231,15 +233,15 @@ def _latest(runs: list[RunState]) -> RunState:
     return max(runs, key=lambda r: r.start_ms)
 
 
-def read_run_states(uri: str, profile: str, experiment: str = "gwcnn"
+def read_run_states(uri: str, profile: str, experiment: str = "gwcnn", now: float | None = None
                     ) -> dict[tuple[str, int, int], RunState]:
     """(cell, seed, fold) -> its run of ``profile`` (:func:`_latest`), with the Siamese epochs'
-    times and the classifier's epochs for an unfinished run. Runs of a validation split (the
-    trials of a search) are not the campaign's."""
+    times and the classifier's epochs. Runs of a validation split (the trials of a search) are
+    not the campaign's. ``now``: the clock of the liveness check (tests)."""
     from mlflow import MlflowClient
 
     from gwcnn_repro.report.tables import is_tuned
-    from gwcnn_repro.tracking.runs import KIND_CELL, search_all
+    from gwcnn_repro.tracking.runs import KIND_CELL, run_alive, search_all
 
     client = MlflowClient(tracking_uri=uri)
     exp = client.get_experiment_by_name(experiment)
@@ -255,11 +257,11 @@ def read_run_states(uri: str, profile: str, experiment: str = "gwcnn"
         by_key.setdefault(key, []).append(r)
     out = {}
     for key, runs in by_key.items():
-        states = {r.info.run_id: RunState(
+        best = _latest([RunState(
             run_id=r.info.run_id, status=r.info.status, start_ms=r.info.start_time or 0,
             end_ms=r.info.end_time, heartbeat=_float(r.data.tags.get("heartbeat")),
-            metrics=dict(r.data.metrics)) for r in runs}
-        best = _latest(list(states.values()))
+            alive=r.info.status == "RUNNING" and run_alive(r, now),
+            metrics=dict(r.data.metrics)) for r in runs])
         # The epochs' times price the cost model's units, a finished run's too.
         best.siamese_epoch_s = {int(m.step): float(m.value) for m in
                                 client.get_metric_history(best.run_id, "time/siamese_epoch_s")}
@@ -375,7 +377,6 @@ class JobProgress:
     stage: str  # what it does now / did last
     elapsed_s: float  # wall time so far (a finished run's whole)
     remaining_s: float  # NaN: a unit it needs is not measured yet
-    pace_note: str = ""
 
     @property
     def done_fraction(self) -> float:
@@ -386,17 +387,16 @@ class JobProgress:
         return self.elapsed_s / (self.elapsed_s + self.remaining_s)
 
 
-def _status(state: RunState | None, now: float, stale_s: float) -> str:
+def _status(state: RunState | None) -> str:
     if state is None:
         return "not started"
     if state.status == "FINISHED":
         return "finished"
     if state.status == "FAILED":
         return "failed"
-    if state.status == "RUNNING" and state.heartbeat is not None and \
-            now - state.heartbeat < stale_s:
+    if state.alive:
         return "running"
-    return "stopped"  # KILLED, or RUNNING without a fresh heartbeat: resumable
+    return "stopped"  # KILLED, or RUNNING with its process gone: resumable
 
 
 def _end_s(state: RunState, status: str, now: float) -> float:
@@ -410,9 +410,9 @@ def _end_s(state: RunState, status: str, now: float) -> float:
 
 
 def estimate(job: Job, shape: JobShape, state: RunState | None, paces: Paces,
-             fixed_maps_done: bool, now: float, stale_s: float) -> JobProgress:
+             fixed_maps_done: bool, now: float) -> JobProgress:
     """One job's progress and its remaining seconds under the cost model (module docstring)."""
-    status = _status(state, now, stale_s)
+    status = _status(state)
     elapsed = 0.0 if state is None else max(0.0, _end_s(state, status, now) - state.start_ms / 1000)
     if status == "finished":
         m = state.metrics
@@ -423,7 +423,6 @@ def estimate(job: Job, shape: JobShape, state: RunState | None, paces: Paces,
     clf_done = state.classifier_epochs if state else 0
     own = run_siamese_pace(state, shape.n_train) if state else math.nan
     sia_pace = own if not math.isnan(own) else paces.siamese
-    note = "own pace" if not math.isnan(own) else "the plan's median pace"
     left = 0.0
     if shape.maps == "learned":
         left += max(0, shape.siamese_epochs - sia_done) * shape.n_train * sia_pace
@@ -443,7 +442,7 @@ def estimate(job: Job, shape: JobShape, state: RunState | None, paces: Paces,
         stage = "preparing / cold maps"
     else:
         stage = "–"
-    return JobProgress(job, shape, status, state, stage, elapsed, left, note)
+    return JobProgress(job, shape, status, state, stage, elapsed, left)
 
 
 @dataclass
@@ -467,16 +466,12 @@ class Progress:
 
 def collect_progress(uri: str, plan: Plan, experiment: str = "gwcnn",
                      shape_of: Callable[[Job, str], JobShape] = job_shape,
-                     now: float | None = None, stale_s: float | None = None) -> Progress:
+                     now: float | None = None) -> Progress:
     """Every planned job's progress from the store at ``uri`` (``shape_of``: how a job's work
-    is counted, by default from its composed config; ``now`` / ``stale_s``: the clock and the
-    heartbeat's age after which a RUNNING run counts as stopped, for tests)."""
-    from gwcnn_repro.tracking.runs import STALE_S
-
+    is counted, by default from its composed config; ``now``: the clock, for tests)."""
     now = time.time() if now is None else now
-    stale_s = STALE_S if stale_s is None else stale_s
     jobs = plan.jobs()
-    found = read_run_states(uri, plan.profile, experiment)
+    found = read_run_states(uri, plan.profile, experiment, now)
     shapes: dict[Job, JobShape] = {}
     cache: dict[tuple, JobShape] = {}
     for j in jobs:  # seeds of one cell and fold have the same counts
@@ -487,7 +482,7 @@ def collect_progress(uri: str, plan: Plan, experiment: str = "gwcnn",
     states = {j: found[j.key] for j in jobs if j.key in found}
     paces = measure_paces(states, shapes)
     fixed_done = {j.cell for j, s in states.items() if s.status == "FINISHED"}
-    out = [estimate(j, shapes[j], states.get(j), paces, j.cell in fixed_done, now, stale_s)
+    out = [estimate(j, shapes[j], states.get(j), paces, j.cell in fixed_done, now)
            for j in jobs]
     return Progress(plan, out, paces, now)
 

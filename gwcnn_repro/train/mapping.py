@@ -45,10 +45,6 @@ log = logging.getLogger(__name__)
 MAP_FORMAT = 2
 
 
-def _itemsize(dtype_name: str) -> int:
-    return torch.empty((), dtype=getattr(torch, dtype_name)).element_size()
-
-
 def map_key(shape_key: str, D0_hash: str, settings: GWSettings) -> str:
     """The Γ cache key of one shape's cold map at one D0: the shape's cache key, D0's bytes and
     the solver settings that define Γ (:meth:`GWSettings.key_fields`) with the stored dtype."""
@@ -148,7 +144,7 @@ def map_images(
     todo = fill.read_hits(bar)
     if todo and keep == "gamma":
         n = int(ds[todo[0]].mu.shape[-1])
-        require_space(cache_dir, len(todo) * gamma_bytes(M, n, _itemsize(settings.store_dtype)),
+        require_space(cache_dir, len(todo) * gamma_bytes(M, n, np.dtype(fill.dtype).itemsize),
                       f"storing {len(todo)} maps of {M} x {n} (Γ cache)")
     with torch.no_grad():
         busy = fill.solve(todo, bar, wait=False)  # the entries no other job is solving

@@ -295,7 +295,7 @@ def learn_metric(
         from gwcnn_repro.diskspace import gamma_bytes, require_space
 
         n = int(train[0].mu.shape[-1])
-        item = torch.empty((), dtype=getattr(torch, settings.store_dtype)).element_size()
+        item = torch.empty((), dtype=settings.store_torch_dtype).element_size()
         require_space(warm_dir or store_dir or tempfile.gettempdir(),
                       len(train) * gamma_bytes(D0_init.shape[0], n, item),
                       f"the warm-start store of {len(train)} training shapes")
