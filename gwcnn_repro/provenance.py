@@ -74,10 +74,16 @@ def machine_summary(device: str = "cpu") -> str:
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
-def portable_path(path: str | os.PathLike, data_dir: str | os.PathLike | None = None) -> str:
+def portable_path(path: str | os.PathLike, data_dir: str | os.PathLike | None = None,
+                  beside: bool = True) -> str:
     """A path as another machine can read it: ``$GWCNN_DATA/...`` under the data root
-    (``data_dir`` if given, then the ``GWCNN_DATA`` variable), relative to the repository under
-    it (``reports/x.md``, ``../shared/data``), else unchanged."""
+    (``data_dir`` if given, then the ``GWCNN_DATA`` variable), relative to the repository inside
+    it (``reports/x.md``) and, with ``beside``, in a folder beside it (``../shared/data``, for a
+    command retyped from the repository root), else unchanged.
+
+    A key that tags runs (a sweep's group, an input set's source) takes ``beside=False``: with
+    the checkout in a shared folder such as ``/tmp``, every temporary folder is "beside" it, and
+    ``../pytest-of-root/...`` names nothing to a reader of the store."""
     p = Path(os.path.abspath(os.fspath(path)))
     for data in (data_dir, os.environ.get("GWCNN_DATA")):
         if not data:
@@ -86,14 +92,15 @@ def portable_path(path: str | os.PathLike, data_dir: str | os.PathLike | None = 
         if p == d or d in p.parents:
             rel = p.relative_to(d).as_posix()
             return "$GWCNN_DATA" + ("" if rel == "." else f"/{rel}")
-    return _repo_relative(p) or os.fspath(path)
+    return _repo_relative(p, beside) or os.fspath(path)
 
 
-def _repo_relative(p: Path) -> str | None:
-    """``p`` relative to the repository, if it lies in it or in a sibling of it."""
+def _repo_relative(p: Path, beside: bool = True) -> str | None:
+    """``p`` relative to the repository, if it lies in it or (with ``beside``) in a sibling of
+    it."""
     if p == REPO_ROOT or REPO_ROOT in p.parents:
         return p.relative_to(REPO_ROOT).as_posix() or "."
-    if REPO_ROOT.parent in p.parents:  # ../shared/data beside the checkout
+    if beside and REPO_ROOT.parent in p.parents:  # ../shared/data beside the checkout
         return os.path.relpath(p, REPO_ROOT)
     return None
 

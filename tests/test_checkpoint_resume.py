@@ -7,7 +7,7 @@ sweeps started together on one store run every cell x seed once; a submitit job 
 signal arrives mid-classifier is requeued by submitit and resumes from its checkpoint.
 
 The kill points are the test hook ``GWCNN_TEST_KILL_AT`` (gwcnn_repro/train/checkpoint.py): the
-first attempt of the run sends itself the signal there. Seed 2 of the smoke cell keeps Siamese
+first attempt of the run sends itself the signal there. Seed 8 of the smoke cell keeps Siamese
 epoch 2's D0 (not the initial grid), so a resumed Siamese stage that drifted by a bit would map
 every shape at another D0.
 """
@@ -25,7 +25,7 @@ from test_harness_sweep import _children, _cmd, _env, _gwcnn_run
 
 pytestmark = pytest.mark.slow
 
-CELL = ("cell=split10_learned", "profile=smoke", "seed=2", "resources.checkpoint_every_s=0",
+CELL = ("cell=split10_learned", "profile=smoke", "seed=8", "resources.checkpoint_every_s=0",
         "paths.output_dir=null")
 #: Curves whose every step must match the uninterrupted run's.
 CURVES = ("val/siamese_loss_cold", "val/siamese_loss_warm", "train/siamese_loss_warm",

@@ -250,3 +250,25 @@ def test_errors(tmp_path):
         make_synthetic_shape("dragon")
     with pytest.raises(SettingError, match="layout must be one of"):
         make_synthetic_dataset(tmp_path / "y", layout="psb")
+
+
+def test_a_template_in_any_order_becomes_one_mesh():
+    """Two installs of one pymeshlab return a remeshed template's faces in different orders (and
+    the surface sampler draws by face): canonical_mesh maps every vertex order, face order and
+    face rotation of one mesh to the same arrays, keeping each face's orientation."""
+    from gwcnn_repro.data.synthetic import canonical_mesh
+
+    m = trimesh.creation.icosphere(subdivisions=2)
+    v, f = np.asarray(m.vertices), np.asarray(m.faces)
+    ref_v, ref_f = canonical_mesh(v, f)
+    rng = np.random.default_rng(0)
+    perm = rng.permutation(len(v))  # new index of each old vertex
+    v2 = np.empty_like(v)
+    v2[perm] = v
+    f2 = perm[f][rng.permutation(len(f))]
+    f2 = np.stack([np.roll(row, k) for row, k in zip(f2, rng.integers(0, 3, len(f2)), strict=True)])
+    got_v, got_f = canonical_mesh(v2, f2)
+    assert np.array_equal(got_v, ref_v) and np.array_equal(got_f, ref_f)
+    assert not np.array_equal(f2, got_f)  # the shuffle did change the input
+    assert trimesh.Trimesh(got_v, got_f, process=False).volume == pytest.approx(m.volume)
+    assert (got_f[:, 0] < got_f[:, 1:].min(1)).all()  # each face starts at its smallest index

@@ -31,3 +31,21 @@ def test_a_path_under_the_given_data_root_is_written_from_gwcnn_data(tmp_path, m
     assert portable_path(root, data_dir=root) == "$GWCNN_DATA"
     monkeypatch.setenv("GWCNN_DATA", str(tmp_path / "other"))  # the variable as a fallback
     assert portable_path(tmp_path / "other" / "m", data_dir=root) == "$GWCNN_DATA/m"
+
+
+def test_a_key_beside_the_checkout_stays_absolute(monkeypatch):
+    """A checkout in /tmp makes every temporary folder its sibling: run keys (the sweep group,
+    an input set's source) stay absolute there, while a command line keeps ``../``."""
+    from gwcnn_repro.tracking.callback import sweep_group
+    from gwcnn_repro.tracking.inputs import source_path
+
+    monkeypatch.delenv("GWCNN_DATA", raising=False)
+    beside = REPO_ROOT.parent / "pytest-of-x" / "sweep"
+    assert portable_path(beside) == "../pytest-of-x/sweep"
+    assert portable_path(beside, beside=False) == str(beside)
+    assert sweep_group(None, str(beside)) == str(beside)
+    assert sweep_group(str(beside), "ignored") == str(beside)
+    assert sweep_group("my-study", "ignored") == "my-study"
+    assert sweep_group(None, str(REPO_ROOT / "multirun" / "x")) == "multirun/x"
+    assert source_path(beside, None) == str(beside)
+    assert source_path(beside, REPO_ROOT.parent) == "$GWCNN_DATA/pytest-of-x/sweep"

@@ -296,7 +296,34 @@ def _remesh_all(meshes: list[tuple[np.ndarray, np.ndarray]], n_vertices: int):
         if res.returncode != 0:
             raise RuntimeError(f"template remeshing failed:\n{res.stderr[-2000:]}")
         with np.load(dst, allow_pickle=False) as z:
-            return [(z[f"v{k}"], z[f"f{k}"]) for k in range(len(meshes))]
+            return [canonical_mesh(z[f"v{k}"], z[f"f{k}"]) for k in range(len(meshes))]
+
+
+#: Decimals the remeshed templates are rounded to. Two installs of the same pymeshlab (one
+#: version, two venvs) return a template's vertices within ~1e-12 of each other; 1e-9 (0.1 % of
+#: the edge length at 500 vertices is ~1e-4) makes them equal bar a coordinate that straddles a
+#: rounding boundary, and is far below any geometric scale of the shapes.
+TEMPLATE_DECIMALS = 9
+
+
+def canonical_mesh(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh in one order whatever order pymeshlab returned it in: vertices rounded to
+    ``TEMPLATE_DECIMALS`` and sorted by (x, y, z), each face rotated to start at its smallest
+    index (orientation kept), faces sorted.
+
+    Two installs of the same pymeshlab return a remeshed template with its faces in different
+    orders (measured: 313 of 928 face rows moved for the biped); the surface sampler draws its
+    pool by face, so the order changed the sampled points and every smoke result downstream."""
+    v = np.round(np.asarray(verts, dtype=np.float64), TEMPLATE_DECIMALS) + 0.0  # no -0.0
+    f = np.asarray(faces, dtype=np.int64)
+    order = np.lexsort((v[:, 2], v[:, 1], v[:, 0]))
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    v, f = v[order], rank[f]
+    shift = np.argmin(f, axis=1)
+    f = np.stack([np.roll(row, -k) for row, k in zip(f, shift, strict=True)]) if len(f) else f
+    f = f[np.lexsort((f[:, 2], f[:, 1], f[:, 0]))]
+    return np.ascontiguousarray(v), np.ascontiguousarray(f)
 
 
 # (class name, n_vertices) -> (skeleton, rest vertices, faces, skinning weights). A process-wide

@@ -31,8 +31,9 @@ def sweep_group(group: str | None, directory: str) -> str:
     from gwcnn_repro.provenance import portable_path
 
     if group:
-        return portable_path(group) if Path(str(group)).is_absolute() else str(group)
-    return portable_path(Path(str(directory)).absolute())
+        return portable_path(group, beside=False) if Path(str(group)).is_absolute() \
+            else str(group)
+    return portable_path(Path(str(directory)).absolute(), beside=False)
 
 
 class TrackingCallback(Callback):

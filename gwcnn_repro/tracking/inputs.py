@@ -86,10 +86,11 @@ def shape_digest(keys: Sequence[str], class_names: Sequence[str]) -> str:
 
 def source_path(root: str | os.PathLike, data_dir: str | os.PathLike | None) -> str:
     """``root`` as ``$GWCNN_DATA/<rel>`` when it lies under ``data_dir`` (the data root the
-    run was given), else :func:`~gwcnn_repro.provenance.portable_path`."""
+    run was given), relative to the repository inside it, else absolute (a key of the input
+    set, so never ``../`` beside the checkout: :func:`~gwcnn_repro.provenance.portable_path`)."""
     from gwcnn_repro.provenance import portable_path
 
-    return portable_path(root, data_dir)
+    return portable_path(root, data_dir, beside=False)
 
 
 @dataclass(frozen=True)
