@@ -309,3 +309,32 @@ def test_paper_runs_lanes_run_every_job_of_the_plan_once(tmp_path):
     assert "3 finished" in page and "**0.0 job-hours**" in page
     assert (reports / "claims.md").exists() and (reports / "table1.md").exists()
     assert time.time() - t0 < 900
+
+
+def test_the_tables_say_which_cells_are_under_way_and_where(tmp_path):
+    """unfinished_runs on the hand-made store: every started (cell, seed) with no FINISHED run,
+    its status and stage from its own settings; the table says "in progress" for such a cell
+    (not "not run") and lists where its runs are."""
+    from mlflow import MlflowClient
+
+    from gwcnn_repro.report.progress import unfinished_runs
+    from gwcnn_repro.report.tables import render_markdown, table_rows
+
+    uri = _store(tmp_path)
+    c = MlflowClient(tracking_uri=uri)
+    exp = c.get_experiment_by_name("gwcnn").experiment_id
+    for cell, key in (("learned", "metric_learning.epochs"), ("fixed", "trainer.epochs")):
+        for r in c.search_runs([exp], f"tags.cell = '{cell}'"):
+            if r.info.status in ("RUNNING", "KILLED"):
+                c.log_param(r.info.run_id, key, "10" if cell == "learned" else "20")
+    got = unfinished_runs(uri, "p", now=NOW)
+    assert got == {"learned": ["seed 1 running: Siamese epoch 6 of 10"],
+                   "fixed": ["seed 0 stopped: classifier epoch 5 of 20"],
+                   "base": ["seed 0 stopped: preparing / cold maps"],
+                   "broken": ["seed 0 failed: preparing / cold maps"]}
+    pending = {"split16_learned": ["seed 0 running: Siamese epoch 3 of 100"]}
+    md = render_markdown(1, table_rows(1, {}), {}, pending)
+    assert "(`split16_learned`) | 96.6 | 0.96 | in progress | in progress | – | – | 0 |" in md
+    assert "(`split10_learned_paper`) | 90.3 | 0.87 | not run | not run |" in md
+    assert "- `split16_learned`: seed 0 running: Siamese epoch 3 of 100" in md
+    assert "## Not finished yet" not in render_markdown(1, table_rows(1, {}), {})

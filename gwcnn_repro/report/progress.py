@@ -223,6 +223,7 @@ class RunState:
     metrics: dict[str, float]
     siamese_epoch_s: dict[int, float] = field(default_factory=dict)  # epoch -> seconds
     classifier_epochs: int = 0
+    params: dict[str, str] = field(default_factory=dict)
 
 
 def _latest(runs: list[RunState]) -> RunState:
@@ -261,13 +262,40 @@ def read_run_states(uri: str, profile: str, experiment: str = "gwcnn", now: floa
             run_id=r.info.run_id, status=r.info.status, start_ms=r.info.start_time or 0,
             end_ms=r.info.end_time, heartbeat=_float(r.data.tags.get("heartbeat")),
             alive=r.info.status == "RUNNING" and run_alive(r, now),
-            metrics=dict(r.data.metrics)) for r in runs])
+            metrics=dict(r.data.metrics), params=dict(r.data.params)) for r in runs])
         # The epochs' times price the cost model's units, a finished run's too.
         best.siamese_epoch_s = {int(m.step): float(m.value) for m in
                                 client.get_metric_history(best.run_id, "time/siamese_epoch_s")}
         best.classifier_epochs = max((int(m.step) for m in client.get_metric_history(
             best.run_id, "time/classifier_epoch_s")), default=0)
         out[key] = best
+    return out
+
+
+def where_it_is(state: RunState) -> str:
+    """A started, unfinished run in a few words: its status (:func:`_status`) and stage, e.g.
+    ``running: Siamese epoch 57 of 100`` (the totals from the run's own settings)."""
+    p = state.params
+    sia_done = max(state.siamese_epoch_s, default=0)
+    if state.classifier_epochs:
+        stage = f"classifier epoch {state.classifier_epochs} of {p.get('trainer.epochs', '?')}"
+    elif sia_done:
+        stage = f"Siamese epoch {sia_done} of {p.get('metric_learning.epochs', '?')}"
+    else:
+        stage = "preparing / cold maps"
+    return f"{_status(state)}: {stage}"
+
+
+def unfinished_runs(uri: str, profile: str, experiment: str = "gwcnn", now: float | None = None
+                    ) -> dict[str, list[str]]:
+    """cell -> ``seed S[, fold F] <where_it_is>`` for each (seed, fold) of the profile with a
+    started run and none FINISHED: what the tables say beside a cell's finished runs."""
+    out: dict[str, list[str]] = {}
+    for (cell, seed, fold), st in sorted(read_run_states(uri, profile, experiment, now).items()):
+        if st.status == "FINISHED":
+            continue
+        where = f"seed {seed}" + (f", fold {fold}" if fold >= 0 else "")
+        out.setdefault(cell, []).append(f"{where} {where_it_is(st)}")
     return out
 
 

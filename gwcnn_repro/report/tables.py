@@ -24,6 +24,7 @@ import csv
 import io
 import math
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -295,11 +296,13 @@ def _row(pr: PaperRow, method: str, acc, mp, cr: CellRuns | None, measured: bool
     return r
 
 
-def _ours(r: dict) -> tuple[str, str, str, str, str]:
+def _ours(r: dict, pending: Mapping[str, list[str]] | None = None
+          ) -> tuple[str, str, str, str, str]:
     if not r["cell"]:  # a method the paper reports and we do not rerun
         return "", "", "", "", ""
     if not r["n_seeds"]:
-        return "not run", "not run", "–", "–", "0"
+        what = "in progress" if pending and pending.get(r["cell"]) else "not run"
+        return what, what, "–", "–", "0"
     one = r["n_seeds"] == 1  # no spread from one seed
     acc = f"{r['ours_accuracy_mean']:.1f} ± " + ("–" if one else f"{r['ours_accuracy_std']:.1f}")
     mp = f"{r['ours_map_mean']:.2f} ± " + ("–" if one else f"{r['ours_map_std']:.2f}")
@@ -311,7 +314,11 @@ def _ours(r: dict) -> tuple[str, str, str, str, str]:
     return acc, mp, da, dm, str(r["n_seeds"])
 
 
-def render_markdown(table: int, rows: list[dict], cells: dict[str, CellRuns]) -> str:
+def render_markdown(table: int, rows: list[dict], cells: dict[str, CellRuns],
+                    pending: Mapping[str, list[str]] | None = None) -> str:
+    """Table ``table`` in markdown. ``pending``: cell -> its runs started and not finished
+    (:func:`gwcnn_repro.report.progress.unfinished_runs`): such a cell with no finished run
+    reads "in progress", and a section lists where each of those runs is."""
     lines = [f"# {TITLES[table]}", ""]
     used = [cells[c] for c in dict.fromkeys(r["cell"] for r in rows if r["cell"]) if c in cells]
     profiles = sorted({c.profile for c in used})
@@ -328,12 +335,19 @@ def render_markdown(table: int, rows: list[dict], cells: dict[str, CellRuns]) ->
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        acc, mp, da, dm, n = _ours(r)
+        acc, mp, da, dm, n = _ours(r, pending)
         method = f"**{r['method']}** (`{r['cell']}`)" if r["cell"] else r["method"]
         lines.append(
             f"| {r['row']} | {method} | {_paper(r['paper_accuracy'], 'acc')} | "
             f"{_paper(r['paper_map'], 'map')} | {acc} | {mp} | {da} | {dm} | {n} |"
         )
+    started = [(c, pending[c]) for c in dict.fromkeys(r["cell"] for r in rows if r["cell"])
+               if pending and pending.get(c)]
+    if started:
+        lines += ["", "## Not finished yet", "",
+                  "Runs started and not finished (not in the figures above), as the store has "
+                  "them when this report was made:", ""]
+        lines += [f"- `{c}`: " + "; ".join(what) for c, what in started]
     lines += ["", "## Made by", ""]
     if not used:
         lines.append("- no finished run of this table's cells in the store")
@@ -608,6 +622,11 @@ def write_reports(uri: str, out: str | Path, experiment: str = "gwcnn",
     out.mkdir(parents=True, exist_ok=True)
     groups = collect_all(uri, experiment, profile)
     cells = groups.get(PAPER, {})
+    pending = None
+    if profile:  # the runs of one profile: say which of its cells are under way
+        from gwcnn_repro.report.progress import unfinished_runs
+
+        pending = unfinished_runs(uri, profile, experiment)
     written = []
     index = ["# GWCNN reproduction: tables from the MLflow store", "",
              f"- store: `{portable_uris(uri)}`, experiment `{experiment}`"
@@ -615,7 +634,7 @@ def write_reports(uri: str, out: str | Path, experiment: str = "gwcnn",
              "| table | cells run | seeds | profiles |", "|---|---|---|---|"]
     for t in sorted(TITLES):
         rows = table_rows(t, cells)
-        for name, text in ((f"table{t}.md", render_markdown(t, rows, cells)),
+        for name, text in ((f"table{t}.md", render_markdown(t, rows, cells, pending)),
                            (f"table{t}.csv", render_csv(rows))):
             (out / name).write_text(text)
             written.append(out / name)
