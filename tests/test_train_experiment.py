@@ -229,3 +229,22 @@ def test_a_learned_d0s_maps_stay_in_the_runs_checkpoint_folder(cache, tmp_path):
     # without hooks (a figure, a notebook) the shared cache is used, as before
     res2 = run_cell(smoke(cache, seed=1))
     assert res2.metrics["maps_cached"] == 0 and len(set(shared.rglob("*.npy")) - after) == n
+
+
+def test_a_test_split_with_one_shape_per_class_stops_before_training(tmp_path, monkeypatch):
+    """Its retrieval mAP has no query: the cell says so after preprocessing, before the hours
+    of the Siamese stage (a ModelNet40 subset with data.test_per_class=1 used to fail in its
+    evaluation, after training)."""
+    from gwcnn_repro.errors import DatasetError
+    from gwcnn_repro.train import experiment
+
+    def no_training(*a, **k):
+        raise AssertionError("fit_d0 ran")
+
+    monkeypatch.setattr(experiment, "fit_d0", no_training)
+    monkeypatch.setattr(experiment, "classify_histogram", no_training)
+    for kind in ("gwcnn", "histogram"):
+        cfg = smoke(tmp_path, data__synthetic=SyntheticConfig(3, 5, 4), model__kind=kind)
+        with pytest.raises(DatasetError, match="'test' split has at most one shape per class "
+                                               r"\(3 classes\), so its retrieval mAP"):
+            run_cell(cfg)

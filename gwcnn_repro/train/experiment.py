@@ -431,6 +431,19 @@ def _check_splits(records, splits, what: str, names: list[str] | None = None) ->
             )
 
 
+def check_retrieval(data: CellData, split: str) -> None:
+    """The evaluation split must have a class with two shapes, or its retrieval mAP has no
+    query: :func:`~gwcnn_repro.evaluation.retrieval_map` would fail at the end of the cell,
+    after hours of training, instead of before it. (A benchmark that stops before the
+    evaluation does not call this.)"""
+    counts = np.bincount(data.labels[data.mask(split)].astype(np.int64))
+    if counts.size and counts.max() < 2:
+        raise DatasetError(
+            f"data: the {split!r} split has at most one shape per class "
+            f"({int((counts > 0).sum())} classes), so its retrieval mAP has no query; keep at "
+            "least 2 shapes of some class (data.test_per_class)")
+
+
 # --- stage 2: D0 --------------------------------------------------------------------------------
 
 
@@ -623,12 +636,14 @@ def run_cell(cfg: CellConfig, hooks=None) -> CellResult:
 
     Raises:
         SettingError: a bad setting (names it).
-        DatasetError: the dataset is missing or a split is empty.
+        DatasetError: the dataset is missing, a split is empty, or the evaluation split has
+            no class with two shapes (:func:`check_retrieval`).
         Preempted: a signal stopped it at a safe point (its state is checkpointed).
     """
     t_start = time.perf_counter()
     out = Path(cfg.paths.output_dir) if cfg.paths.output_dir else None
     data = prepare_cell_data(cfg)
+    check_retrieval(data, cfg.eval_split)
     if cfg.model.kind == "histogram":
         ev, seconds = classify_histogram(data, cfg)
         res = CellResult(data=data, evaluation=ev, baseline_s=seconds)
