@@ -320,8 +320,8 @@ def canonical_mesh(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))
     v, f = v[order], rank[f]
-    shift = np.argmin(f, axis=1)
-    f = np.stack([np.roll(row, -k) for row, k in zip(f, shift, strict=True)]) if len(f) else f
+    shift = np.argmin(f, axis=1)[:, None]  # each row rolled left by it: a cyclic shift
+    f = np.take_along_axis(f, (np.arange(3) + shift) % 3, axis=1)
     f = f[np.lexsort((f[:, 2], f[:, 1], f[:, 0]))]
     return np.ascontiguousarray(v), np.ascontiguousarray(f)
 

@@ -276,14 +276,25 @@ def where_it_is(state: RunState) -> str:
     """A started, unfinished run in a few words: its status (:func:`_status`) and stage, e.g.
     ``running: Siamese epoch 57 of 100`` (the totals from the run's own settings)."""
     p = state.params
-    sia_done = max(state.siamese_epoch_s, default=0)
-    if state.classifier_epochs:
-        stage = f"classifier epoch {state.classifier_epochs} of {p.get('trainer.epochs', '?')}"
-    elif sia_done:
-        stage = f"Siamese epoch {sia_done} of {p.get('metric_learning.epochs', '?')}"
-    else:
-        stage = "preparing / cold maps"
+    total = {k: int(p[k]) if str(p.get(k, "")).isdigit() else None
+             for k in ("metric_learning.epochs", "trainer.epochs")}
+    stage = _stage(max(state.siamese_epoch_s, default=0), total["metric_learning.epochs"],
+                   state.classifier_epochs, total["trainer.epochs"])
     return f"{_status(state)}: {stage}"
+
+
+def _stage(sia_done: int, sia_total: int | None, clf_done: int, clf_total: int | None,
+           epoch_s: float = math.nan) -> str:
+    """What a started run does now, from its epochs done (totals None: unknown, "?");
+    ``epoch_s``: its Siamese seconds per epoch, when measured."""
+    if clf_done:
+        return f"classifier epoch {clf_done} of {'?' if clf_total is None else clf_total}"
+    if not sia_done:
+        return "preparing / cold maps"
+    if sia_total is not None and sia_done >= sia_total:
+        return "cold maps at the kept D0"
+    stage = f"Siamese epoch {sia_done} of {'?' if sia_total is None else sia_total}"
+    return stage if math.isnan(epoch_s) else f"{stage}, {epoch_s:.0f} s per epoch"
 
 
 def unfinished_runs(uri: str, profile: str, experiment: str = "gwcnn", now: float | None = None
@@ -458,18 +469,9 @@ def estimate(job: Job, shape: JobShape, state: RunState | None, paces: Paces,
     if maps_pending and clf_done == 0:
         left += (shape.n_train + shape.n_test) * paces.cold_map
     left += max(0, shape.classifier_epochs - clf_done) * shape.n_train * paces.classifier
-    if clf_done:
-        stage = f"classifier epoch {clf_done} of {shape.classifier_epochs}"
-    elif sia_done and shape.maps == "learned":
-        stage = f"Siamese epoch {sia_done} of {shape.siamese_epochs}"
-        if not math.isnan(own):
-            stage += f", {own * shape.n_train:.0f} s per epoch"
-        if sia_done >= shape.siamese_epochs:
-            stage = "cold maps at the kept D0"
-    elif state is not None:
-        stage = "preparing / cold maps"
-    else:
-        stage = "–"
+    stage = "–" if state is None else _stage(
+        sia_done if shape.maps == "learned" else 0, shape.siamese_epochs, clf_done,
+        shape.classifier_epochs, own * shape.n_train)
     return JobProgress(job, shape, status, state, stage, elapsed, left)
 
 
