@@ -169,12 +169,15 @@ def test_sigterm_checkpoints_marks_the_run_killed_and_exits_non_zero(tmp_path, c
     arts = {a.path for a in MlflowClient(uri).list_artifacts(first.info.run_id, "logs")}
     assert arts == {"logs/gwcnn-run.log"}  # the job log went up with the KILLED run
     # the stopped attempt left its CPU seconds and peak: the resumed run's cpu_s adds them
-    cpu0, peak0 = map(float, first.data.tags["usage.attempt0"].split())
-    assert cpu0 > 0 and peak0 > 100
+    cpu0, peak0, wall0 = map(float, first.data.tags["usage.attempt0"].split())
+    assert cpu0 > 0 and peak0 > 100 and wall0 > 0
     run = _resumed(tmp_path, cache, first, "siamese:2:step1", reference)
-    cpu1, _ = map(float, run.data.tags["usage.attempt1"].split())
+    cpu1, _, wall1 = map(float, run.data.tags["usage.attempt1"].split())
     assert run.data.metrics["cpu_s"] == pytest.approx(cpu0 + cpu1, abs=0.5)
     assert run.data.metrics["peak_rss_mb"] >= peak0 - 0.1
+    # wall_s: the two attempts' wall times, not end − start (which has the pause between them)
+    assert run.data.metrics["wall_s"] == pytest.approx(wall0 + wall1, abs=0.5)
+    assert run.data.metrics["wall_s"] < (run.info.end_time - run.info.start_time) / 1000
 
 
 def test_sigterm_while_the_initial_d0_is_scored_stops_at_once(tmp_path, cache, reference):

@@ -220,6 +220,36 @@ def test_compute_flags_a_resumed_run_that_counted_its_last_attempt_only():
         cl._compute_table(runs))
 
 
+def test_compute_counts_the_time_runs_ran_not_the_time_they_lay_stopped():
+    """wall_s (the attempts' wall times) where logged; else end − start, which for a resumed
+    run includes the time it lay stopped (counted and said), and for one attempt is its wall."""
+    runs = {"split10_distorted": [
+        cl.Run("split10_distorted", 0, -1, {"cpu_s": 3600.0, "wall_s": 1800.0}, {},
+               {"resume_count": "1", "usage.attempt0": "1000 900 900"}, 0, 7_200_000),
+        cl.Run("split10_distorted", 1, -1, {"cpu_s": 3600.0}, {},
+               {"resume_count": "1", "usage.attempt0": "3000 900"}, 0, 3_600_000),
+        cl.Run("split10_distorted", 2, -1, {"cpu_s": 3600.0}, {}, {}, 0, 3_600_000)]}
+    (t2,) = [c for c in cl.compute_used(runs) if c.label == "Table 2"]
+    assert t2.wall_h == pytest.approx(0.5 + 1 + 1) and t2.wall_with_stops == 1
+    assert "| Table 2 | 3 | 2.50 (1 with stopped time) | 3.00 | 3 / 3 |" in "\n".join(
+        cl._compute_table(runs))
+
+
+def test_attempt_tags_give_the_wall_time_only_when_every_attempt_kept_it():
+    from gwcnn_repro.tracking.usage import attempts_wall_s, earlier_attempts, parse_attempt
+
+    tags = {"usage.attempt0": "120.5 800.0 300", "usage.attempt1": "30.0 950.5 60.5"}
+    assert parse_attempt("usage.attempt0", tags["usage.attempt0"]) == (120.5, 800.0, 300.0)
+    assert parse_attempt("usage.attempt9", "1 2") == (1.0, 2.0, None)  # before wall_s
+    assert attempts_wall_s(tags, 2) == pytest.approx(360.5)
+    assert attempts_wall_s(tags, 1) == pytest.approx(300.0) and attempts_wall_s(tags, 0) == 0
+    assert attempts_wall_s(tags, 3) is None  # attempt 2 left no tag
+    assert attempts_wall_s({**tags, "usage.attempt1": "30 950"}, 2) is None
+    assert earlier_attempts(tags, 2) == (150.5, 950.5)  # three-field tags still sum the CPU
+    with pytest.raises(ValueError, match="usage.attempt1='1 2 3 4'"):
+        attempts_wall_s({"usage.attempt1": "1 2 3 4"}, 2)
+
+
 def test_gwcnn_report_writes_the_claims(store, tmp_path):
     from gwcnn_repro.cli.report import main
 

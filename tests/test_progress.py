@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import subprocess
 import sys
@@ -201,10 +202,13 @@ def test_progress_states_and_estimates_match_a_hand_computed_store(tmp_path):
     assert left["learned/seed0"] == 0
     # 4 epochs x 100 shapes x 1.2 s + 150 maps x 2 s + 20 epochs x 100 images x 0.01 s
     assert left["learned/seed1"] == pytest.approx(480 + 300 + 20)
-    assert left["learned/seed2"] == pytest.approx(10 * 100 * 1.6 + 300 + 20)
+    # not started: epoch 1 at the first-epoch pace (500 s / 100 shapes, both runs), 9 warm
+    assert p.paces.first_epoch == pytest.approx(5.0) and p.paces.n_first == 2
+    assert math.isnan(p.paces.validation)  # no cold-protocol run
+    assert left["learned/seed2"] == pytest.approx(100 * 5.0 + 9 * 100 * 1.6 + 300 + 20)
     assert left["fixed/seed0"] == pytest.approx(15 * 100 * 0.01)  # its maps were done
     assert left["base/seed0"] == pytest.approx(20) and left["broken/seed0"] == pytest.approx(20)
-    assert p.remaining_s() == pytest.approx(800 + 1920 + 15 + 20 + 20)
+    assert p.remaining_s() == pytest.approx(800 + 2260 + 15 + 20 + 20)
     assert by["learned/seed1"].elapsed_s == pytest.approx(3600)  # until now, not its end_time
     assert by["base/seed0"].elapsed_s == pytest.approx(1000)  # start to its last heartbeat
     assert by["fixed/seed0"].elapsed_s == pytest.approx(100)
@@ -214,8 +218,10 @@ def test_progress_states_and_estimates_match_a_hand_computed_store(tmp_path):
     assert by["learned/seed0"].stage == "test accuracy 90.0 %, mAP 0.800"
     text = render_progress(p)
     assert "1 finished" in text and "1 running" in text and "2 stopped" in text
-    assert f"**{2775 / 3600:.1f} job-hours**" in text
-    assert f"**{2775 / 7200:.1f} h of wall time** at 2 jobs" in text
+    assert f"**{3115 / 3600:.1f} job-hours**" in text
+    assert f"**{3115 / 7200:.1f} h of wall time** at 2 jobs" in text
+    assert "validation shape-epoch (protocol cold): not measured yet (priced as a cold map's)" \
+        in text
     assert "## Group 2: 0 of 1 finished" in text
 
 
@@ -338,3 +344,80 @@ def test_the_tables_say_which_cells_are_under_way_and_where(tmp_path):
     assert "(`split10_learned_paper`) | 90.3 | 0.87 | not run | not run |" in md
     assert "- `split16_learned`: seed 0 running: Siamese epoch 3 of 100" in md
     assert "## Not finished yet" not in render_markdown(1, table_rows(1, {}), {})
+
+
+COLD_PLAN = """profile: p
+parallel: 1
+groups:
+  1:
+    - {name: s, cells: [paper, cold], seeds: [0, 1]}
+"""
+COLD_SHAPES = {"paper": JobShape("learned", 10, 20, 100, 50),
+               "cold": JobShape("learned", 10, 20, 100, 50, n_val=20)}
+
+
+def test_cold_protocol_jobs_pay_their_validation_and_wall_time_is_the_time_attempts_ran(
+        tmp_path):
+    """The five-unit cost model and the attempts' wall time on a hand-made store:
+
+    - paper/0 FINISHED, resumed once: epoch 1 300 s, epochs 2..10 150 s (1.5 s a shape-epoch,
+      3.0 s a first-epoch shape), 150 maps in 300 s, classifier 1.0 s an epoch; its logged
+      wall_s 4000 s (end − start, 9000 s, includes the time it lay stopped);
+    - cold/0 RUNNING (heartbeat 10 s old), resumed once, attempts' tags 1000 s and 600.5 s;
+      epochs 2..6 250 s: its validation pace (250 − 100 x 1.5) / 20 = 5.0 s; epoch 1 600 s:
+      a first-epoch shape (600 − 20 x 5.0) / 100 = 5.0 s (the first-epoch pace: the median of
+      3.0 and 5.0);
+    - paper/1 KILLED after 1000 s, resumed once but its attempt left a two-field tag (no wall
+      time): its end − start, marked as including stopped time; no epoch done;
+    - cold/1 not started.
+    """
+    from mlflow import MlflowClient
+
+    plan_path = tmp_path / "plan.yaml"
+    plan_path.write_text(COLD_PLAN)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    c = MlflowClient(tracking_uri=uri)
+    exp = c.create_experiment("gwcnn")
+
+    def run(cell, seed, start_s, tags, history=(), metrics=()):
+        r = c.create_run(exp, start_time=int(start_s * 1000), tags={
+            "kind": "cell", "cell": cell, "seed": str(seed), "profile": "p", **tags})
+        for k, v in metrics:
+            c.log_metric(r.info.run_id, k, v)
+        for e, v in history:
+            c.log_metric(r.info.run_id, "time/siamese_epoch_s", v, step=e)
+        return r.info.run_id
+
+    rid = run("paper", 0, NOW - 10000, {"resume_count": "1"},
+              [(1, 300.0)] + [(e, 150.0) for e in range(2, 11)],
+              [("maps_s", 300.0), ("maps_cached", 0.0), ("classifier_epoch_s", 1.0),
+               ("test_accuracy", 0.9), ("test_map", 0.8), ("wall_s", 4000.0)])
+    c.set_terminated(rid, "FINISHED", end_time=int((NOW - 1000) * 1000))
+    run("cold", 0, NOW - 5000, {"resume_count": "1", "heartbeat": f"{NOW - 10:.0f}",
+                                "usage.attempt0": "900 500 1000",
+                                "usage.attempt1": "500 500 600.5"},
+        [(1, 600.0)] + [(e, 250.0) for e in range(2, 7)])
+    rid = run("paper", 1, NOW - 3000, {"resume_count": "1", "usage.attempt0": "10 10"})
+    c.set_terminated(rid, "KILLED", end_time=int((NOW - 2000) * 1000))
+
+    p = collect_progress(uri, load_plan(plan_path), shape_of=lambda j, _: COLD_SHAPES[j.cell],
+                         now=NOW)
+    by = {j.job.label: j for j in p.jobs}
+    assert p.paces.siamese == pytest.approx(1.5) and p.paces.n_siamese == 1  # paper runs only
+    assert p.paces.first_epoch == pytest.approx(4.0) and p.paces.n_first == 2
+    assert p.paces.validation == pytest.approx(5.0) and p.paces.n_validation == 1
+    maps_clf = 150 * 2.0 + 20 * 100 * 0.01
+    left = {k: j.remaining_s for k, j in by.items()}
+    assert left["cold/seed0"] == pytest.approx(4 * 250 + maps_clf)  # its own epochs
+    assert left["paper/seed1"] == pytest.approx(100 * 4.0 + 9 * 100 * 1.5 + maps_clf)
+    # epoch 1: 100 first-epoch shapes + 20 validation shapes; 9 x (100 x 1.5 + 20 x 5.0)
+    assert left["cold/seed1"] == pytest.approx(100 * 4.0 + 20 * 5.0 + 9 * 250 + maps_clf)
+    assert by["paper/seed0"].elapsed_s == pytest.approx(4000)  # not its 9000 s end − start
+    assert by["cold/seed0"].elapsed_s == pytest.approx(1600.5)  # its attempts' tags
+    assert by["paper/seed1"].elapsed_s == pytest.approx(1000)
+    assert [k for k, j in by.items() if j.wall_has_stops] == ["paper/seed1"]
+    text = render_progress(p)
+    assert "| `paper/seed1` | s | stopped | preparing / cold maps | 100 / 50 | 0.3 * |" in text
+    assert "| `cold/seed0` | s | running | Siamese epoch 6 of 10, 250 s per epoch | 100 / 50 | " \
+           "0.4 |" in text
+    assert "- validation shape-epoch (protocol cold): 5 s (median of 1 run)" in text

@@ -213,7 +213,12 @@ def _execute(client, run_id: str, conf: dict, cell_cfg, job: Job, claim, hooks) 
             "command": command if "GWCNN_DATA=" in command else data_env + command,
             "git_commit": run_commit(claim.tags), "profile": job.profile,
             "machine": machine_summary(cell_cfg.resources.device)})
-    from gwcnn_repro.tracking.usage import UsageMeter, earlier_attempts, usage_recorder
+    from gwcnn_repro.tracking.usage import (
+        UsageMeter,
+        attempts_wall_s,
+        earlier_attempts,
+        usage_recorder,
+    )
     from gwcnn_repro.train.experiment import run_cell
 
     t0 = time.perf_counter()
@@ -228,11 +233,16 @@ def _execute(client, run_id: str, conf: dict, cell_cfg, job: Job, claim, hooks) 
     inputs = _log_inputs(client, run_id, cell_cfg, res.data)  # first: the model links them
     log_cell_result(client, run_id, res, cell_cfg.paths.output_dir, logger=hooks.log_metrics,
                     inputs=inputs)
-    # cpu_s, peak_rss_mb: this attempt's, plus those its killed attempts left in their tags
+    # cpu_s, peak_rss_mb, wall_s: this attempt's, plus those its killed attempts left in their
+    # tags (wall_s only when every earlier attempt left its wall time)
     cpu0, peak0 = earlier_attempts(claim.tags, claim.resume_count)
+    wall0 = attempts_wall_s(claim.tags, claim.resume_count)
     now = usage.metrics()
-    hooks.log_metrics([("cpu_s", now["cpu_s"] + cpu0, 0),
-                       ("peak_rss_mb", max(now["peak_rss_mb"], peak0), 0)])
+    figures = [("cpu_s", now["cpu_s"] + cpu0, 0),
+               ("peak_rss_mb", max(now["peak_rss_mb"], peak0), 0)]
+    if wall0 is not None:
+        figures.append(("wall_s", now["wall_s"] + wall0, 0))
+    hooks.log_metrics(figures)
     log.info("%s seed %d: accuracy %.3f, mAP %.3f in %.1f s (run %s%s)", job.what, job.seed,
              res.metrics["test_accuracy"], res.metrics["test_map"], time.perf_counter() - t0,
              run_id, f", resumed from {claim.resumed_from}" if claim.resumed_from else "")

@@ -196,7 +196,16 @@ class Run:
 
     @property
     def wall_s(self) -> float:
+        """The seconds it ran: its logged ``wall_s`` (attempts summed), else end − start."""
+        if "wall_s" in self.metrics:
+            return self.metrics["wall_s"]
         return max(0, self.end_ms - self.start_ms) / 1000
+
+    @property
+    def wall_has_stops(self) -> bool:
+        """Its wall time is end − start of a resumed run: it includes the time it lay stopped
+        (runs made before ``wall_s`` was logged)."""
+        return "wall_s" not in self.metrics and int(self.tags.get("resume_count", "0") or 0) > 0
 
 
 def cell_data(cell: str, profile: str) -> tuple[str, str]:
@@ -370,8 +379,9 @@ PAPER_COMPUTE = {
 
 @dataclass
 class Compute:
-    """The compute of a table's runs: wall hours (end − start, summed), core-hours (measured
-    ``cpu_s`` where logged, else wall × ``resources.torch_threads``), the largest peak RSS."""
+    """The compute of a table's runs: wall hours (:attr:`Run.wall_s`, summed), core-hours
+    (measured ``cpu_s`` where logged, else wall × ``resources.torch_threads``), the largest peak
+    RSS."""
 
     label: str
     runs: int = 0
@@ -382,10 +392,13 @@ class Compute:
     paper: str = ""
     #: measured runs whose cpu_s is their last attempt's only (resumed, no usage tags)
     last_attempt_only: int = 0
+    #: runs whose wall time includes the time they lay stopped (:attr:`Run.wall_has_stops`)
+    wall_with_stops: int = 0
 
     def add(self, r: Run) -> None:
         self.runs += 1
         self.wall_h += r.wall_s / 3600
+        self.wall_with_stops += r.wall_has_stops
         if "cpu_s" in r.metrics:
             self.core_h += r.metrics["cpu_s"] / 3600
             self.measured += 1
@@ -505,8 +518,10 @@ def _claims_tables(results: list[tuple[Claim, list[LinkResult]]]) -> list[str]:
 
 def _compute_table(runs: dict[str, list[Run]]) -> list[str]:
     lines = ["## Compute used", "",
-             "Wall time: each run's end − start, summed (a resumed run's includes the time it "
-             "lay stopped). Core-hours: the CPU seconds a run logged (`cpu_s`: user + system "
+             "Wall time: the seconds each run ran (`wall_s`: its attempts' wall times "
+             "summed), else its end − start, which for a resumed run made before `wall_s` was "
+             "logged includes the time it lay stopped (the column says how many such runs). "
+             "Core-hours: the CPU seconds a run logged (`cpu_s`: user + system "
              "time of the job's process and its ended children, summed over a resumed run's "
              "attempts, each killed attempt short of at most its last minute; a resumed run "
              "without `usage.attempt<k>` tags, made before they existed, counts its last "
@@ -518,7 +533,8 @@ def _compute_table(runs: dict[str, list[Run]]) -> list[str]:
     for c in compute_used(runs):
         peak = "–" if c.peak_gib is None else f"{c.peak_gib:.2f}"
         partial = f", {c.last_attempt_only} last attempt only" if c.last_attempt_only else ""
-        lines.append(f"| {c.label} | {c.runs} | {c.wall_h:.2f} | {c.core_h:.2f} | "
+        stops = f" ({c.wall_with_stops} with stopped time)" if c.wall_with_stops else ""
+        lines.append(f"| {c.label} | {c.runs} | {c.wall_h:.2f}{stops} | {c.core_h:.2f} | "
                      f"{c.measured} / {c.runs}{partial} | {peak} | {c.paper or '–'} |")
     return lines + [""]
 

@@ -9,19 +9,31 @@ running (with its stage and epoch), stopped (KILLED, or RUNNING but dead by
 checkpoint), failed, or not started.
 
 What is left is an **estimate** in wall-clock seconds at the campaign's own pace, from a cost
-model with three units, each priced by what the store's runs of the plan's profile measured:
+model with five units, each priced by what the store's runs of the plan's profile measured:
 
-- a Siamese shape-epoch: a run's ``time/siamese_epoch_s`` over its training shapes (the median
-  of its last ``PACE_EPOCHS`` epochs; epoch 0, the initial D0's scoring, and epoch 1, the cold
-  first maps, left out); a job uses its own pace once it has ``PACE_EPOCHS`` epochs, else the
-  median over the plan's runs;
+- a Siamese shape-epoch (the training pairs' steps, warm): a paper-protocol run's
+  ``time/siamese_epoch_s`` over its training shapes (the median of its last ``PACE_EPOCHS``
+  epochs; epoch 0, the initial D0's scoring, and epoch 1, the cold first maps, left out);
+- a first-epoch shape (epoch 1 of the Siamese stage, whose maps start cold: 50 iterations, not
+  5): a run's epoch-1 seconds (a cold-protocol run's less its validation shapes at the pace
+  below, once that is measured) over its training shapes; priced as a cold map until one is
+  measured;
+- a validation shape-epoch (protocol ``cold`` only: each epoch also maps the shapes of its fixed
+  validation pairs cold and warm, ``n_val`` = 2 × ``metric_learning.val_pairs`` of them at most):
+  a cold-protocol run's warm epoch (median, as above) less its training shapes at the Siamese
+  shape-epoch pace, over its validation shapes; priced as a cold map until one is measured (a
+  validation shape is a cold map and a warm one);
 - a cold map (the final maps of every shape at the kept D0): ``maps_s`` over the maps a
   FINISHED run solved (``n_train + n_test − maps_cached``), or, where every run read its maps
   from the Γ cache, the runs' timed cold solve per shape (``gw_initial_s``); a fixed grid's
   maps are counted once per cell (its seeds share them through the Γ cache);
 - a classifier image-epoch: ``classifier_epoch_s`` over the run's training images.
 
-A unit no run has measured yet is priced "unknown" and the job's estimate says so. Not counted:
+A job's Siamese epoch costs n_train × the shape-epoch + n_val × the validation shape-epoch, and
+its epoch 1 n_train × the first-epoch shape + n_val × the validation shape-epoch; once a job has
+``PACE_EPOCHS`` warm epochs, its own median epoch prices its remaining epochs instead. A unit no
+run has measured yet (and with no stand-in above) is priced "unknown" and the job's estimate
+says so. Not counted:
 preprocessing (the shape cache is shared by the whole campaign; a new dataset's first job fills
 it), the initial D0's scoring, and the test maps' share of a learned cell's epochs. The
 campaign's remaining wall time is the jobs' remaining seconds over ``parallel`` (the lanes
@@ -224,6 +236,24 @@ class RunState:
     siamese_epoch_s: dict[int, float] = field(default_factory=dict)  # epoch -> seconds
     classifier_epochs: int = 0
     params: dict[str, str] = field(default_factory=dict)
+    #: the wall seconds its attempts ran so far (their ``usage.attempt<k>`` tags, or its
+    #: ``wall_s`` once FINISHED); None where an attempt left none (then end − start is used)
+    attempts_wall_s: float | None = None
+    resumed: bool = False  # resume_count > 0: more than one attempt
+
+
+def _attempts_wall(status: str, metrics: Mapping[str, float], tags: Mapping[str, str]
+                   ) -> float | None:
+    """:attr:`RunState.attempts_wall_s` of a run: a FINISHED run's ``wall_s`` metric; else its
+    attempts 0 .. ``resume_count`` from their tags (the last one's is at most a minute old)."""
+    from gwcnn_repro.tracking.usage import attempts_wall_s
+
+    if status == "FINISHED":
+        return metrics.get("wall_s")
+    try:
+        return attempts_wall_s(tags, int(tags.get("resume_count", "0") or 0) + 1)
+    except ValueError:  # a malformed tag: fall back to end − start
+        return None
 
 
 def _latest(runs: list[RunState]) -> RunState:
@@ -262,7 +292,9 @@ def read_run_states(uri: str, profile: str, experiment: str = "gwcnn", now: floa
             run_id=r.info.run_id, status=r.info.status, start_ms=r.info.start_time or 0,
             end_ms=r.info.end_time, heartbeat=_float(r.data.tags.get("heartbeat")),
             alive=r.info.status == "RUNNING" and run_alive(r, now),
-            metrics=dict(r.data.metrics), params=dict(r.data.params)) for r in runs])
+            metrics=dict(r.data.metrics), params=dict(r.data.params),
+            attempts_wall_s=_attempts_wall(r.info.status, r.data.metrics, r.data.tags),
+            resumed=int(r.data.tags.get("resume_count", "0") or 0) > 0) for r in runs])
         # The epochs' times price the cost model's units, a finished run's too.
         best.siamese_epoch_s = {int(m.step): float(m.value) for m in
                                 client.get_metric_history(best.run_id, "time/siamese_epoch_s")}
@@ -334,6 +366,9 @@ class JobShape:
     n_points: int = 0
     n_cells: int = 0  # the grid's M
     dense_d: bool = True  # data.dense_d: shape-cache entries with the dense D
+    #: shapes of the cold validation pairs each Siamese epoch maps (protocol cold; at most
+    #: 2 × metric_learning.val_pairs, fewer where pairs share a shape); 0 under "paper"
+    n_val: int = 0
 
 
 def job_shape(job: Job, profile: str) -> JobShape:
@@ -350,16 +385,20 @@ def job_shape(job: Job, profile: str) -> JobShape:
         maps = "none"
     else:
         maps = "learned" if cfg.grid.kind == "learned" else "fixed"
-    return JobShape(maps, cfg.metric_learning.epochs if maps == "learned" else 0,
+    ml = cfg.metric_learning
+    n_val = (min(n_train, 2 * ml.val_pairs)
+             if maps == "learned" and ml.protocol == "cold" else 0)
+    return JobShape(maps, ml.epochs if maps == "learned" else 0,
                     cfg.trainer.epochs, n_train, n_test, dataset=cfg.data.name,
                     n_shapes=len(records), n_points=cfg.data.n_points,
-                    n_cells=cfg.grid.size ** 2, dense_d=cfg.data.dense_d)
+                    n_cells=cfg.grid.size ** 2, dense_d=cfg.data.dense_d, n_val=n_val)
 
 
 @dataclass(frozen=True)
 class Paces:
     """Seconds per unit (NaN: not measured yet): a Siamese shape-epoch, a cold map, a classifier
-    image-epoch; and how many runs each is the median of."""
+    image-epoch, a first-epoch shape, a validation shape-epoch (the module docstring); and how
+    many runs each is the median of."""
 
     siamese: float
     cold_map: float
@@ -367,6 +406,20 @@ class Paces:
     n_siamese: int = 0
     n_cold: int = 0
     n_classifier: int = 0
+    first_epoch: float = math.nan
+    validation: float = math.nan
+    n_first: int = 0
+    n_validation: int = 0
+
+    @property
+    def first_epoch_or_map(self) -> float:
+        """The first-epoch shape's price: measured, else a cold map's."""
+        return self.cold_map if math.isnan(self.first_epoch) else self.first_epoch
+
+    @property
+    def validation_or_map(self) -> float:
+        """The validation shape-epoch's price: measured, else a cold map's."""
+        return self.cold_map if math.isnan(self.validation) else self.validation
 
 
 def _median(values: list[float]) -> float:
@@ -375,7 +428,8 @@ def _median(values: list[float]) -> float:
 
 def run_siamese_pace(state: RunState, n_train: int) -> float:
     """A run's seconds per Siamese shape-epoch: the median of its last PACE_EPOCHS warm epochs
-    (epoch >= 2) over its training shapes; NaN before it has PACE_EPOCHS of them."""
+    (epoch >= 2) over its training shapes (a cold-protocol run's epochs include its validation
+    maps); NaN before it has PACE_EPOCHS of them."""
     warm = [v for e, v in sorted(state.siamese_epoch_s.items()) if e >= 2]
     if len(warm) < PACE_EPOCHS or n_train <= 0:
         return math.nan
@@ -384,12 +438,22 @@ def run_siamese_pace(state: RunState, n_train: int) -> float:
 
 def measure_paces(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape]) -> Paces:
     """The plan's paces: medians over its runs (:class:`Paces`)."""
-    siamese, cold, timed, clf = [], [], [], []
+    siamese, cold, timed, clf, first = [], [], [], [], []
+    cold_protocol = []  # (warm epoch seconds, n_train, n_val) of the cold-protocol runs
+    cold_first = []  # (epoch-1 seconds, n_train, n_val) of the cold-protocol runs
     for job, st in states.items():
         sh = shapes[job]
         p = run_siamese_pace(st, sh.n_train)
         if not math.isnan(p):
-            siamese.append(p)
+            if sh.n_val:
+                cold_protocol.append((p * sh.n_train, sh.n_train, sh.n_val))
+            else:
+                siamese.append(p)
+        if 1 in st.siamese_epoch_s and sh.n_train > 0:
+            if sh.n_val:
+                cold_first.append((st.siamese_epoch_s[1], sh.n_train, sh.n_val))
+            else:
+                first.append(st.siamese_epoch_s[1] / sh.n_train)
         m = st.metrics
         if st.status == "FINISHED":
             solved = sh.n_train + sh.n_test - m.get("maps_cached", 0.0)
@@ -401,8 +465,15 @@ def measure_paces(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape]
             timed.append(m["gw_initial_s"])
     if not cold:  # every map came from the Γ cache: the runs' timed cold solves instead
         cold = timed
-    return Paces(_median(siamese), _median(cold), _median(clf), len(siamese), len(cold),
-                 len(clf))
+    pace = _median(siamese)
+    val = ([] if math.isnan(pace) else
+           [max(0.0, e - n_train * pace) / n_val for e, n_train, n_val in cold_protocol])
+    v = _median(val)
+    if not math.isnan(v):  # a cold-protocol run's epoch 1 less its validation maps
+        first += [max(0.0, e1 - n_val * v) / n_train for e1, n_train, n_val in cold_first]
+    return Paces(pace, _median(cold), _median(clf), len(siamese), len(cold), len(clf),
+                 first_epoch=_median(first), validation=_median(val), n_first=len(first),
+                 n_validation=len(val))
 
 
 @dataclass
@@ -416,6 +487,13 @@ class JobProgress:
     stage: str  # what it does now / did last
     elapsed_s: float  # wall time so far (a finished run's whole)
     remaining_s: float  # NaN: a unit it needs is not measured yet
+
+    @property
+    def wall_has_stops(self) -> bool:
+        """Its wall time so far is end − start of a resumed run (an attempt left no wall time):
+        it includes the time the run lay stopped."""
+        st = self.state
+        return st is not None and st.attempts_wall_s is None and st.resumed
 
     @property
     def done_fraction(self) -> float:
@@ -452,7 +530,12 @@ def estimate(job: Job, shape: JobShape, state: RunState | None, paces: Paces,
              fixed_maps_done: bool, now: float) -> JobProgress:
     """One job's progress and its remaining seconds under the cost model (module docstring)."""
     status = _status(state)
-    elapsed = 0.0 if state is None else max(0.0, _end_s(state, status, now) - state.start_ms / 1000)
+    if state is None:
+        elapsed = 0.0
+    elif state.attempts_wall_s is not None:  # the time it ran, not the time it lay stopped
+        elapsed = state.attempts_wall_s
+    else:
+        elapsed = max(0.0, _end_s(state, status, now) - state.start_ms / 1000)
     if status == "finished":
         m = state.metrics
         stage = (f"test accuracy {100 * m.get('test_accuracy', math.nan):.1f} %, "
@@ -461,10 +544,15 @@ def estimate(job: Job, shape: JobShape, state: RunState | None, paces: Paces,
     sia_done = max(state.siamese_epoch_s, default=0) if state else 0
     clf_done = state.classifier_epochs if state else 0
     own = run_siamese_pace(state, shape.n_train) if state else math.nan
-    sia_pace = own if not math.isnan(own) else paces.siamese
+    sia_pace = paces.siamese
     left = 0.0
     if shape.maps == "learned":
-        left += max(0, shape.siamese_epochs - sia_done) * shape.n_train * sia_pace
+        val = shape.n_val * paces.validation_or_map
+        epoch = own * shape.n_train if not math.isnan(own) else shape.n_train * sia_pace + val
+        warm_left = shape.siamese_epochs - max(sia_done, 1)
+        if sia_done == 0 and shape.siamese_epochs > 0:  # epoch 1: the first maps are cold
+            left += shape.n_train * paces.first_epoch_or_map + val
+        left += max(0, warm_left) * epoch
     maps_pending = shape.maps == "learned" or (shape.maps == "fixed" and not fixed_maps_done)
     if maps_pending and clf_done == 0:
         left += (shape.n_train + shape.n_test) * paces.cold_map
@@ -525,9 +613,9 @@ def _hours(s: float) -> str:
     return f"{s / 3600:.1f}"
 
 
-def _pace_line(name: str, value: float, n: int, unit: str) -> str:
+def _pace_line(name: str, value: float, n: int, unit: str, stand_in: str = "") -> str:
     if math.isnan(value):
-        return f"- {name}: not measured yet"
+        return f"- {name}: not measured yet" + (f" (priced as {stand_in})" if stand_in else "")
     return f"- {name}: {value:.3g} {unit} (median of {n} run{'s' * (n != 1)})"
 
 
@@ -551,11 +639,17 @@ def render_progress(p: Progress, provenance: str = "", resume: str = "",
         lines.append(provenance.rstrip("\n"))
     if resume:
         lines.append(f"- resume (skips what is FINISHED, resumes what stopped): `{resume}`")
-    lines += ["", "The estimate prices three units by what this store's runs measured (the "
+    lines += ["", "The estimate prices five units by what this store's runs measured (the "
               "module docstring of `gwcnn_repro/report/progress.py` says how); preprocessing "
-              "and the initial D0's scoring are not counted. Wall time so far includes the "
-              "time a run lay stopped between sessions.", "", "Paces:",
+              "and the initial D0's scoring are not counted. Wall time so far: the time a job's "
+              "attempts ran (their `usage.attempt<k>` tags); where an attempt left none (runs "
+              "begun before the tags kept it), the run's end − start, which for a resumed run "
+              "(marked *) includes the time it lay stopped between sessions.", "", "Paces:",
               _pace_line("Siamese shape-epoch", p.paces.siamese, p.paces.n_siamese, "s"),
+              _pace_line("first-epoch shape (its maps start cold)", p.paces.first_epoch,
+                         p.paces.n_first, "s", "a cold map's"),
+              _pace_line("validation shape-epoch (protocol cold)", p.paces.validation,
+                         p.paces.n_validation, "s", "a cold map's"),
               _pace_line("cold map", p.paces.cold_map, p.paces.n_cold, "s"),
               _pace_line("classifier image-epoch", p.paces.classifier, p.paces.n_classifier,
                          "s"), ""]
@@ -568,7 +662,8 @@ def render_progress(p: Progress, provenance: str = "", resume: str = "",
         for j in jobs:
             s = j.shape
             lines.append(f"| `{j.job.label}` | {j.job.sweep} | {j.status} | {j.stage} | "
-                         f"{s.n_train} / {s.n_test} | {_hours(j.elapsed_s)} | "
+                         f"{s.n_train} / {s.n_test} | {_hours(j.elapsed_s)}"
+                         f"{' *' if j.wall_has_stops else ''} | "
                          f"{_hours(j.remaining_s)} |")
         lines.append("")
     if cache_dir is not None:

@@ -215,7 +215,9 @@ def _cell_runs(client, cell: str, sh: str, runs: list, parent_commands: dict[str
         form = solver_form(par)
         if form not in cr.solver_forms:
             cr.solver_forms.append(form)
-        if run.info.end_time and run.info.start_time:
+        if "wall_s" in m:  # the attempts' wall time, without the time a run lay stopped
+            cr.wall_s.append(m["wall_s"])
+        elif run.info.end_time and run.info.start_time:
             cr.wall_s.append((run.info.end_time - run.info.start_time) / 1000)
         cr.last_end = max(cr.last_end, run.info.end_time or 0)
         commit = run_commit(t)

@@ -268,13 +268,20 @@ def _upload_log(client, run_id: str, suffix: str, error: str | None) -> None:
 
 class PeriodicTag(threading.Thread):
     """Sets a run's tag ``key`` to ``value()`` every ``every_s`` seconds until :meth:`stop`
-    (which, with ``final``, sets it once more); a store hiccup skips a beat."""
+    (which, with ``final``, sets it once more; with ``initial``, :meth:`start` sets it first,
+    before the thread runs); a store hiccup skips a beat."""
 
     def __init__(self, client, run_id: str, key: str, value: Callable[[], str],
-                 every_s: float = HEARTBEAT_S, final: bool = False):
+                 every_s: float = HEARTBEAT_S, final: bool = False, initial: bool = False):
         super().__init__(name=f"{key}-{run_id[:8]}", daemon=True)
         self.client, self.run_id, self.key, self.value = client, run_id, key, value
         self.every_s, self.final, self.done = every_s, final, threading.Event()
+        self.initial = initial
+
+    def start(self) -> None:
+        if self.initial:
+            self.beat()
+        super().start()
 
     def beat(self) -> None:
         try:

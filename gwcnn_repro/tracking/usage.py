@@ -2,6 +2,9 @@
 
     cpu_s        user + system CPU seconds of the job's process, and of its children that ended
                  and were waited for, during the cell: core-seconds, whatever the threads
+    wall_s       the wall seconds the cell ran, its attempts summed: not the time a killed
+                 run lay stopped before its resume (which the run's end − start includes);
+                 logged only when every earlier attempt left its wall time in its tag
     peak_rss_mb  the peak resident set of the process during the cell (Linux: its high-water
                  mark, reset when the cell starts through /proc/self/clear_refs, so a launcher
                  process that runs several cells reports each one's own), or the largest
@@ -9,11 +12,13 @@
                  reset: one that ended before the cell, however large, is not counted)
 
 Elsewhere than Linux the peak is the process's since it started (``ru_maxrss``). A resumed run
-logs the sum of its attempts' CPU seconds and the largest of their peaks: while a cell runs,
-:func:`usage_recorder` keeps its attempt's figures so far in the run's tag
-``usage.attempt<k>`` (``"<cpu_s> <peak_rss_mb>"``, every 60 s and when the attempt stops), so
-a SIGKILLed attempt loses at most a minute of CPU time to the count.
-``gwcnn-report --claims`` sums them per table.
+logs the sum of its attempts' CPU and wall seconds and the largest of their peaks: while a cell
+runs, :func:`usage_recorder` keeps its attempt's figures so far in the run's tag
+``usage.attempt<k>`` (``"<cpu_s> <peak_rss_mb> <wall_s>"``, when the attempt starts, every 60 s
+and when it stops), so a SIGKILLed attempt loses at most a minute to the count. Tags written
+before the wall time was kept have two fields (``"<cpu_s> <peak_rss_mb>"``): such an attempt's
+wall time is unknown (:func:`attempts_wall_s` says None). ``gwcnn-report --claims`` sums them
+per table, and ``--progress`` counts a running job's wall time from them.
 """
 
 from __future__ import annotations
@@ -21,11 +26,12 @@ from __future__ import annotations
 import re
 import resource
 import sys
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-#: The tag of attempt k's figures so far: "<cpu_s> <peak_rss_mb>".
+#: The tag of attempt k's figures so far: "<cpu_s> <peak_rss_mb> <wall_s>".
 ATTEMPT_TAG = "usage.attempt{}"
 _ATTEMPT_RE = re.compile(r"usage\.attempt(\d+)$")
 
@@ -60,17 +66,42 @@ class UsageMeter:
     cpu0: float
     #: the ended children's largest peak at the start (theirs, not the cell's)
     kids0: int = 0
+    #: time.monotonic() at the start
+    wall0: float = 0.0
 
     @classmethod
     def start(cls) -> UsageMeter:
         _reset_peak()
-        return cls(_cpu_s(), _kids_peak())
+        return cls(_cpu_s(), _kids_peak(), time.monotonic())
 
     def metrics(self) -> dict[str, float]:
         own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         kids = _kids_peak()
         peak = max(own, kids) if kids > self.kids0 else own  # a larger child ended since
-        return {"cpu_s": _cpu_s() - self.cpu0, "peak_rss_mb": peak * _UNIT / 2**20}
+        return {"cpu_s": _cpu_s() - self.cpu0, "peak_rss_mb": peak * _UNIT / 2**20,
+                "wall_s": time.monotonic() - self.wall0}
+
+
+def parse_attempt(key: str, value: str) -> tuple[float, float, float | None]:
+    """(cpu_s, peak_rss_mb, wall_s or None) of one ``usage.attempt<k>`` tag: three fields, or
+    the two of a tag written before the wall time was kept. Anything else raises ValueError
+    naming the tag."""
+    try:
+        fields = [float(x) for x in str(value).split()]
+    except ValueError:
+        fields = []
+    if len(fields) not in (2, 3):
+        raise ValueError(f"run tag {key}={value!r}: not '<cpu_s> <peak_rss_mb> [<wall_s>]'")
+    return fields[0], fields[1], fields[2] if len(fields) == 3 else None
+
+
+def _attempt_tags(tags: Mapping[str, str]) -> dict[int, tuple[float, float, float | None]]:
+    out = {}
+    for key, value in tags.items():
+        m = _ATTEMPT_RE.match(key)
+        if m:
+            out[int(m.group(1))] = parse_attempt(key, value)
+    return out
 
 
 def earlier_attempts(tags: Mapping[str, str], attempt: int) -> tuple[float, float]:
@@ -78,25 +109,34 @@ def earlier_attempts(tags: Mapping[str, str], attempt: int) -> tuple[float, floa
     from their ``usage.attempt<k>`` tags; (0, 0) for a first attempt. A malformed tag raises
     ValueError naming it."""
     cpu, peak = 0.0, 0.0
-    for key, value in tags.items():
-        m = _ATTEMPT_RE.match(key)
-        if m and int(m.group(1)) < attempt:
-            try:
-                c, p = (float(x) for x in str(value).split())
-            except ValueError:
-                raise ValueError(f"run tag {key}={value!r}: not '<cpu_s> <peak_rss_mb>'") from None
+    for k, (c, p, _) in _attempt_tags(tags).items():
+        if k < attempt:
             cpu, peak = cpu + c, max(peak, p)
     return cpu, peak
 
 
+def attempts_wall_s(tags: Mapping[str, str], attempts: int) -> float | None:
+    """The wall seconds of a run's attempts 0 .. ``attempts`` − 1 summed, from their
+    ``usage.attempt<k>`` tags; None when one of them left no wall time (no tag, or a two-field
+    tag from before it was kept): then only the run's end − start is known, which includes the
+    time a stopped run lay idle. 0 for ``attempts`` = 0."""
+    known = _attempt_tags(tags)
+    walls = [known[k][2] if k in known else None for k in range(attempts)]
+    if any(w is None for w in walls):
+        return None
+    return float(sum(walls))  # type: ignore[arg-type]
+
+
 def usage_recorder(client, run_id: str, attempt: int, meter: UsageMeter):
     """A thread that keeps attempt ``attempt``'s figures so far in the run's tag
-    ``usage.attempt<k>`` (``"<cpu_s> <peak_rss_mb>"``): every HEARTBEAT_S seconds, and once
-    more when it is stopped. Start it, and ``stop()`` it when the cell ends or is stopped."""
+    ``usage.attempt<k>`` (``"<cpu_s> <peak_rss_mb> <wall_s>"``): when it starts (so an attempt
+    killed within its first minute still has a tag), every HEARTBEAT_S seconds, and once more
+    when it is stopped. Start it, and ``stop()`` it when the cell ends or is stopped."""
     from gwcnn_repro.tracking.runs import PeriodicTag
 
     def value() -> str:
         m = meter.metrics()
-        return f"{m['cpu_s']:.1f} {m['peak_rss_mb']:.1f}"
+        return f"{m['cpu_s']:.1f} {m['peak_rss_mb']:.1f} {m['wall_s']:.1f}"
 
-    return PeriodicTag(client, run_id, ATTEMPT_TAG.format(attempt), value, final=True)
+    return PeriodicTag(client, run_id, ATTEMPT_TAG.format(attempt), value, final=True,
+                       initial=True)
