@@ -216,8 +216,9 @@ def test_compute_flags_a_resumed_run_that_counted_its_last_attempt_only():
     (t2,) = [c for c in cl.compute_used(runs) if c.label == "Table 2"]
     assert (t2.runs, t2.measured, t2.last_attempt_only) == (2, 2, 1)
     assert t2.core_h == pytest.approx(3.0)
-    assert "| Table 2 | 2 | 2.00 | 3.00 | 2 / 2, 1 last attempt only |" in "\n".join(
-        cl._compute_table(runs))
+    # both resumed without wall_s: their wall time includes the time they lay stopped
+    assert "| Table 2 | 2 | 2.00 (2 with stopped time) | 3.00 | 2 / 2, 1 last attempt only |" \
+        in "\n".join(cl._compute_table(runs))
 
 
 def test_compute_counts_the_time_runs_ran_not_the_time_they_lay_stopped():
