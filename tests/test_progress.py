@@ -421,3 +421,20 @@ def test_cold_protocol_jobs_pay_their_validation_and_wall_time_is_the_time_attem
     assert "| `cold/seed0` | s | running | Siamese epoch 6 of 10, 250 s per epoch | 100 / 50 | " \
            "0.4 |" in text
     assert "- validation shape-epoch (protocol cold): 5 s (median of 1 run)" in text
+
+
+def test_a_runs_pace_is_the_median_of_its_latest_epochs_not_of_a_busy_half_hour():
+    """PACE_EPOCHS warm epochs before a run has a pace of its own; then the median of its last
+    PACE_WINDOW: five slow epochs (the cores shared with a test suite) do not set it."""
+    from gwcnn_repro.report.progress import PACE_EPOCHS, PACE_WINDOW, RunState, run_siamese_pace
+
+    def state(epochs: dict[int, float]) -> RunState:
+        return RunState("r", "RUNNING", 0, None, None, True, {}, siamese_epoch_s=epochs)
+
+    assert (PACE_EPOCHS, PACE_WINDOW) == (5, 15)
+    early = {0: 1.0, 1: 900.0, **{e: 200.0 for e in range(2, 2 + PACE_EPOCHS - 1)}}
+    assert math.isnan(run_siamese_pace(state(early), 100))  # 4 warm epochs: none yet
+    epochs = {0: 1.0, 1: 900.0, **{e: 300.0 for e in range(2, 12)},  # the chain's early pace
+              **{e: 200.0 for e in range(12, 22)}, **{e: 600.0 for e in range(22, 27)}}
+    # the last 15 warm epochs: 10 at 200 s and 5 at 600 s (the last 5 alone would say 6.0)
+    assert run_siamese_pace(state(epochs), 100) == pytest.approx(2.0)

@@ -12,8 +12,9 @@ What is left is an **estimate** in wall-clock seconds at the campaign's own pace
 model with five units, each priced by what the store's runs of the plan's profile measured:
 
 - a Siamese shape-epoch (the training pairs' steps, warm): a paper-protocol run's
-  ``time/siamese_epoch_s`` over its training shapes (the median of its last ``PACE_EPOCHS``
-  epochs; epoch 0, the initial D0's scoring, and epoch 1, the cold first maps, left out);
+  ``time/siamese_epoch_s`` over its training shapes (the median of its last ``PACE_WINDOW``
+  epochs, once it has ``PACE_EPOCHS``; epoch 0, the initial D0's scoring, and epoch 1, the
+  cold first maps, left out);
 - a first-epoch shape (epoch 1 of the Siamese stage, whose maps start cold: 50 iterations, not
   5): a run's epoch-1 seconds (a cold-protocol run's less its validation shapes at the pace
   below, once that is measured) over its training shapes; priced as a cold map until one is
@@ -57,6 +58,10 @@ from gwcnn_repro.errors import SettingError
 PLAN_FILE = Path(__file__).resolve().parents[2] / "scripts" / "paper_plan.yaml"
 #: Siamese epochs a job's own pace is the median of (its latest, epochs >= 2).
 PACE_EPOCHS = 5
+#: ... and of at most its latest this many: wide enough that half an hour of other work on the
+#: cores (a test suite, a preprocessing job: measured 1.5x slower epochs) does not set the pace,
+#: recent enough to follow a warm chain that speeds up as it converges (300 -> 200 s an epoch)
+PACE_WINDOW = 15
 #: Statuses of a planned job, in the order the report sorts them.
 STATUSES = ("finished", "running", "stopped", "failed", "not started")
 
@@ -427,13 +432,13 @@ def _median(values: list[float]) -> float:
 
 
 def run_siamese_pace(state: RunState, n_train: int) -> float:
-    """A run's seconds per Siamese shape-epoch: the median of its last PACE_EPOCHS warm epochs
+    """A run's seconds per Siamese shape-epoch: the median of its last PACE_WINDOW warm epochs
     (epoch >= 2) over its training shapes (a cold-protocol run's epochs include its validation
     maps); NaN before it has PACE_EPOCHS of them."""
     warm = [v for e, v in sorted(state.siamese_epoch_s.items()) if e >= 2]
     if len(warm) < PACE_EPOCHS or n_train <= 0:
         return math.nan
-    return statistics.median(warm[-PACE_EPOCHS:]) / n_train
+    return statistics.median(warm[-PACE_WINDOW:]) / n_train
 
 
 def measure_paces(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape]) -> Paces:
