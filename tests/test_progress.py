@@ -219,7 +219,15 @@ def test_progress_states_and_estimates_match_a_hand_computed_store(tmp_path):
     text = render_progress(p)
     assert "1 finished" in text and "1 running" in text and "2 stopped" in text
     assert f"**{3115 / 3600:.1f} job-hours**" in text
-    assert f"**{3115 / 7200:.1f} h of wall time** at 2 jobs" in text
+    # the lanes' schedule: learned/1 (running, 800 s) holds a lane; the other takes learned/2
+    # (2260 s); fixed, base, broken follow on the first lane at 800, 815, 835 (15, 20, 20 s)
+    ends = {j.label: t for j, t in p.finish_times().items()}
+    assert ends == pytest.approx({"learned/seed1": 800, "learned/seed2": 2260,
+                                  "fixed/seed0": 815, "base/seed0": 835, "broken/seed0": 855})
+    assert p.campaign_s() == pytest.approx(2260)
+    assert f"**{2260 / 3600:.1f} h of campaign time** on 2 lanes" in text
+    assert f"## Group 2: 0 of 1 finished, {20 / 3600:.1f} job-hours left, done in " \
+           f"{855 / 3600:.1f} h of campaign time" in text
     assert "validation shape-epoch (protocol cold): not measured yet (priced as a cold map's)" \
         in text
     assert "## Group 2: 0 of 1 finished" in text
@@ -236,6 +244,7 @@ def test_an_unmeasured_unit_is_unknown_not_zero(tmp_path):
     assert all(j.status == "not started" for j in p.jobs)
     text = render_progress(p)
     assert "**unknown job-hours**" in text and "Siamese shape-epoch: not measured yet" in text
+    assert "**unknown h of campaign time**" in text  # not 0: every job's cost is unknown
 
 
 def test_the_disk_section_counts_the_datasets_not_started_against_the_free_space(

@@ -37,8 +37,9 @@ run has measured yet (and with no stand-in above) is priced "unknown" and the jo
 says so. Not counted:
 preprocessing (the shape cache is shared by the whole campaign; a new dataset's first job fills
 it), the initial D0's scoring, and the test maps' share of a learned cell's epochs. The
-campaign's remaining wall time is the jobs' remaining seconds over ``parallel`` (the lanes
-``paper_runs.sh`` runs): a lower bound when the last jobs cannot be split between the lanes.
+campaign's remaining time is the lanes' schedule (:meth:`Progress.finish_times`): the
+``parallel`` lanes of ``paper_runs.sh`` take the jobs in plan order, each the next one nobody
+runs, so the estimate simulates that queue.
 """
 
 from __future__ import annotations
@@ -586,6 +587,38 @@ class Progress:
             out.setdefault(j.job.group, []).append(j)
         return out
 
+    def finish_times(self) -> dict[Job, float]:
+        """Seconds of campaign time from now until each unfinished job ends, as
+        ``paper_runs.sh``'s lanes would run them (simulated): each running job holds a lane for
+        its remaining time; the others (stopped and failed ones are run again) start in plan
+        order, each on the lane that frees first. ``inf`` for a job of unknown cost, and for
+        every later job on its lane (none is, while the lane's time is unknown)."""
+        import heapq
+
+        out: dict[Job, float] = {}
+        free: list[float] = []
+        for j in self.jobs:
+            if j.status == "running":
+                out[j.job] = _known(j.remaining_s)
+                free.append(out[j.job])
+        free += [0.0] * max(0, self.plan.parallel - len(free))
+        heapq.heapify(free)
+        for j in self.jobs:
+            if j.status in ("finished", "running"):
+                continue
+            out[j.job] = heapq.heappop(free) + _known(j.remaining_s)
+            heapq.heappush(free, out[j.job])
+        return out
+
+    def campaign_s(self) -> float:
+        """Campaign time from now until the last job ends (:meth:`finish_times`); 0 when all
+        are finished, inf when a cost is unknown."""
+        return max(self.finish_times().values(), default=0.0)
+
+
+def _known(seconds: float) -> float:
+    return math.inf if math.isnan(seconds) else seconds
+
 
 def collect_progress(uri: str, plan: Plan, experiment: str = "gwcnn",
                      shape_of: Callable[[Job, str], JobShape] = job_shape,
@@ -613,7 +646,7 @@ def collect_progress(uri: str, plan: Plan, experiment: str = "gwcnn",
 # --- the report ---------------------------------------------------------------------------------
 
 def _hours(s: float) -> str:
-    if math.isnan(s):
+    if math.isnan(s) or math.isinf(s):
         return "unknown"
     return f"{s / 3600:.1f}"
 
@@ -629,6 +662,8 @@ def render_progress(p: Progress, provenance: str = "", resume: str = "",
     """The markdown page: the totals, a row per planned job by group, the paces used."""
     counts = {s: sum(j.status == s for j in p.jobs) for s in STATUSES}
     left = p.remaining_s()
+    ends = p.finish_times()
+    lanes = p.plan.parallel
     stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(p.now))
     lines = [
         f"# Progress of the {p.plan.profile}-profile campaign (issue 18)",
@@ -636,9 +671,10 @@ def render_progress(p: Progress, provenance: str = "", resume: str = "",
         f"- plan: `{_rel(p.plan.path)}`, {len(p.jobs)} jobs in {len(p.plan.groups)} groups, "
         f"{p.plan.parallel} at a time",
         f"- as of {stamp}: " + ", ".join(f"{counts[s]} {s}" for s in STATUSES if counts[s]),
-        f"- left, estimated: **{_hours(left)} job-hours**, "
-        f"**{_hours(left / p.plan.parallel)} h of wall time** at {p.plan.parallel} jobs at a "
-        "time (a lower bound: the last jobs of the plan may not split evenly)",
+        f"- left, estimated: **{_hours(left)} job-hours**, **{_hours(p.campaign_s())} h of "
+        f"campaign time** on {lanes} lane{'s' * (lanes != 1)} (the plan's order as the lanes "
+        "run it, simulated: `ends in` below; campaign time is time the lanes run, which they "
+        "do only while a session lasts)",
     ]
     if provenance:
         lines.append(provenance.rstrip("\n"))
@@ -661,15 +697,19 @@ def render_progress(p: Progress, provenance: str = "", resume: str = "",
     for g, jobs in p.by_group().items():
         gl = p.remaining_s(jobs)
         done = sum(j.status == "finished" for j in jobs)
-        lines += [f"## Group {g}: {done} of {len(jobs)} finished, {_hours(gl)} job-hours left",
-                  "", "| job | sweep | status | where it is | train / test shapes | "
-                  "wall so far, h | left, h |", "|---|---|---|---|---|---|---|"]
+        group_end = max((ends[j.job] for j in jobs if j.job in ends), default=0.0)
+        when = f", done in {_hours(group_end)} h of campaign time" if group_end else ""
+        lines += [f"## Group {g}: {done} of {len(jobs)} finished, {_hours(gl)} job-hours "
+                  f"left{when}", "",
+                  "| job | sweep | status | where it is | train / test shapes | "
+                  "wall so far, h | left, h | ends in, h |", "|---|---|---|---|---|---|---|---|"]
         for j in jobs:
             s = j.shape
+            end = _hours(ends[j.job]) if j.job in ends else "–"
             lines.append(f"| `{j.job.label}` | {j.job.sweep} | {j.status} | {j.stage} | "
                          f"{s.n_train} / {s.n_test} | {_hours(j.elapsed_s)}"
                          f"{' *' if j.wall_has_stops else ''} | "
-                         f"{_hours(j.remaining_s)} |")
+                         f"{_hours(j.remaining_s)} | {end} |")
         lines.append("")
     if cache_dir is not None:
         lines += disk_lines(p, cache_dir)
