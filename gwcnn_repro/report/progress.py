@@ -774,7 +774,9 @@ def _rel(path: Path) -> str:
 
 
 def plot_progress(p: Progress, out: str | Path) -> Path:
-    """A bar per job: its wall time so far and, hatched, what is left (estimated)."""
+    """Two panels, a row per job: left, its wall time so far and, hatched, what is left
+    (estimated); right, the lanes' schedule from now (:meth:`Progress.finish_times`): when each
+    unfinished job should run, in campaign hours, with a line where each group ends."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -783,7 +785,10 @@ def plot_progress(p: Progress, out: str | Path) -> Path:
     colours = {"finished": "#2a9d8f", "running": "#e9c46a", "stopped": "#f4a261",
                "failed": "#e76f51", "not started": "#bbbbbb"}
     jobs = p.jobs
-    fig, ax = plt.subplots(figsize=(9, 0.28 * len(jobs) + 1.4))
+    ends = p.finish_times()
+    fig, (ax, sx) = plt.subplots(1, 2, figsize=(13, 0.28 * len(jobs) + 1.6), sharey=True,
+                                 gridspec_kw={"width_ratios": [1, 1.3]})
+    group_end: dict[int, float] = {}
     for i, j in enumerate(jobs):
         done_h = j.elapsed_s / 3600
         left_h = 0.0 if math.isnan(j.remaining_s) else j.remaining_s / 3600
@@ -792,13 +797,30 @@ def plot_progress(p: Progress, out: str | Path) -> Path:
                 hatch="///")
         if math.isnan(j.remaining_s):
             ax.text(done_h, i, "  ?", va="center", fontsize=7)
+        end = ends.get(j.job)
+        if end is None:
+            continue
+        if math.isinf(end):
+            sx.text(0, i, " ? (a cost not measured yet)", va="center", fontsize=7)
+            continue
+        span = 0.0 if math.isnan(j.remaining_s) else j.remaining_s
+        sx.barh(i, span / 3600, left=(end - span) / 3600, color=colours[j.status])
+        group_end[j.job.group] = max(group_end.get(j.job.group, 0.0), end)
+    for g, end in sorted(group_end.items()):
+        sx.axvline(end / 3600, color="#555555", lw=0.8, ls="--")
+        sx.text(end / 3600, -0.8, f" group {g}", fontsize=7, rotation=90, va="bottom",
+                ha="right", color="#555555")
     ax.set_yticks(range(len(jobs)), [f"{j.job.group}: {j.job.label}" for j in jobs],
                   fontsize=7)
     ax.invert_yaxis()
     ax.set_xlabel("hours of wall time (solid: so far; hatched: left, estimated)")
+    sx.set_xlabel(f"campaign hours from now ({p.plan.parallel} lanes, plan order; dashed: "
+                  "a group ends)")
     handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in colours.values()]
-    ax.legend(handles, list(colours), fontsize=7, loc="upper right")
+    ax.legend(handles, list(colours), fontsize=7, loc="lower right")
     ax.set_title(f"{p.plan.profile}-profile campaign: {_hours(p.remaining_s())} job-hours left",
+                 fontsize=9)
+    sx.set_title(f"the lanes' schedule: {_hours(p.campaign_s())} h of campaign time left",
                  fontsize=9)
     fig.tight_layout()
     out = Path(out)
