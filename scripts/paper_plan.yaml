@@ -3,8 +3,10 @@
 #   - scripts/paper_runs.sh runs these sweeps, group by group, sweep by sweep;
 #   - gwcnn-report --progress FILE reads them to say what is done, running and left, and how long
 #     the rest should take at the pace the store's runs have measured.
-# Each (cell, seed, fold) runs once: a rerun skips the FINISHED ones and resumes the stopped ones
-# from their checkpoints, so the sweeps may be regrouped between sessions without losing work.
+# A sweep marked `optional: true` runs in its place like any other; the campaign is complete
+# without it. Each (cell, seed, fold) runs once: a rerun skips the FINISHED ones and resumes the
+# stopped ones from their checkpoints, so the sweeps may be regrouped between sessions without
+# losing work.
 profile: paper
 # Jobs at a time: scripts/paper_runs.sh starts this many lanes, each going through the whole
 # plan in order with one job at a time; a job another lane is running is skipped (its claim),
@@ -24,7 +26,10 @@ groups:
        folds: [1, 2, 3, 4]}
   3:  # Table 3 on SHREC'11 (GC+CF+WKS geodesic is split10_learned, in group 1)
     - {name: g3_t3, cells: [split10_euclidean, split10_gc_cf, split10_gc], seeds: [0]}
-  4:  # Table 4, ModelNet40: the full official split, as many folds as fit (fold 0 first), + no-map
+  4:  # Table 4, ModelNet40: the full official split, as many folds as fit (fold 0 first), + no-map;
+      # folds 1-4 are optional (issue 18: "as many folds as fit, at least one"; ~26 h a fold on
+      # 2 cores): the lanes run them last, and the progress page gives the campaign's time
+      # without them too
     - {name: g4_mn40, cells: [modelnet40_baseline, modelnet40], seeds: [0], folds: [0]}
     - {name: g4_mn40_folds, cells: [modelnet40_baseline, modelnet40], seeds: [0],
-       folds: [1, 2, 3, 4]}
+       folds: [1, 2, 3, 4], optional: true}

@@ -51,6 +51,10 @@ def test_the_campaign_runs_every_cell_once_at_the_issues_seeds_and_folds():
     for cell in ("modelnet10", "modelnet10_baseline", "modelnet40", "modelnet40_baseline"):
         order = [j.fold for j in jobs if j.cell == cell]
         assert order[0] == 0
+    # only ModelNet40's folds 1-4 are optional ("as many folds as fit, at least one"), last
+    assert {(j.cell, j.fold) for j in jobs if j.optional} == {
+        (c, f) for c in ("modelnet40", "modelnet40_baseline") for f in (1, 2, 3, 4)}
+    assert all(j.optional for j in jobs[-8:])
 
 
 def test_sweep_lines_are_what_paper_runs_reads():
@@ -83,6 +87,7 @@ groups:
     (GOOD.replace("cells: [x]", "cells: x"), "cells must be a non-empty list"),
     (GOOD + "    - {name: a, cells: [y], seeds: [0]}\n", "sweep name 'a' used twice"),
     (GOOD + "extra: 1\n", "unknown key"),
+    (GOOD.replace("seeds: [0]", "seeds: [0], optional: 1"), "optional must be true or false"),
     ("groups: [\n", "not YAML"),
 ])
 def test_a_bad_plan_names_its_file_and_the_problem(tmp_path, text, message):
@@ -231,6 +236,20 @@ def test_progress_states_and_estimates_match_a_hand_computed_store(tmp_path):
     assert "validation shape-epoch (protocol cold): not measured yet (priced as a cold map's)" \
         in text
     assert "## Group 2: 0 of 1 finished" in text
+    assert "without the optional" not in text  # the plan has no optional sweep
+    # the sweep "learn" optional: the same schedule, but the required jobs end with broken/0
+    plan_path.write_text(PLAN.replace("seeds: [0, 1, 2]}", "seeds: [0, 1, 2], optional: true}"))
+    (tmp_path / "again").mkdir()
+    q = collect_progress(_store(tmp_path / "again"), load_plan(plan_path), shape_of=_shape_of,
+                         now=NOW)
+    assert [j.job.label for j in q.jobs if j.job.optional] == [
+        "learned/seed0", "learned/seed1", "learned/seed2"]
+    assert q.campaign_s() == pytest.approx(2260)
+    assert q.campaign_s(required_only=True) == pytest.approx(855)
+    text = render_progress(q)
+    assert f"- without the optional sweep (`learn`; run if time allows): " \
+           f"**{855 / 3600:.1f} h of campaign time**" in text
+    assert "| `learned/seed2` | learn (optional) | not started |" in text
 
 
 def test_an_unmeasured_unit_is_unknown_not_zero(tmp_path):

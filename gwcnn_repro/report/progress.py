@@ -82,6 +82,7 @@ class Job:
     cell: str
     seed: int
     fold: int | None = None
+    optional: bool = False  # its sweep is optional: run if time allows, not needed to finish
 
     @property
     def key(self) -> tuple[str, int, int]:
@@ -108,6 +109,8 @@ class Sweep:
     cells: tuple[str, ...]
     seeds: tuple[int, ...]
     folds: tuple[int, ...] | None = None
+    #: run if time allows (the lanes run it in its place): the campaign is complete without it
+    optional: bool = False
 
     def overrides(self) -> list[str]:
         """The sweep's Hydra overrides (the profile and sweep dir are the caller's)."""
@@ -118,7 +121,7 @@ class Sweep:
 
     def jobs(self) -> list[Job]:
         folds: tuple[int | None, ...] = self.folds if self.folds is not None else (None,)
-        return [Job(self.group, self.name, c, s, f)
+        return [Job(self.group, self.name, c, s, f, self.optional)
                 for c, s, f in itertools.product(self.cells, self.seeds, folds)]
 
 
@@ -198,10 +201,13 @@ def load_plan(path: str | Path = PLAN_FILE) -> Plan:
             where = f"{path}: group {g}, sweep {i + 1}"
             if not isinstance(s, dict):
                 raise PlanError(f"{where}: want a mapping (name, cells, seeds[, folds])")
-            bad = sorted(set(s) - {"name", "cells", "seeds", "folds"})
+            bad = sorted(set(s) - {"name", "cells", "seeds", "folds", "optional"})
             if bad or not {"name", "cells", "seeds"} <= set(s):
                 raise PlanError(f"{where}: keys must be name, cells, seeds and optionally "
-                                f"folds, got {', '.join(map(str, s))}")
+                                f"folds and optional, got {', '.join(map(str, s))}")
+            optional = s.get("optional", False)
+            if not isinstance(optional, bool):
+                raise PlanError(f"{where}: optional must be true or false, got {optional!r}")
             name = s["name"]
             if not isinstance(name, str) or not name.replace("_", "").isalnum():
                 raise PlanError(f"{where}: name must be a word (a sweep folder), got {name!r}")
@@ -215,7 +221,7 @@ def load_plan(path: str | Path = PLAN_FILE) -> Plan:
                                 f"names, got {cells!r}")
             folds = _ints(s["folds"], f"{where} ({name}): folds") if "folds" in s else None
             out.append(Sweep(name, g, tuple(cells), _ints(s["seeds"], f"{where} ({name}): "
-                                                                      "seeds"), folds))
+                                                                      "seeds"), folds, optional))
         groups[g] = tuple(out)
     return Plan(path, raw["profile"], parallel, groups)
 
@@ -610,10 +616,12 @@ class Progress:
             heapq.heappush(free, out[j.job])
         return out
 
-    def campaign_s(self) -> float:
-        """Campaign time from now until the last job ends (:meth:`finish_times`); 0 when all
-        are finished, inf when a cost is unknown."""
-        return max(self.finish_times().values(), default=0.0)
+    def campaign_s(self, required_only: bool = False) -> float:
+        """Campaign time from now until the last job ends (:meth:`finish_times`), or with
+        ``required_only`` the last job of a sweep that is not optional; 0 when all are
+        finished, inf when a cost is unknown."""
+        return max((t for j, t in self.finish_times().items()
+                    if not (required_only and j.optional)), default=0.0)
 
 
 def _known(seconds: float) -> float:
@@ -676,6 +684,11 @@ def render_progress(p: Progress, provenance: str = "", resume: str = "",
         "run it, simulated: `ends in` below; campaign time is time the lanes run, which they "
         "do only while a session lasts)",
     ]
+    optional = [s.name for s in p.plan.sweeps() if s.optional]
+    if optional:
+        lines.append(f"- without the optional sweep{'s' * (len(optional) > 1)} ("
+                     + ", ".join(f"`{n}`" for n in optional) + f"; run if time allows): "
+                     f"**{_hours(p.campaign_s(required_only=True))} h of campaign time**")
     if provenance:
         lines.append(provenance.rstrip("\n"))
     if resume:
@@ -706,7 +719,8 @@ def render_progress(p: Progress, provenance: str = "", resume: str = "",
         for j in jobs:
             s = j.shape
             end = _hours(ends[j.job]) if j.job in ends else "–"
-            lines.append(f"| `{j.job.label}` | {j.job.sweep} | {j.status} | {j.stage} | "
+            sweep = f"{j.job.sweep} (optional)" if j.job.optional else j.job.sweep
+            lines.append(f"| `{j.job.label}` | {sweep} | {j.status} | {j.stage} | "
                          f"{s.n_train} / {s.n_test} | {_hours(j.elapsed_s)}"
                          f"{' *' if j.wall_has_stops else ''} | "
                          f"{_hours(j.remaining_s)} | {end} |")
