@@ -32,6 +32,8 @@ def test_solver_form_names_the_products():
     assert solver_form({}) == "exact GW products (dense D and D0)"
     assert "D factored (rank auto, tolerance 0.005)" in solver_form({"solver.d_rank": "auto"})
     assert "fixed D0 factored (rank 32)" in solver_form({"solver.d0_rank": "32"})
+    assert solver_form({"model.kind": "histogram", "solver.d_rank": "auto"}) == (
+        "no GW map (the solver settings are not used)")
 
 
 def test_compare_groups_runs_by_the_logged_setting(tmp_path):

@@ -104,7 +104,10 @@ def is_tuned(params: dict) -> bool:
 
 def solver_form(params: dict) -> str:
     """How a run's GW products took D and D0, from its logged ``solver.*`` params (a key left
-    out of the config is at its default: dense)."""
+    out of the config is at its default: dense); a run without a GW map (``model.kind`` not
+    gwcnn: the no-map baselines) has none."""
+    if params.get("model.kind", "gwcnn") != "gwcnn":
+        return "no GW map (the solver settings are not used)"
     d = params.get("solver.d_rank", "None")
     d0 = params.get("solver.d0_rank", "None")
     tol = params.get("solver.d_rank_tol", "0.005")
@@ -362,7 +365,8 @@ def _made_by(used: list[CellRuns]) -> list[str]:
     lines = []
     for c in used:
         folds = f", folds {c.folds}" if c.folds else ""
-        lines.append(f"- `{c.cell}`: profile `{c.profile}`, seeds {c.seeds}{folds}, settings hash "
+        seeds = sorted(set(c.seeds))  # one per run: a seed repeats over the folds
+        lines.append(f"- `{c.cell}`: profile `{c.profile}`, seeds {seeds}{folds}, settings hash "
                      f"`{c.settings_hash}`, commit {', '.join(f'`{g}`' for g in c.git_commits)}")
         if c.solver_forms:
             lines.append(f"  - solver: {'; '.join(c.solver_forms)}")
