@@ -221,6 +221,20 @@ def test_compute_flags_a_resumed_run_that_counted_its_last_attempt_only():
         in "\n".join(cl._compute_table(runs))
 
 
+@pytest.mark.parametrize("profile", ["paper", "smoke"])
+def test_each_cell_s_claim_data_is_what_its_config_reads(profile):
+    """cell_data names the data.name / data.dataset the composed cell config logs: a run of a
+    table's cell whose data differ is not that cell's (the ModelNet baselines read modelnet10
+    and modelnet40: their runs were once left out of the compute table)."""
+    from gwcnn_repro.cli.prepare import cell_config
+    from gwcnn_repro.report.paper import ROWS
+
+    for cell in sorted({r.cell for r in ROWS}):
+        _, cfg = cell_config([f"cell={cell}", f"profile={profile}"], jobs=1, threads=1,
+                             progress=False)
+        assert cl.cell_data(cell, profile) == (cfg.data.name, cfg.data.dataset), cell
+
+
 def test_compute_counts_the_time_runs_ran_not_the_time_they_lay_stopped():
     """wall_s (the attempts' wall times) where logged; else end − start, which for a resumed
     run includes the time it lay stopped (counted and said), and for one attempt is its wall."""

@@ -210,7 +210,8 @@ class Run:
 
 def cell_data(cell: str, profile: str) -> tuple[str, str]:
     """(data.name, data.dataset) a cell's claim runs must have."""
-    name = cell if cell.startswith("modelnet") else "shrec"
+    # a ModelNet cell's data.name is its dataset's: modelnet10_baseline reads modelnet10
+    name = cell.split("_")[0] if cell.startswith("modelnet") else "shrec"
     if profile == "smoke":
         return name, "synthetic"
     return name, "modelnet" if name.startswith("modelnet") else "shrec"
