@@ -466,3 +466,32 @@ def test_a_runs_pace_is_the_median_of_its_latest_epochs_not_of_a_busy_half_hour(
               **{e: 200.0 for e in range(12, 22)}, **{e: 600.0 for e in range(22, 27)}}
     # the last 15 warm epochs: 10 at 200 s and 5 at 600 s (the last 5 alone would say 6.0)
     assert run_siamese_pace(state(epochs), 100) == pytest.approx(2.0)
+
+
+def test_a_no_map_job_is_priced_by_the_finished_baselines_not_as_a_cnn(tmp_path):
+    """A FINISHED baseline (100 + 50 shapes in 30 s: 0.2 s a shape) prices the other no-map
+    jobs by their shapes; before one finished they were priced as 20 CNN epochs."""
+    from mlflow import MlflowClient
+
+    plan_path = tmp_path / "plan.yaml"
+    plan_path.write_text("profile: p\nparallel: 1\ngroups:\n  1:\n"
+                         "    - {name: s, cells: [base, big], seeds: [0]}\n")
+    shapes = {"base": JobShape("none", 0, 20, 100, 50), "big": JobShape("none", 0, 20, 900, 100)}
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    c = MlflowClient(tracking_uri=uri)
+    exp = c.create_experiment("gwcnn")
+    p0 = collect_progress(uri, load_plan(plan_path), shape_of=lambda j, _: shapes[j.cell],
+                          now=NOW)
+    assert math.isnan(p0.paces.no_map) and math.isnan(p0.remaining_s())  # nothing measured
+    r = c.create_run(exp, start_time=int((NOW - 100) * 1000), tags={
+        "kind": "cell", "cell": "base", "seed": "0", "profile": "p"})
+    for k, v in (("total_s", 30.0), ("classifier_epoch_s", 0.5), ("test_accuracy", 0.7),
+                 ("test_map", 0.3)):
+        c.log_metric(r.info.run_id, k, v)
+    c.set_terminated(r.info.run_id, "FINISHED", end_time=int((NOW - 70) * 1000))
+    p = collect_progress(uri, load_plan(plan_path), shape_of=lambda j, _: shapes[j.cell],
+                         now=NOW)
+    assert p.paces.no_map == pytest.approx(0.2) and p.paces.n_no_map == 1
+    big = next(j for j in p.jobs if j.job.cell == "big")
+    assert big.remaining_s == pytest.approx(1000 * 0.2)  # not 20 x 900 x 0.005 = 90 s
+    assert "- no-map shape (a baseline job): 0.2 s (median of 1 run)" in render_progress(p)

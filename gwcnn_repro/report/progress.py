@@ -9,7 +9,7 @@ running (with its stage and epoch), stopped (KILLED, or RUNNING but dead by
 checkpoint), failed, or not started.
 
 What is left is an **estimate** in wall-clock seconds at the campaign's own pace, from a cost
-model with five units, each priced by what the store's runs of the plan's profile measured:
+model with six units, each priced by what the store's runs of the plan's profile measured:
 
 - a Siamese shape-epoch (the training pairs' steps, warm): a paper-protocol run's
   ``time/siamese_epoch_s`` over its training shapes (the median of its last ``PACE_WINDOW``
@@ -28,7 +28,10 @@ model with five units, each priced by what the store's runs of the plan's profil
   FINISHED run solved (``n_train + n_test − maps_cached``), or, where every run read its maps
   from the Γ cache, the runs' timed cold solve per shape (``gw_initial_s``); a fixed grid's
   maps are counted once per cell (its seeds share them through the Γ cache);
-- a classifier image-epoch: ``classifier_epoch_s`` over the run's training images.
+- a classifier image-epoch: ``classifier_epoch_s`` over the run's training images;
+- a no-map shape (the histogram baselines, which train no CNN): a FINISHED no-map run's
+  ``total_s`` over its shapes (train and test); until one is measured, such a job is priced as
+  its classifier epochs.
 
 A job's Siamese epoch costs n_train × the shape-epoch + n_val × the validation shape-epoch, and
 its epoch 1 n_train × the first-epoch shape + n_val × the validation shape-epoch; once a job has
@@ -422,6 +425,8 @@ class Paces:
     validation: float = math.nan
     n_first: int = 0
     n_validation: int = 0
+    no_map: float = math.nan
+    n_no_map: int = 0
 
     @property
     def first_epoch_or_map(self) -> float:
@@ -450,7 +455,7 @@ def run_siamese_pace(state: RunState, n_train: int) -> float:
 
 def measure_paces(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape]) -> Paces:
     """The plan's paces: medians over its runs (:class:`Paces`)."""
-    siamese, cold, timed, clf, first = [], [], [], [], []
+    siamese, cold, timed, clf, first, no_map = [], [], [], [], [], []
     cold_protocol = []  # (warm epoch seconds, n_train, n_val) of the cold-protocol runs
     cold_first = []  # (epoch-1 seconds, n_train, n_val) of the cold-protocol runs
     for job, st in states.items():
@@ -473,6 +478,8 @@ def measure_paces(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape]
                 cold.append(m["maps_s"] / solved)
             if m.get("classifier_epoch_s", 0.0) > 0 and sh.n_train > 0:
                 clf.append(m["classifier_epoch_s"] / sh.n_train)
+            if sh.maps == "none" and m.get("total_s", 0.0) > 0 and sh.n_train + sh.n_test:
+                no_map.append(m["total_s"] / (sh.n_train + sh.n_test))
         if m.get("gw_initial_s", 0.0) > 0:
             timed.append(m["gw_initial_s"])
     if not cold:  # every map came from the Γ cache: the runs' timed cold solves instead
@@ -485,7 +492,7 @@ def measure_paces(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape]
         first += [max(0.0, e1 - n_val * v) / n_train for e1, n_train, n_val in cold_first]
     return Paces(pace, _median(cold), _median(clf), len(siamese), len(cold), len(clf),
                  first_epoch=_median(first), validation=_median(val), n_first=len(first),
-                 n_validation=len(val))
+                 n_validation=len(val), no_map=_median(no_map), n_no_map=len(no_map))
 
 
 @dataclass
@@ -568,7 +575,10 @@ def estimate(job: Job, shape: JobShape, state: RunState | None, paces: Paces,
     maps_pending = shape.maps == "learned" or (shape.maps == "fixed" and not fixed_maps_done)
     if maps_pending and clf_done == 0:
         left += (shape.n_train + shape.n_test) * paces.cold_map
-    left += max(0, shape.classifier_epochs - clf_done) * shape.n_train * paces.classifier
+    if shape.maps == "none" and not math.isnan(paces.no_map):
+        left += (shape.n_train + shape.n_test) * paces.no_map  # a rerun starts it over
+    else:
+        left += max(0, shape.classifier_epochs - clf_done) * shape.n_train * paces.classifier
     stage = "–" if state is None else _stage(
         sia_done if shape.maps == "learned" else 0, shape.siamese_epochs, clf_done,
         shape.classifier_epochs, own * shape.n_train)
@@ -693,7 +703,7 @@ def render_progress(p: Progress, provenance: str = "", resume: str = "",
         lines.append(provenance.rstrip("\n"))
     if resume:
         lines.append(f"- resume (skips what is FINISHED, resumes what stopped): `{resume}`")
-    lines += ["", "The estimate prices five units by what this store's runs measured (the "
+    lines += ["", "The estimate prices six units by what this store's runs measured (the "
               "module docstring of `gwcnn_repro/report/progress.py` says how); preprocessing "
               "and the initial D0's scoring are not counted. Wall time so far: the time a job's "
               "attempts ran (their `usage.attempt<k>` tags); where an attempt left none (runs "
@@ -706,7 +716,9 @@ def render_progress(p: Progress, provenance: str = "", resume: str = "",
                          p.paces.n_validation, "s", "a cold map's"),
               _pace_line("cold map", p.paces.cold_map, p.paces.n_cold, "s"),
               _pace_line("classifier image-epoch", p.paces.classifier, p.paces.n_classifier,
-                         "s"), ""]
+                         "s"),
+              _pace_line("no-map shape (a baseline job)", p.paces.no_map, p.paces.n_no_map, "s",
+                         "its classifier epochs"), ""]
     for g, jobs in p.by_group().items():
         gl = p.remaining_s(jobs)
         done = sum(j.status == "finished" for j in jobs)
