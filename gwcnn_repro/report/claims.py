@@ -39,7 +39,7 @@ from gwcnn_repro.provenance import portable_uris
 from gwcnn_repro.report.compare import paired_difference
 from gwcnn_repro.report.paper import ROWS, TITLES
 from gwcnn_repro.tracking.context import run_commit
-from gwcnn_repro.tracking.usage import ATTEMPT_TAG
+from gwcnn_repro.tracking.usage import ATTEMPT_TAG, run_wall_s
 
 REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE = "reproduced", "not reproduced", "inconclusive"
 #: Shared (seed, fold) keys needed to pair two cells' runs (a t-interval needs 2 differences).
@@ -196,10 +196,8 @@ class Run:
 
     @property
     def wall_s(self) -> float:
-        """The seconds it ran: its logged ``wall_s`` (attempts summed), else end − start."""
-        if "wall_s" in self.metrics:
-            return self.metrics["wall_s"]
-        return max(0, self.end_ms - self.start_ms) / 1000
+        """The seconds it ran (:func:`~gwcnn_repro.tracking.usage.run_wall_s`)."""
+        return run_wall_s(self.metrics, self.start_ms, self.end_ms) or 0.0
 
     @property
     def wall_has_stops(self) -> bool:

@@ -563,11 +563,10 @@ def estimate(job: Job, shape: JobShape, state: RunState | None, paces: Paces,
     sia_done = max(state.siamese_epoch_s, default=0) if state else 0
     clf_done = state.classifier_epochs if state else 0
     own = run_siamese_pace(state, shape.n_train) if state else math.nan
-    sia_pace = paces.siamese
     left = 0.0
     if shape.maps == "learned":
         val = shape.n_val * paces.validation_or_map
-        epoch = own * shape.n_train if not math.isnan(own) else shape.n_train * sia_pace + val
+        epoch = own * shape.n_train if not math.isnan(own) else shape.n_train * paces.siamese + val
         warm_left = shape.siamese_epochs - max(sia_done, 1)
         if sia_done == 0 and shape.siamese_epochs > 0:  # epoch 1: the first maps are cold
             left += shape.n_train * paces.first_epoch_or_map + val

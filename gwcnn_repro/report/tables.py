@@ -192,6 +192,7 @@ def _cell_runs(client, cell: str, sh: str, runs: list, parent_commands: dict[str
                ) -> CellRuns:
     """The CellRuns of one cell's replicates (``parent_commands``: a cache of parents' tags)."""
     from gwcnn_repro.tracking.context import run_commit
+    from gwcnn_repro.tracking.usage import run_wall_s
 
     cr = CellRuns(cell, sh, runs[0].data.tags.get("profile", "?"),
                   data_root=runs[0].data.params.get("data.root", "None"))
@@ -218,10 +219,9 @@ def _cell_runs(client, cell: str, sh: str, runs: list, parent_commands: dict[str
         form = solver_form(par)
         if form not in cr.solver_forms:
             cr.solver_forms.append(form)
-        if "wall_s" in m:  # the attempts' wall time, without the time a run lay stopped
-            cr.wall_s.append(m["wall_s"])
-        elif run.info.end_time and run.info.start_time:
-            cr.wall_s.append((run.info.end_time - run.info.start_time) / 1000)
+        wall = run_wall_s(m, run.info.start_time, run.info.end_time)
+        if wall is not None:
+            cr.wall_s.append(wall)
         cr.last_end = max(cr.last_end, run.info.end_time or 0)
         commit = run_commit(t)
         if commit != "?" and commit not in cr.git_commits:

@@ -127,6 +127,18 @@ def attempts_wall_s(tags: Mapping[str, str], attempts: int) -> float | None:
     return float(sum(walls))  # type: ignore[arg-type]
 
 
+def run_wall_s(metrics: Mapping[str, float], start_ms: int | None, end_ms: int | None
+               ) -> float | None:
+    """A FINISHED run's wall seconds: its logged ``wall_s`` (the attempts' wall times), else
+    end − start (for a resumed run made before ``wall_s`` was logged, that includes the time
+    it lay stopped); None without both times."""
+    if "wall_s" in metrics:
+        return metrics["wall_s"]
+    if start_ms is None or end_ms is None:
+        return None
+    return max(0, end_ms - start_ms) / 1000
+
+
 def usage_recorder(client, run_id: str, attempt: int, meter: UsageMeter):
     """A thread that keeps attempt ``attempt``'s figures so far in the run's tag
     ``usage.attempt<k>`` (``"<cpu_s> <peak_rss_mb> <wall_s>"``): when it starts (so an attempt
