@@ -282,8 +282,33 @@ def test_gwcnn_report_writes_the_claims(store, tmp_path):
     assert "| Table 2 | 12 | 12.00 | 24.00 | 12 / 12 | 3.00 |" in text
     assert "Claim 6's runs: device cpu, 1000 points per shape" in text
     assert "Profile `smoke`" not in text
+    assert "![every link: ours, its interval, the paper's, the claimed side](claims.png)" in text
+    png = out.with_suffix(".png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
     with pytest.raises(SystemExit):
         main(["--tracking-uri", store])  # neither --out nor --claims
+
+
+def test_the_claims_figure_draws_each_link_in_its_panel_s_units(results):
+    """The forest plot's rows: a difference link as is; a time as ours ÷ the paper's, with the
+    threshold at ABOUT_FACTOR; a link without runs has no dot, no bar."""
+    from gwcnn_repro.report import claims_figure as cf
+
+    _, res = results
+    learned = cf.row_values(res["1"][0])  # paired: 2 points, (-0.48, 4.48); paper 90.3 - 88.7
+    assert (learned["ours"], learned["threshold"]) == pytest.approx((2.0, 0.0))
+    assert (learned["lo"], learned["hi"]) == pytest.approx(_t_interval([1, 2, 3]))
+    assert learned["paper"] == pytest.approx(90.3 - 88.66, abs=0.01)
+    initial = cf.row_values(res["6"][0])  # 1.5, 1.6, 1.7 s against 1 s: 1.6x, bar 1 + t
+    lo, hi = _t_interval([0.5, 0.6, 0.7])
+    assert (initial["ours"], initial["lo"], initial["hi"]) == pytest.approx((1.6, 1 + lo, 1 + hi))
+    assert (initial["paper"], initial["threshold"]) == (1.0, pytest.approx(cl.ABOUT_FACTOR))
+    mn10 = cf.row_values(res["5"][0])  # claimed above -0.05
+    assert mn10["threshold"] == pytest.approx(-cl.COMPETITIVE_MAP)
+    mn40 = cf.row_values(res["5"][1])  # not run
+    assert all(math.isnan(mn40[k]) for k in ("ours", "lo", "hi"))
+    with pytest.raises(ValueError, match="no links"):
+        cf.plot_claims([], "unused.png")
 
 
 def test_the_usage_meter_gives_cpu_seconds_and_the_peak_since_its_start():

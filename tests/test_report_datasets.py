@@ -119,6 +119,18 @@ def test_a_folder_run_is_in_its_datasets_table_and_never_beside_the_paper(store,
     assert dataset_file("synthetic-shrec_c3_n6_t4") == "dataset_synthetic-shrec_c3_n6_t4.md"
 
 
+def test_the_index_links_the_reports_written_beside_the_tables(store, tmp_path):
+    out = tmp_path / "reports"
+    write_reports(store["uri"], out, see_also={"the claims": tmp_path / "reports" / "claims.md",
+                                               "the progress": tmp_path / "prog" / "p.md",
+                                               "not written": None})
+    readme = (out / "README.md").read_text()
+    assert readme.endswith("See also:\n\n- [the claims](claims.md)\n"
+                           "- [the progress](../prog/p.md)\n")
+    write_reports(store["uri"], out)
+    assert "See also" not in (out / "README.md").read_text()
+
+
 def test_the_claims_read_only_the_papers_data(store):
     runs = cl.select_runs(cl.read_runs(store["uri"]), "fast")
     assert [r.metrics["test_accuracy"] for r in runs["split10_distorted"]] == [0.90, 0.92, 0.94]

@@ -38,8 +38,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None,
                    help="output folder of the tables (with --compare: the markdown file)")
     p.add_argument("--claims", default=None, metavar="FILE",
-                   help="write the claims report here (the runs of --profile, default: of the "
-                        "profile of the cell run that ended last)")
+                   help="write the claims report here and its figure beside it (.png); the "
+                        "runs of --profile, default: of the profile of the cell run that "
+                        "ended last")
     p.add_argument("--compare", default=None, metavar="KEY",
                    help="compare the runs of --cell by this setting (e.g. solver.d_rank)")
     p.add_argument("--cell", default=None, help="the cell of --compare")
@@ -87,8 +88,10 @@ def main(argv: list[str] | None = None) -> int:
         print(out)
         return 0
     if args.out:
+        see_also = {"the paper's claims, tested: verdicts, intervals, compute used": args.claims,
+                    "the campaign's progress and what is left": args.progress}
         for path in write_reports(args.tracking_uri, args.out, args.experiment, args.profile,
-                                  provenance=prov):
+                                  provenance=prov, see_also=see_also):
             print(path)
     if args.claims:
         from gwcnn_repro.report.claims import write_claims

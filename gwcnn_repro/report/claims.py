@@ -493,12 +493,18 @@ def _link_row(number: str, r: LinkResult) -> str:
             f"{_runs_col(r)} | {r.verdict} |")
 
 
-def _claims_tables(results: list[tuple[Claim, list[LinkResult]]]) -> list[str]:
+def _claims_tables(results: list[tuple[Claim, list[LinkResult]]], figure: str | None = None
+                   ) -> list[str]:
     lines = ["## Claims", "", "| # | claim | verdict | its links |", "|---|---|---|---|"]
     for claim, rs in results:
         links = ", ".join(r.verdict for r in rs)
         lines.append(f"| {claim.number} | {claim.text} | **{combine(r.verdict for r in rs)}** "
                      f"| {links} |")
+    if figure:
+        lines += ["", f"![every link: ours, its interval, the paper's, the claimed side]"
+                  f"({figure})", "", "Each row is a link of the table below: the dot is our "
+                  "difference (coloured by its verdict), the bar its 95 % interval, the hollow "
+                  "diamond the paper's, the shaded band the side the claim puts it on."]
     lines += ["", "## Links", "",
               "| # | link (a − b) | measure | paper | ours | Δ ours | 95 % interval | claimed "
               "| interval by | runs | verdict |", "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -558,9 +564,16 @@ def _made_by(runs: dict[str, list[Run]]) -> list[str]:
     return lines + [""]
 
 
+def claim_results(claims: Iterable[Claim], runs: dict[str, list[Run]], profile: str | None
+                  ) -> list[tuple[Claim, list[LinkResult]]]:
+    """Each claim with its links evaluated on ``runs`` (:func:`evaluate_link`)."""
+    return [(c, [evaluate_link(lk, runs, profile) for lk in c.links]) for c in claims]
+
+
 def render_claims(claims: Iterable[Claim], runs: dict[str, list[Run]], profile: str | None,
-                  provenance: str = "", store: str = "") -> str:
-    """The claims report (Markdown) of ``runs`` (those of one profile, :func:`select_runs`)."""
+                  provenance: str = "", store: str = "", figure: str | None = None) -> str:
+    """The claims report (Markdown) of ``runs`` (those of one profile, :func:`select_runs`);
+    ``figure``: the file name of its forest plot, shown under the claims' table."""
     lines = ["# The paper's claims, tested on our runs", ""]
     if profile == "smoke":
         lines += ["> Profile `smoke`: synthetic shapes, tiny settings. These verdicts show that "
@@ -569,8 +582,8 @@ def render_claims(claims: Iterable[Claim], runs: dict[str, list[Run]], profile: 
     lines += [f"- runs: the FINISHED cell runs of profile `{profile}` only ({n} runs of "
               f"{len(runs)} cells), each on its cell's data; store {store}",
               provenance.rstrip(), "", *_rules()]
-    results = [(c, [evaluate_link(lk, runs, profile) for lk in c.links]) for c in claims]
-    lines += _claims_tables(results) + _compute_table(runs) + _made_by(runs)
+    results = claim_results(claims, runs, profile)
+    lines += _claims_tables(results, figure) + _compute_table(runs) + _made_by(runs)
     return "\n".join(line for line in lines if line is not None) + "\n"
 
 
@@ -585,6 +598,12 @@ def write_claims(uri: str, out, experiment: str = "gwcnn", profile: str | None =
     runs = select_runs(all_runs, profile) if profile else {}
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(render_claims(paper_claims(), runs, profile, provenance,
-                                 f"`{portable_uris(uri)}`, experiment `{experiment}`"))
+    from gwcnn_repro.report.claims_figure import plot_claims
+
+    claims = paper_claims()
+    n = sum(len(rs) for rs in runs.values())
+    fig = plot_claims(claim_results(claims, runs, profile), out.with_suffix(".png"),
+                      f"The paper's claims on our runs: profile {profile}, {n} runs")
+    out.write_text(render_claims(claims, runs, profile, provenance,
+                                 f"`{portable_uris(uri)}`, experiment `{experiment}`", fig.name))
     return out

@@ -23,6 +23,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -616,13 +617,16 @@ def summarise_parent(client, parent) -> None:
 
 
 def write_reports(uri: str, out: str | Path, experiment: str = "gwcnn",
-                  profile: str | None = None, provenance: str = "") -> list[Path]:
+                  profile: str | None = None, provenance: str = "",
+                  see_also: Mapping[str, str | Path | None] | None = None) -> list[Path]:
     """``table1.md`` … ``table4.md`` and their ``.csv`` (the runs on the paper's data), a
     ``dataset_<name>.md`` per other dataset (:func:`render_dataset`), and an index
     ``README.md`` under ``out``.
 
     Args:
         provenance: markdown lines (command, commit, machine) of the report itself.
+        see_also: link text -> path (None: left out) of the reports written beside the
+            tables (the claims, the progress page), linked from the index.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -663,6 +667,10 @@ def write_reports(uri: str, out: str | Path, experiment: str = "gwcnn",
         profiles = sorted({c.profile for c in dcells.values()})
         index.append(f"| [{data}]({name}) | {len(dcells)} | {', '.join(map(str, seeds))} | "
                      f"{', '.join(profiles)} |")
+    links = [(text, Path(os.path.relpath(Path(path).resolve(), out.resolve())).as_posix())
+             for text, path in (see_also or {}).items() if path]
+    if links:
+        index += ["", "See also:", ""] + [f"- [{text}]({rel})" for text, rel in links]
     (out / "README.md").write_text("\n".join(line for line in index if line is not None) + "\n")
     written.append(out / "README.md")
     return written
