@@ -121,6 +121,13 @@ SHAPES = {"learned": JobShape("learned", 10, 20, 100, 50),
 NOW = 2_000_000_000.0  # the clock of the page
 
 
+TRAIN_LOSS = "train/siamese_loss_warm"
+#: learned/0 (protocol paper): epoch 0 has no training loss; the smallest is 1.5, first at 4
+PAPER_TRAIN = [math.nan, 3.0, 2.0, 2.5, 1.5, 1.5, 1.8, 1.6, 1.7, 1.9, 2.0]
+#: learned/1 (protocol cold, running, epoch 6): the smallest cold loss 4.9, first at epoch 2
+COLD_VAL = [5.0, 5.5, 4.9, 6.0, 4.9, 5.1, 5.2]
+
+
 def _shape_of(job: Job, profile: str) -> JobShape:
     assert profile == "p"
     return SHAPES[job.cell]
@@ -166,16 +173,23 @@ def _store(tmp_path: Path) -> str:
     sia = [("time/siamese_epoch_s", 0, 50.0), ("time/siamese_epoch_s", 1, 500.0)]
     run("learned", 0, "KILLED", NOW - 9000, NOW - 8000)
     run("learned", 0, "FINISHED", NOW - 7200, NOW - 3600,
+        params=[("metric_learning.protocol", "paper"), ("metric_learning.epochs", "10")],
         metrics=[("maps_s", 300.0), ("maps_cached", 0.0), ("classifier_epoch_s", 1.0),
-                 ("test_accuracy", 0.9), ("test_map", 0.8), ("gw_initial_s", 9.0)],
+                 ("test_accuracy", 0.9), ("test_map", 0.8), ("gw_initial_s", 9.0),
+                 ("siamese_best_epoch", 4.0)],
         history=sia + [("time/siamese_epoch_s", e, 200.0) for e in range(2, 11)]
-        + [("time/classifier_epoch_s", e, 1.0) for e in range(1, 21)])
-    rid = run("learned", 1, "KILLED", NOW - 3600, NOW - 3000)  # resumed: RUNNING again
+        + [("time/classifier_epoch_s", e, 1.0) for e in range(1, 21)]
+        + [(TRAIN_LOSS, e, v) for e, v in enumerate(PAPER_TRAIN)])
+    rid = run("learned", 1, "KILLED", NOW - 3600, NOW - 3000,  # resumed: RUNNING again
+              params=[("metric_learning.protocol", "cold"), ("metric_learning.epochs", "10")])
     c.update_run(rid, "RUNNING")
     c.set_tag(rid, "heartbeat", f"{NOW - 10:.0f}")
     for k, step, v in sia + [("time/siamese_epoch_s", e, 100.0 + 10 * (e - 2))
                              for e in range(2, 7)]:
         c.log_metric(rid, k, v, step=step)
+    for e, v in enumerate(COLD_VAL):
+        c.log_metric(rid, "val/siamese_loss_cold", v, step=e)
+        c.log_metric(rid, TRAIN_LOSS, math.nan if e == 0 else 1.0 / (e + 1), step=e)
     run("learned", 1, "KILLED", NOW - 3700, NOW - 3650)
     run("learned", 2, "FINISHED", NOW - 500, NOW - 100, params=[("data.val_fraction", "0.2")],
         metrics=[("test_accuracy", 0.5)])
@@ -296,9 +310,29 @@ def test_write_progress_writes_the_page_and_its_figure(tmp_path):
     plan_path.write_text(PLAN)
     out = write_progress(_store(tmp_path), tmp_path / "rep" / "prog.md", plan_path,
                          shape_of=_shape_of)
-    assert out.read_text().endswith("![progress](prog.png)\n")
-    png = out.with_suffix(".png")
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+    text = out.read_text()
+    assert "\n![progress](prog.png)\n" in text
+    for png in (out.with_suffix(".png"), out.with_name("prog_siamese.png")):
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+    # the Siamese curves of the two learned runs, kept epochs by their protocols' rules
+    assert "![Siamese curves](prog_siamese.png)" in text
+    assert "| `learned/seed0` | paper | 10 of 10 | 4 | 1.500 | 2.000 | 6 |" in text
+    assert "| `learned/seed1` (running) | cold | 6 of 10 | 2 | 4.900 | 5.200 | 4 |" in text
+    assert "the run logged" not in text  # the finished run's siamese_best_epoch agrees
+
+
+def test_the_kept_epoch_follows_the_protocols_rule_and_flags_a_disagreement():
+    from gwcnn_repro.report.curves import TRAIN, VAL_COLD, Curve, curve_lines
+
+    paper = Curve("a", "paper", True, 3, {TRAIN: {1: 2.0, 2: 1.0, 3: 1.0}}, logged_best=3)
+    assert paper.kept_epoch() == 2 and paper.kept_loss() == 1.0
+    assert "| `a` | paper | 3 of 3 | 2 (the run logged 3) | 1.000 | 1.000 | 1 |" in "\n".join(
+        curve_lines([paper], None))
+    grid = Curve("b", "cold", False, 5, {VAL_COLD: {0: 1.0, 1: 1.5}, TRAIN: {1: 0.5}})
+    assert grid.kept_epoch() == 0  # the cold protocol may keep the initial grid
+    untrained = Curve("c", "paper", False, 5, {VAL_COLD: {0: 1.0}})
+    assert untrained.kept_epoch() == 0 and math.isnan(untrained.kept_loss())
+    assert Curve("d", "cold", False, 5).kept_epoch() is None
 
 
 # --- scripts/paper_runs.sh: lanes as one queue --------------------------------------------------
@@ -495,3 +529,10 @@ def test_a_no_map_job_is_priced_by_the_finished_baselines_not_as_a_cnn(tmp_path)
     big = next(j for j in p.jobs if j.job.cell == "big")
     assert big.remaining_s == pytest.approx(1000 * 0.2)  # not 20 x 900 x 0.005 = 90 s
     assert "- no-map shape (a baseline job): 0.2 s (median of 1 run)" in render_progress(p)
+
+
+def test_the_running_mean_is_centred_and_cut_at_the_ends():
+    from gwcnn_repro.report.curves import running_mean
+
+    assert running_mean([1.0, 2.0, 3.0, 4.0, 5.0], 3) == pytest.approx([1.5, 2, 3, 4, 4.5])
+    assert running_mean([2.0], 9) == [2.0]

@@ -858,16 +858,22 @@ def plot_progress(p: Progress, out: str | Path) -> Path:
 def write_progress(uri: str, out: str | Path, plan_path: str | Path = PLAN_FILE,
                    experiment: str = "gwcnn", provenance: str = "",
                    shape_of: Callable[[Job, str], JobShape] = job_shape) -> Path:
-    """Write the progress page at ``out`` and its figure beside it (``<stem>.png``)."""
+    """Write the progress page at ``out``, its figure beside it (``<stem>.png``) and the
+    Siamese runs' curves (``<stem>_siamese.png``, :mod:`gwcnn_repro.report.curves`)."""
+    from gwcnn_repro.report.curves import curve_lines, plot_curves, read_curves
+    from gwcnn_repro.settings import cache_root
+
     plan = load_plan(plan_path)
     p = collect_progress(uri, plan, experiment, shape_of=shape_of)
     out = Path(out)
     fig = plot_progress(p, out.with_suffix(".png"))
-    from gwcnn_repro.settings import cache_root
-
     text = render_progress(p, provenance, resume="bash scripts/paper_runs.sh",
                            cache_dir=cache_root())
     text += f"\n![progress]({fig.name})\n"
+    curves = read_curves(uri, [(j.job.label, j.state) for j in p.jobs if j.state is not None])
+    if curves:
+        cfig = plot_curves(curves, out.with_name(f"{out.stem}_siamese.png"))
+        text += "\n" + "\n".join(curve_lines(curves, cfig.name))
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text)
     return out

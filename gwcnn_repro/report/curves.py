@@ -1,0 +1,201 @@
+"""The Siamese stage's learning curves of a campaign's runs, finished and running, for the
+progress page (``<stem>_siamese.png`` and a table): where each learned D0 is, which epoch its
+protocol keeps, and whether the loss it selects on still falls.
+
+Per epoch a run logs (``metric_learning.epoch_metrics``) its training loss at the warm maps
+(``train/siamese_loss_warm``; epoch 0, the initial D0, has none) and, under the ``cold``
+protocol, the validation pairs' loss at cold and warm maps (``val/siamese_loss_cold``,
+``val/siamese_loss_warm``). The kept epoch is the one
+:class:`~gwcnn_repro.train.metric_learning.SiameseRun` keeps, by the same rule
+(``selection_loss``; only a strictly smaller loss replaces the kept one): the first epoch of
+the smallest training loss (``paper``), or of the smallest cold validation loss, the initial
+D0 included (``cold``). A finished run also logged ``siamese_best_epoch``; the page says so
+should the two differ.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+TRAIN, VAL_COLD, VAL_WARM = ("train/siamese_loss_warm", "val/siamese_loss_cold",
+                             "val/siamese_loss_warm")
+KEYS = (TRAIN, VAL_COLD, VAL_WARM)
+
+
+@dataclass
+class Curve:
+    """One run's Siamese curves: metric key -> {epoch: value} (finite values only)."""
+
+    label: str
+    protocol: str  # "paper" or "cold"
+    finished: bool
+    epochs_total: int | None
+    series: dict[str, dict[int, float]] = field(default_factory=dict)
+    logged_best: int | None = None  # siamese_best_epoch of a finished run
+
+    @property
+    def selects_on(self) -> str:
+        return TRAIN if self.protocol == "paper" else VAL_COLD
+
+    @property
+    def epochs_done(self) -> int:
+        return max((e for s in self.series.values() for e in s), default=0)
+
+    def kept_epoch(self) -> int | None:
+        """The epoch the run keeps (so far): the first of the smallest selection loss; under
+        ``paper`` epoch 0 has no training loss, so with no epoch trained yet, epoch 0 (the
+        initial grid); None when nothing is logged."""
+        s = self.series.get(self.selects_on, {})
+        if not s:
+            return 0 if self.protocol == "paper" and self.series else None
+        return min(sorted(s), key=lambda e: s[e])
+
+    def kept_loss(self) -> float:
+        k = self.kept_epoch()
+        return self.series.get(self.selects_on, {}).get(k, math.nan) if k is not None else \
+            math.nan
+
+
+def read_curves(uri: str, runs: Iterable[tuple[str, object]]) -> list[Curve]:
+    """The curves of ``runs`` ((label, :class:`~gwcnn_repro.report.progress.RunState`)), those
+    that have a Siamese stage with at least one epoch logged (the no-map and fixed-grid cells
+    have none)."""
+    from mlflow import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)
+    out = []
+    for label, st in runs:
+        p = st.params
+        if not st.siamese_epoch_s:
+            continue
+        total = p.get("metric_learning.epochs", "")
+        c = Curve(label, p.get("metric_learning.protocol", "cold"), st.status == "FINISHED",
+                  int(total) if str(total).isdigit() else None)
+        for k in KEYS:
+            vals = {int(m.step): float(m.value) for m in client.get_metric_history(st.run_id, k)}
+            vals = {e: v for e, v in vals.items() if math.isfinite(v)}
+            if vals:
+                c.series[k] = vals
+        best = st.metrics.get("siamese_best_epoch")
+        c.logged_best = int(best) if c.finished and best is not None else None
+        out.append(c)
+    return out
+
+
+def curve_lines(curves: list[Curve], figure: str | None) -> list[str]:
+    """The progress page's section: the figure and a row per run."""
+    if not curves:
+        return []
+    lines = ["## Siamese training curves", "",
+             "The loss each run's protocol selects on: the training loss at the warm maps "
+             "(`paper`: the epoch of the smallest is kept) or the validation pairs' loss at cold "
+             "maps (`cold`: likewise, the initial D0 included, so a run may keep the grid).", ""]
+    if figure:
+        lines += [f"![Siamese curves]({figure})", ""]
+    lines += ["| run | protocol | epochs | kept epoch (so far) | its loss | last loss | "
+              "epochs since it |", "|---|---|---|---|---|---|---|"]
+    for c in curves:
+        k = c.kept_epoch()
+        s = c.series.get(c.selects_on, {})
+        last = s[max(s)] if s else math.nan
+        kept = "–" if k is None else str(k)
+        if c.logged_best is not None and c.logged_best != k:
+            kept += f" (the run logged {c.logged_best})"
+        total = f" of {c.epochs_total}" if c.epochs_total else ""
+        since = "–" if k is None else str(c.epochs_done - k)
+        lines.append(f"| `{c.label}`{'' if c.finished else ' (running)'} | {c.protocol} | "
+                     f"{c.epochs_done}{total} | {kept} | {_num(c.kept_loss())} | {_num(last)} | "
+                     f"{since} |")
+    return lines + [""]
+
+
+def _num(v: float) -> str:
+    return "–" if not math.isfinite(v) else f"{v:.3f}"
+
+
+STYLE: Mapping[str, dict] = {
+    TRAIN: {"color": "#264653", "label": "training loss (warm maps)"},
+    VAL_COLD: {"color": "#e76f51", "label": "validation loss, cold maps"},
+    VAL_WARM: {"color": "#f4a261", "ls": "--", "label": "validation loss, warm maps"},
+}
+
+
+#: Epochs in the running mean drawn under the selection loss (its trend; the kept epoch is
+#: still the raw minimum, as the run chose it).
+SMOOTH = 9
+
+
+def running_mean(v: list[float], width: int = SMOOTH) -> list[float]:
+    """The centred mean over ``width`` values (fewer at the ends, where the window is cut)."""
+    h = width // 2
+    return [sum(v[max(0, i - h):i + h + 1]) / len(v[max(0, i - h):i + h + 1])
+            for i in range(len(v))]
+
+
+def _minor_label(v: float, _pos=None) -> str:
+    """Label the minor ticks 2·10^k and 5·10^k of a log axis, no others."""
+    if v <= 0:
+        return ""
+    mantissa = round(v / 10 ** math.floor(math.log10(v)), 6)
+    return f"{v:g}" if mantissa in (2.0, 5.0) else ""
+
+
+def plot_curves(curves: list[Curve], out: str | Path) -> Path:
+    """A panel per run: its losses by epoch (log axis), the kept epoch marked."""
+    if not curves:
+        raise ValueError("plot_curves: no run has Siamese epochs")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib import ticker
+
+    cols = min(2, len(curves))
+    rows = math.ceil(len(curves) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(6.2 * cols, 2.9 * rows), squeeze=False)
+    for ax, c in zip(axes.flat, curves, strict=False):
+        for k in KEYS:
+            s = c.series.get(k)
+            if not s:
+                continue
+            e = sorted(s)
+            ax.plot(e, [s[i] for i in e], lw=0.9, alpha=0.8, **STYLE[k])
+            if k == c.selects_on and len(e) >= SMOOTH:  # its trend, under the epochs' noise
+                ax.plot(e, running_mean([s[i] for i in e]), lw=2.2, alpha=0.45,
+                        color=STYLE[k]["color"])
+        kept = c.kept_epoch()
+        if kept is not None:
+            ax.axvline(kept, color="#2a9d8f", lw=1, ls=":")
+            y = c.kept_loss()
+            if math.isfinite(y):
+                ax.plot(kept, y, "o", color="#2a9d8f", ms=5)
+        if c.epochs_total:
+            ax.set_xlim(0, c.epochs_total)
+        ax.set_yscale("log")
+        ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.yaxis.set_minor_formatter(ticker.FuncFormatter(_minor_label))
+        state = "finished" if c.finished else f"running, epoch {c.epochs_done}"
+        ax.set_title(f"{c.label}: protocol {c.protocol}, {state}; kept epoch {kept}",
+                     fontsize=8)
+        ax.set_xlabel("Siamese epoch", fontsize=7)
+        ax.set_ylabel("contrastive loss", fontsize=7)
+        ax.tick_params(which="both", labelsize=7)
+        ax.grid(color="#eeeeee", lw=0.6)
+    for ax in list(axes.flat)[len(curves):]:
+        ax.axis("off")
+    handles = [plt.Line2D([], [], lw=1.2, **STYLE[k]) for k in KEYS]
+    handles.append(plt.Line2D([], [], lw=2.2, alpha=0.45, color="#264653",
+                              label=f"the selection loss, running mean of {SMOOTH} epochs"))
+    handles.append(plt.Line2D([], [], color="#2a9d8f", ls=":", marker="o",
+                              label="the kept epoch (so far)"))
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=7,
+               frameon=False)
+    fig.tight_layout(rect=(0, 0.05 if rows > 1 else 0.09, 1, 1))
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
