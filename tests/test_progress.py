@@ -316,8 +316,8 @@ def test_write_progress_writes_the_page_and_its_figure(tmp_path):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
     # the Siamese curves of the two learned runs, kept epochs by their protocols' rules
     assert "![Siamese curves](prog_siamese.png)" in text
-    assert "| `learned/seed0` | paper | 10 of 10 | 4 | 1.500 | 2.000 | 6 |" in text
-    assert "| `learned/seed1` (running) | cold | 6 of 10 | 2 | 4.900 | 5.200 | 4 |" in text
+    assert "| `learned/seed0` | paper | 10 of 10 | 4 | 1.500 | -1.1 | 2.000 | 6 |" in text
+    assert "| `learned/seed1` (running) | cold | 6 of 10 | 2 | 4.900 | – | 5.200 | 4 |" in text
     assert "the run logged" not in text  # the finished run's siamese_best_epoch agrees
 
 
@@ -326,7 +326,7 @@ def test_the_kept_epoch_follows_the_protocols_rule_and_flags_a_disagreement():
 
     paper = Curve("a", "paper", True, 3, {TRAIN: {1: 2.0, 2: 1.0, 3: 1.0}}, logged_best=3)
     assert paper.kept_epoch() == 2 and paper.kept_loss() == 1.0
-    assert "| `a` | paper | 3 of 3 | 2 (the run logged 3) | 1.000 | 1.000 | 1 |" in "\n".join(
+    assert "| `a` | paper | 3 of 3 | 2 (the run logged 3) | 1.000 | – | 1.000 | 1 |" in "\n".join(
         curve_lines([paper], None))
     grid = Curve("b", "cold", False, 5, {VAL_COLD: {0: 1.0, 1: 1.5}, TRAIN: {1: 0.5}})
     assert grid.kept_epoch() == 0  # the cold protocol may keep the initial grid
@@ -536,3 +536,18 @@ def test_the_running_mean_is_centred_and_cut_at_the_ends():
 
     assert running_mean([1.0, 2.0, 3.0, 4.0, 5.0], 3) == pytest.approx([1.5, 2, 3, 4, 4.5])
     assert running_mean([2.0], 9) == [2.0]
+
+
+def test_the_kept_epoch_against_its_trend_in_standard_deviations():
+    """Nine epochs at 1.0 and one at 0.1: the running mean of 9 at the dip is 0.9, the dip
+    lies 0.8 below it; the deviations' sd (of all ten) is computed here by hand."""
+    from gwcnn_repro.report import curves as cv
+
+    v = [1.0] * 4 + [0.1] + [1.0] * 5
+    c = cv.Curve("x", "paper", True, 10, {cv.TRAIN: {e + 1: x for e, x in enumerate(v)}})
+    assert c.kept_epoch() == 5
+    dev = [a - b for a, b in zip(v, cv.running_mean(v), strict=True)]
+    assert dev[4] == pytest.approx(0.1 - 0.9)
+    sd = math.sqrt(sum(d * d for d in dev) / 9)
+    assert c.kept_vs_trend() == pytest.approx(-0.8 / sd)
+    assert c.kept_vs_trend() < -2.5

@@ -53,6 +53,21 @@ class Curve:
             return 0 if self.protocol == "paper" and self.series else None
         return min(sorted(s), key=lambda e: s[e])
 
+    def kept_vs_trend(self) -> float:
+        """How far the kept epoch's selection loss lies from its trend (the running mean of
+        :data:`SMOOTH` epochs), in standard deviations of all epochs' deviations from it: near
+        0 when the kept epoch is typical of its stretch, far below 0 when the rule kept an
+        epoch whose loss was low by the noise of its pairs. NaN below SMOOTH epochs."""
+        s = self.series.get(self.selects_on, {})
+        k = self.kept_epoch()
+        if len(s) < SMOOTH or k not in s:
+            return math.nan
+        e = sorted(s)
+        v = [s[i] for i in e]
+        dev = [a - b for a, b in zip(v, running_mean(v), strict=True)]
+        sd = math.sqrt(sum(d * d for d in dev) / (len(dev) - 1))
+        return dev[e.index(k)] / sd if sd > 0 else math.nan
+
     def kept_loss(self) -> float:
         k = self.kept_epoch()
         return self.series.get(self.selects_on, {}).get(k, math.nan) if k is not None else \
@@ -92,11 +107,14 @@ def curve_lines(curves: list[Curve], figure: str | None) -> list[str]:
     lines = ["## Siamese training curves", "",
              "The loss each run's protocol selects on: the training loss at the warm maps "
              "(`paper`: the epoch of the smallest is kept) or the validation pairs' loss at cold "
-             "maps (`cold`: likewise, the initial D0 included, so a run may keep the grid).", ""]
+             "maps (`cold`: likewise, the initial D0 included, so a run may keep the grid). "
+             f"\"vs the trend\": the kept loss less its running mean of {SMOOTH} epochs, in "
+             "standard deviations of every epoch's such deviation; far below 0, the rule kept "
+             "an epoch whose pairs happened to be easy rather than a better D0.", ""]
     if figure:
         lines += [f"![Siamese curves]({figure})", ""]
-    lines += ["| run | protocol | epochs | kept epoch (so far) | its loss | last loss | "
-              "epochs since it |", "|---|---|---|---|---|---|---|"]
+    lines += ["| run | protocol | epochs | kept epoch (so far) | its loss | its loss vs the "
+              "trend, sd | last loss | epochs since it |", "|---|---|---|---|---|---|---|---|"]
     for c in curves:
         k = c.kept_epoch()
         s = c.series.get(c.selects_on, {})
@@ -107,13 +125,13 @@ def curve_lines(curves: list[Curve], figure: str | None) -> list[str]:
         total = f" of {c.epochs_total}" if c.epochs_total else ""
         since = "–" if k is None else str(c.epochs_done - k)
         lines.append(f"| `{c.label}`{'' if c.finished else ' (running)'} | {c.protocol} | "
-                     f"{c.epochs_done}{total} | {kept} | {_num(c.kept_loss())} | {_num(last)} | "
-                     f"{since} |")
+                     f"{c.epochs_done}{total} | {kept} | {_num(c.kept_loss())} | "
+                     f"{_num(c.kept_vs_trend(), '+.1f')} | {_num(last)} | {since} |")
     return lines + [""]
 
 
-def _num(v: float) -> str:
-    return "–" if not math.isfinite(v) else f"{v:.3f}"
+def _num(v: float, fmt: str = ".3f") -> str:
+    return "–" if not math.isfinite(v) else format(v, fmt)
 
 
 STYLE: Mapping[str, dict] = {
