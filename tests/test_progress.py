@@ -221,13 +221,17 @@ def test_progress_states_and_estimates_match_a_hand_computed_store(tmp_path):
     assert left["learned/seed0"] == 0
     # 4 epochs x 100 shapes x 1.2 s + 150 maps x 2 s + 20 epochs x 100 images x 0.01 s
     assert left["learned/seed1"] == pytest.approx(480 + 300 + 20)
-    # not started: epoch 1 at the first-epoch pace (500 s / 100 shapes, both runs), 9 warm
-    assert p.paces.first_epoch == pytest.approx(5.0) and p.paces.n_first == 2
+    # not started: epoch 1 at the first-epoch pace, 9 warm. Epoch 1 took 500 s in both runs,
+    # 2.5 x seed 0's next epochs (200 s) and 500 / 120 x seed 1's (100..140 s): the median
+    # ratio x the Siamese pace
+    first = 1.6 * (2.5 + 500 / 120) / 2
+    assert p.paces.first_epoch == pytest.approx(first) and p.paces.n_first == 2
     assert math.isnan(p.paces.validation)  # no cold-protocol run
-    assert left["learned/seed2"] == pytest.approx(100 * 5.0 + 9 * 100 * 1.6 + 300 + 20)
+    seed2 = 100 * first + 9 * 100 * 1.6 + 300 + 20
+    assert left["learned/seed2"] == pytest.approx(seed2)
     assert left["fixed/seed0"] == pytest.approx(15 * 100 * 0.01)  # its maps were done
     assert left["base/seed0"] == pytest.approx(20) and left["broken/seed0"] == pytest.approx(20)
-    assert p.remaining_s() == pytest.approx(800 + 2260 + 15 + 20 + 20)
+    assert p.remaining_s() == pytest.approx(800 + seed2 + 15 + 20 + 20)
     assert by["learned/seed1"].elapsed_s == pytest.approx(3600)  # until now, not its end_time
     assert by["base/seed0"].elapsed_s == pytest.approx(1000)  # start to its last heartbeat
     assert by["fixed/seed0"].elapsed_s == pytest.approx(100)
@@ -237,14 +241,16 @@ def test_progress_states_and_estimates_match_a_hand_computed_store(tmp_path):
     assert by["learned/seed0"].stage == "test accuracy 90.0 %, mAP 0.800"
     text = render_progress(p)
     assert "1 finished" in text and "1 running" in text and "2 stopped" in text
-    assert f"**{3115 / 3600:.1f} job-hours**" in text
+    assert f"**{(855 + seed2) / 3600:.1f} job-hours**" in text
+    assert f"- first-epoch shape (its maps start cold): {first:.3g} s (median of 2 runs); " \
+           f"{first / 1.6:.2f} × a Siamese shape-epoch" in text
     # the lanes' schedule: learned/1 (running, 800 s) holds a lane; the other takes learned/2
-    # (2260 s); fixed, base, broken follow on the first lane at 800, 815, 835 (15, 20, 20 s)
+    # (seed2 s); fixed, base, broken follow on the first lane at 800, 815, 835 (15, 20, 20 s)
     ends = {j.label: t for j, t in p.finish_times().items()}
-    assert ends == pytest.approx({"learned/seed1": 800, "learned/seed2": 2260,
+    assert ends == pytest.approx({"learned/seed1": 800, "learned/seed2": seed2,
                                   "fixed/seed0": 815, "base/seed0": 835, "broken/seed0": 855})
-    assert p.campaign_s() == pytest.approx(2260)
-    assert f"**{2260 / 3600:.1f} h of campaign time** on 2 lanes" in text
+    assert p.campaign_s() == pytest.approx(seed2)
+    assert f"**{seed2 / 3600:.1f} h of campaign time** on 2 lanes" in text
     assert f"## Group 2: 0 of 1 finished, {20 / 3600:.1f} job-hours left, done in " \
            f"{855 / 3600:.1f} h of campaign time" in text
     assert "validation shape-epoch (protocol cold): not measured yet (priced as a cold map's)" \
@@ -258,7 +264,7 @@ def test_progress_states_and_estimates_match_a_hand_computed_store(tmp_path):
                          now=NOW)
     assert [j.job.label for j in q.jobs if j.job.optional] == [
         "learned/seed0", "learned/seed1", "learned/seed2"]
-    assert q.campaign_s() == pytest.approx(2260)
+    assert q.campaign_s() == pytest.approx(seed2)
     assert q.campaign_s(required_only=True) == pytest.approx(855)
     text = render_progress(q)
     assert f"- without the optional sweep (`learn`; run if time allows): " \
@@ -423,12 +429,13 @@ def test_cold_protocol_jobs_pay_their_validation_and_wall_time_is_the_time_attem
     """The five-unit cost model and the attempts' wall time on a hand-made store:
 
     - paper/0 FINISHED, resumed once: epoch 1 300 s, epochs 2..10 150 s (1.5 s a shape-epoch,
-      3.0 s a first-epoch shape), 150 maps in 300 s, classifier 1.0 s an epoch; its logged
+      its epoch 1 twice its next epochs), 150 maps in 300 s, classifier 1.0 s an epoch; its logged
       wall_s 4000 s (end − start, 9000 s, includes the time it lay stopped);
     - cold/0 RUNNING (heartbeat 10 s old), resumed once, attempts' tags 1000 s and 600.5 s;
-      epochs 2..6 250 s: its validation pace (250 − 100 x 1.5) / 20 = 5.0 s; epoch 1 600 s:
-      a first-epoch shape (600 − 20 x 5.0) / 100 = 5.0 s (the first-epoch pace: the median of
-      3.0 and 5.0);
+      epochs 2..6 250 s: its validation pace (250 − 100 x 1.5) / 20 = 5.0 s; epoch 1 600 s,
+      less its validation shapes (20 x 5.0) 500 s, (500 / (250 − 100)) = 10/3 x its next
+      epochs; paper/0's epoch 1 is 2 x its next: the first-epoch pace 1.5 x the median of 2 and
+      10/3, 4.0 s;
     - paper/1 KILLED after 1000 s, resumed once but its attempt left a two-field tag (no wall
       time): its end − start, marked as including stopped time; no epoch done;
     - cold/1 not started.
@@ -483,6 +490,27 @@ def test_cold_protocol_jobs_pay_their_validation_and_wall_time_is_the_time_attem
     assert "| `cold/seed0` | s | running | Siamese epoch 6 of 10, 250 s per epoch | 100 / 50 | " \
            "0.4 |" in text
     assert "- validation shape-epoch (protocol cold): 5 s (median of 1 run)" in text
+
+
+def test_a_first_epoch_run_beside_other_work_is_priced_by_its_ratio_to_its_next_epochs():
+    """Epochs 1-6 of run a ran beside other work, three times slower (900 s, then 600 s), its
+    later ones at 200 s: epoch 1 is 1.5 x its next epochs, so 1.5 x the Siamese pace (2.0 s),
+    3.0 s a shape, not 900 / 100 = 9.0. Run b has NEAR_EPOCHS_MIN - 1 epochs after epoch 1:
+    no ratio of its own, and with a's ratio known its epoch 1 alone is not used."""
+    from gwcnn_repro.report.progress import NEAR_EPOCHS_MIN, RunState, measure_paces
+
+    def state(epochs: dict[int, float]) -> RunState:
+        return RunState("r", "RUNNING", 0, None, None, True, {}, siamese_epoch_s=epochs)
+
+    shape = JobShape("learned", 30, 20, 100, 50)
+    a = state({1: 900.0, **{e: 600.0 for e in range(2, 7)}, **{e: 200.0 for e in range(7, 30)}})
+    b = state({1: 5000.0, **{e: 300.0 for e in range(2, 1 + NEAR_EPOCHS_MIN)}})
+    jobs = [Job(1, "s", "x", seed) for seed in (0, 1)]
+    p = measure_paces({jobs[0]: a, jobs[1]: b}, {j: shape for j in jobs})
+    assert p.siamese == pytest.approx(2.0) and p.n_siamese == 1  # b has no pace of its own yet
+    assert p.first_epoch == pytest.approx(1.5 * 2.0) and p.n_first == 1
+    alone = measure_paces({jobs[1]: b}, {jobs[1]: shape})  # no ratio, no pace: its seconds
+    assert alone.first_epoch == pytest.approx(50.0) and alone.n_first == 1
 
 
 def test_a_runs_pace_is_the_median_of_its_latest_epochs_not_of_a_busy_half_hour():

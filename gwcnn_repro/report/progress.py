@@ -16,9 +16,13 @@ model with six units, each priced by what the store's runs of the plan's profile
   epochs, once it has ``PACE_EPOCHS``; epoch 0, the initial D0's scoring, and epoch 1, the
   cold first maps, left out);
 - a first-epoch shape (epoch 1 of the Siamese stage, whose maps start cold: 50 iterations, not
-  5): a run's epoch-1 seconds (a cold-protocol run's less its validation shapes at the pace
-  below, once that is measured) over its training shapes; priced as a cold map until one is
-  measured;
+  5): the Siamese shape-epoch × how much longer a run's epoch 1 took than its next epochs,
+  ``NEAR_EPOCHS`` of them (their median; a cold-protocol run's epochs less its validation
+  shapes at the pace below, once that is measured). A ratio to epochs run beside it, at the
+  same load on the cores, and not epoch 1's seconds themselves: those were measured beside
+  whatever else ran then (1570 s against 660 s two epochs later, once). Until a run has
+  ``NEAR_EPOCHS_MIN`` such epochs, epoch 1's seconds over its training shapes; priced as a
+  cold map until one is measured;
 - a validation shape-epoch (protocol ``cold`` only: each epoch also maps the shapes of its fixed
   validation pairs cold and warm, ``n_val`` = 2 × ``metric_learning.val_pairs`` of them at most):
   a cold-protocol run's warm epoch (median, as above) less its training shapes at the Siamese
@@ -66,6 +70,10 @@ PACE_EPOCHS = 5
 #: cores (a test suite, a preprocessing job: measured 1.5x slower epochs) does not set the pace,
 #: recent enough to follow a warm chain that speeds up as it converges (300 -> 200 s an epoch)
 PACE_WINDOW = 15
+#: The epochs after epoch 1 its cost is a ratio to (epochs 2 .. 1 + NEAR_EPOCHS), and how many
+#: of them a run needs for its ratio to count.
+NEAR_EPOCHS = 5
+NEAR_EPOCHS_MIN = 3
 #: Statuses of a planned job, in the order the report sorts them.
 STATUSES = ("finished", "running", "stopped", "failed", "not started")
 
@@ -453,11 +461,32 @@ def run_siamese_pace(state: RunState, n_train: int) -> float:
     return statistics.median(warm[-PACE_WINDOW:]) / n_train
 
 
+def _first_epoch(firsts: list[tuple[float, float, int, int]], pace: float, val: float
+                 ) -> list[float]:
+    """The first-epoch shape's measurements (module docstring): ``pace`` × each run's epoch 1
+    over its next epochs, where runs have those and ``pace`` is known; else epoch 1's seconds
+    over the training shapes. A cold-protocol run (n_val > 0) counts once its validation
+    pace ``val`` is known, its validation shapes taken off both epochs."""
+    ratios, absolute = [], []
+    for e1, near, n_train, n_val in firsts:
+        off = 0.0
+        if n_val:
+            if math.isnan(val):
+                continue
+            off = n_val * val
+        absolute.append(max(0.0, e1 - off) / n_train)
+        if not math.isnan(near) and near - off > 0:
+            ratios.append(max(0.0, e1 - off) / (near - off))
+    if ratios and not math.isnan(pace):
+        return [r * pace for r in ratios]
+    return absolute
+
+
 def measure_paces(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape]) -> Paces:
     """The plan's paces: medians over its runs (:class:`Paces`)."""
-    siamese, cold, timed, clf, first, no_map = [], [], [], [], [], []
+    siamese, cold, timed, clf, no_map = [], [], [], [], []
     cold_protocol = []  # (warm epoch seconds, n_train, n_val) of the cold-protocol runs
-    cold_first = []  # (epoch-1 seconds, n_train, n_val) of the cold-protocol runs
+    firsts = []  # (epoch-1 seconds, its next epochs' median or NaN, n_train, n_val)
     for job, st in states.items():
         sh = shapes[job]
         p = run_siamese_pace(st, sh.n_train)
@@ -467,10 +496,10 @@ def measure_paces(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape]
             else:
                 siamese.append(p)
         if 1 in st.siamese_epoch_s and sh.n_train > 0:
-            if sh.n_val:
-                cold_first.append((st.siamese_epoch_s[1], sh.n_train, sh.n_val))
-            else:
-                first.append(st.siamese_epoch_s[1] / sh.n_train)
+            near = [st.siamese_epoch_s[e] for e in range(2, 2 + NEAR_EPOCHS)
+                    if e in st.siamese_epoch_s]
+            firsts.append((st.siamese_epoch_s[1], _median(near) if len(near) >= NEAR_EPOCHS_MIN
+                           else math.nan, sh.n_train, sh.n_val))
         m = st.metrics
         if st.status == "FINISHED":
             solved = sh.n_train + sh.n_test - m.get("maps_cached", 0.0)
@@ -487,9 +516,7 @@ def measure_paces(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape]
     pace = _median(siamese)
     val = ([] if math.isnan(pace) else
            [max(0.0, e - n_train * pace) / n_val for e, n_train, n_val in cold_protocol])
-    v = _median(val)
-    if not math.isnan(v):  # a cold-protocol run's epoch 1 less its validation maps
-        first += [max(0.0, e1 - n_val * v) / n_train for e1, n_train, n_val in cold_first]
+    first = _first_epoch(firsts, pace, _median(val))
     return Paces(pace, _median(cold), _median(clf), len(siamese), len(cold), len(clf),
                  first_epoch=_median(first), validation=_median(val), n_first=len(first),
                  n_validation=len(val), no_map=_median(no_map), n_no_map=len(no_map))
@@ -710,7 +737,9 @@ def render_progress(p: Progress, provenance: str = "", resume: str = "",
               "(marked *) includes the time it lay stopped between sessions.", "", "Paces:",
               _pace_line("Siamese shape-epoch", p.paces.siamese, p.paces.n_siamese, "s"),
               _pace_line("first-epoch shape (its maps start cold)", p.paces.first_epoch,
-                         p.paces.n_first, "s", "a cold map's"),
+                         p.paces.n_first, "s", "a cold map's")
+              + (f"; {p.paces.first_epoch / p.paces.siamese:.2f} × a Siamese shape-epoch"
+                 if p.paces.siamese > 0 and not math.isnan(p.paces.first_epoch) else ""),
               _pace_line("validation shape-epoch (protocol cold)", p.paces.validation,
                          p.paces.n_validation, "s", "a cold map's"),
               _pace_line("cold map", p.paces.cold_map, p.paces.n_cold, "s"),
