@@ -11,6 +11,9 @@ their 95 % intervals and verdicts, and the compute per table, from the runs of o
 campaign (scripts/paper_plan.yaml) stands and what is left, estimated from the runs' own pace
 (gwcnn_repro/report/progress.py), with a figure beside it.
 
+``gwcnn-report --scale reports/fast reports --out reports/scale.md``: each cell at two profiles
+side by side, from the two report folders' tables (gwcnn_repro/report/scale.py).
+
 ``gwcnn-report --register --table 2 --profile fast``: the runs that table reports, one
 registered model version each (``gwcnn-<cell>``; a rerun adds none;
 gwcnn_repro/report/register.py)."""
@@ -25,10 +28,20 @@ import os
 os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 
 
-def main(argv: list[str] | None = None) -> int:
+def _provenance() -> str:
+    """The report's own provenance lines: its command, the code's commit, the machine."""
     from pathlib import Path
 
     from gwcnn_repro.provenance import CODE_PATHS, command_line, git_commit, machine_summary
+
+    commit = git_commit(cwd=Path(__file__).resolve().parents[2], paths=CODE_PATHS)
+    return (f"- report made by: `{command_line()}` at commit `{commit}`\n"
+            f"- machine: {machine_summary()}\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    from pathlib import Path
+
     from gwcnn_repro.report import write_reports
 
     p = argparse.ArgumentParser(prog="gwcnn-report", description=__doc__)
@@ -41,6 +54,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="write the claims report here and its figure beside it (.png); the "
                         "runs of --profile, default: of the profile of the cell run that "
                         "ended last")
+    p.add_argument("--scale", nargs=2, default=None, metavar=("SMALL_DIR", "LARGE_DIR"),
+                   help="compare the tables of two report folders (e.g. reports/fast reports), "
+                        "written to --out FILE")
     p.add_argument("--compare", default=None, metavar="KEY",
                    help="compare the runs of --cell by this setting (e.g. solver.d_rank)")
     p.add_argument("--cell", default=None, help="the cell of --compare")
@@ -57,6 +73,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--table", type=int, default=None, choices=(1, 2, 3, 4),
                    help="with --register: only the cells of this table (default: all)")
     args = p.parse_args(argv)
+    if args.scale:
+        from gwcnn_repro.report.scale import ScaleInputError, write_scale
+
+        if not args.out:
+            p.error("--scale needs --out FILE")
+        try:
+            print(write_scale(*args.scale, args.out, _provenance()))
+        except ScaleInputError as e:
+            p.error(str(e))
+        return 0
     if not (args.out or args.claims or args.register or args.progress):
         p.error("give --out DIR (the tables), --claims FILE, --progress FILE, --register, "
                 "or several")
@@ -69,10 +95,7 @@ def main(argv: list[str] | None = None) -> int:
 
         print(render_registrations(register_table(args.tracking_uri, args.table,
                                                   args.experiment, args.profile)))
-    code_dir = Path(__file__).resolve().parents[2]
-    commit = git_commit(cwd=code_dir, paths=CODE_PATHS)
-    prov = (f"- report made by: `{command_line()}` at commit `{commit}`\n"
-            f"- machine: {machine_summary()}\n")
+    prov = _provenance()
     if args.compare:
         from gwcnn_repro.report.compare import collect_groups, render_comparison
 
@@ -88,8 +111,11 @@ def main(argv: list[str] | None = None) -> int:
         print(out)
         return 0
     if args.out:
+        scale = Path(args.out) / "scale.md"  # gwcnn-report --scale's page, if written there
         see_also = {"the paper's claims, tested: verdicts, intervals, compute used": args.claims,
-                    "the campaign's progress and what is left": args.progress}
+                    "the campaign's progress and what is left": args.progress,
+                    "what scale changes (another profile's tables beside these)":
+                        scale if scale.is_file() else None}
         for path in write_reports(args.tracking_uri, args.out, args.experiment, args.profile,
                                   provenance=prov, see_also=see_also):
             print(path)
