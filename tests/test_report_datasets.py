@@ -40,7 +40,7 @@ GROUP = {"A": "sweeps/paper-data", "B": "sweeps/my-meshes"}
 
 
 def _run(client, exp: str, sweep: str, data: dict, cell: str, tables: str, seed: int,
-         acc: float, mp: float, parent: str) -> None:
+         acc: float, mp: float, parent: str) -> str:
     end = next(_clock) * 3_600_000
     tags = {"kind": "cell", "cell": cell, "seed": str(seed), "profile": "fast",
             "tables": tables, "sweep_group": GROUP[sweep], "git_commit": "abc123",
@@ -51,6 +51,7 @@ def _run(client, exp: str, sweep: str, data: dict, cell: str, tables: str, seed:
     client.log_metric(rid, "test_accuracy", acc)
     client.log_metric(rid, "test_map", mp)
     client.set_terminated(rid, "FINISHED", end_time=end)
+    return rid
 
 
 @pytest.fixture(scope="module")
@@ -282,3 +283,39 @@ def test_tuned_runs_are_listed_apart_and_never_in_the_papers_tables(tmp_path):
     rows = [ln for ln in render_search(groups[SEARCH + "shrec11"]).splitlines()
             if ln.startswith("| `split10_distorted`")]
     assert rows[0].startswith("| `split10_distorted` (best) | 0.0001 | 0.900 | 80.0 |")
+
+
+def test_a_cell_is_made_by_its_sweep_or_else_its_own_command(tmp_path):
+    """A parent is shared by every later call with its sweep group: here first created by a
+    single run of another cell. Its command made neither job of the sweep that came later, so
+    they show their own; a parent sweep that lists the cell (or no cell=) is shown instead."""
+    from mlflow import MlflowClient
+
+    from gwcnn_repro.report.tables import sweep_covers
+    from gwcnn_repro.tracking import ensure_store
+
+    assert sweep_covers("gwcnn-run -m profile=paper cell=a,b seed=0", "b")
+    assert sweep_covers("gwcnn-run -m experiment=shrec profile=fast", "b")
+    assert not sweep_covers("gwcnn-run -m cell=a,bb", "b")
+    assert not sweep_covers("gwcnn-run profile=paper cell=a seed=0", "a")  # not a sweep
+    uri = f"sqlite:///{tmp_path}/m.db"
+    exp = ensure_store(uri, "gwcnn")
+    client = MlflowClient(tracking_uri=uri)
+    single = "gwcnn-run profile=paper cell=split10_learned seed=0"
+    sweep = "gwcnn-run -m profile=paper cell=split10_distorted seed=0,1"
+    for parent_cmd, cell in ((single, "split10_distorted"), (sweep, "split10_learned")):
+        pid = client.create_run(exp, tags={"kind": "parent", "command": parent_cmd}).info.run_id
+        for seed in (0, 1):
+            rid = _run(client, exp, "A", SHREC, cell, "2", seed, 0.9, 0.8, pid)
+            client.set_tag(rid, "command", f"gwcnn-run profile=paper cell={cell} seed={seed}")
+    got = collect(uri)
+    assert got["split10_distorted"].commands == [
+        "gwcnn-run profile=paper cell=split10_distorted seed=0",
+        "gwcnn-run profile=paper cell=split10_distorted seed=1"]
+    # the other parent's sweep does not list split10_learned either: its own commands
+    assert got["split10_learned"].commands == [
+        "gwcnn-run profile=paper cell=split10_learned seed=0",
+        "gwcnn-run profile=paper cell=split10_learned seed=1"]
+    covering = client.create_run(exp, tags={"kind": "parent", "command": sweep}).info.run_id
+    _run(client, exp, "A", SHREC, "split10_distorted", "2", 2, 0.9, 0.8, covering)
+    assert sweep in collect(uri)["split10_distorted"].commands

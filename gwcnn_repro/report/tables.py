@@ -189,6 +189,18 @@ def group_runs(client, runs: list) -> dict[str, dict[str, CellRuns]]:
     return out
 
 
+def sweep_covers(command: str, cell: str) -> bool:
+    """Whether a parent's ``command`` is a sweep that ran ``cell``: a multirun (``-m``) whose
+    ``cell=`` override, if any, lists it. A parent is shared by every later call with its
+    sweep group, so its command may be another call's (a single run of another cell, say);
+    then the job's own command is the one that made it."""
+    words = command.split()
+    if "-m" not in words and "--multirun" not in words:
+        return False
+    cells = [w.split("=", 1)[1] for w in words if w.startswith("cell=")]
+    return not cells or any(cell in c.split(",") for c in cells)
+
+
 def _cell_runs(client, cell: str, sh: str, runs: list, parent_commands: dict[str, str]
                ) -> CellRuns:
     """The CellRuns of one cell's replicates (``parent_commands``: a cache of parents' tags)."""
@@ -233,7 +245,8 @@ def _cell_runs(client, cell: str, sh: str, runs: list, parent_commands: dict[str
                 parent_commands[pid] = client.get_run(pid).data.tags.get("command", "")
             except Exception:  # a deleted parent: fall back to the job's own command
                 parent_commands[pid] = ""
-        cmd = (parent_commands.get(pid) if pid else "") or t.get("command", "")
+        parent_cmd = parent_commands.get(pid, "") if pid else ""
+        cmd = parent_cmd if sweep_covers(parent_cmd, cell) else t.get("command", "") or parent_cmd
         if cmd and cmd not in cr.commands:
             cr.commands.append(cmd)
     return cr
