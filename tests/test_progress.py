@@ -579,3 +579,25 @@ def test_the_kept_epoch_against_its_trend_in_standard_deviations():
     sd = math.sqrt(sum(d * d for d in dev) / 9)
     assert c.kept_vs_trend() == pytest.approx(-0.8 / sd)
     assert c.kept_vs_trend() < -2.5
+
+
+def test_a_run_with_no_loss_yet_has_no_curve(tmp_path):
+    """A paper-protocol run that has scored its initial D0 (epoch 0: a time, no loss) only."""
+    from mlflow import MlflowClient
+
+    from gwcnn_repro.report.curves import read_curves
+    from gwcnn_repro.report.progress import read_run_states
+
+    uri = f"sqlite:///{tmp_path / 'm.db'}"
+    c = MlflowClient(tracking_uri=uri)
+    exp = c.create_experiment("gwcnn")
+    rid = c.create_run(exp, tags={"kind": "cell", "cell": "x", "seed": "0",
+                                  "profile": "p"}).info.run_id
+    c.log_param(rid, "metric_learning.protocol", "paper")
+    c.log_metric(rid, "time/siamese_epoch_s", 1.0, step=0)
+    states = read_run_states(uri, "p")
+    assert list(states) == [("x", 0, -1)] and states[("x", 0, -1)].siamese_epoch_s == {0: 1.0}
+    assert read_curves(uri, [("x/seed0", states[("x", 0, -1)])]) == []
+    c.log_metric(rid, "train/siamese_loss_warm", 2.0, step=1)
+    (curve,) = read_curves(uri, [("x/seed0", states[("x", 0, -1)])])
+    assert curve.kept_epoch() == 1 and not curve.finished

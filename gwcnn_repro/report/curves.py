@@ -76,8 +76,8 @@ class Curve:
 
 def read_curves(uri: str, runs: Iterable[tuple[str, object]]) -> list[Curve]:
     """The curves of ``runs`` ((label, :class:`~gwcnn_repro.report.progress.RunState`)), those
-    that have a Siamese stage with at least one epoch logged (the no-map and fixed-grid cells
-    have none)."""
+    that have a Siamese stage with a loss logged (the no-map and fixed-grid cells have none; a
+    paper-protocol run has none before its epoch 1)."""
     from mlflow import MlflowClient
 
     client = MlflowClient(tracking_uri=uri)
@@ -94,6 +94,8 @@ def read_curves(uri: str, runs: Iterable[tuple[str, object]]) -> list[Curve]:
             vals = {e: v for e, v in vals.items() if math.isfinite(v)}
             if vals:
                 c.series[k] = vals
+        if not c.series:  # only epoch 0 so far (the initial D0's scoring): nothing to draw
+            continue
         best = st.metrics.get("siamese_best_epoch")
         c.logged_best = int(best) if c.finished and best is not None else None
         out.append(c)
