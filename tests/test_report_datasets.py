@@ -308,14 +308,27 @@ def test_a_cell_is_made_by_its_sweep_or_else_its_own_command(tmp_path):
         for seed in (0, 1):
             rid = _run(client, exp, "A", SHREC, cell, "2", seed, 0.9, 0.8, pid)
             client.set_tag(rid, "command", f"gwcnn-run profile=paper cell={cell} seed={seed}")
-    got = collect(uri)
+    got = collect(uri)  # the seeds' own commands, as the one sweep that reruns them
     assert got["split10_distorted"].commands == [
-        "gwcnn-run profile=paper cell=split10_distorted seed=0",
-        "gwcnn-run profile=paper cell=split10_distorted seed=1"]
+        "gwcnn-run -m profile=paper cell=split10_distorted seed=0,1"]
     # the other parent's sweep does not list split10_learned either: its own commands
     assert got["split10_learned"].commands == [
-        "gwcnn-run profile=paper cell=split10_learned seed=0",
-        "gwcnn-run profile=paper cell=split10_learned seed=1"]
+        "gwcnn-run -m profile=paper cell=split10_learned seed=0,1"]
     covering = client.create_run(exp, tags={"kind": "parent", "command": sweep}).info.run_id
     _run(client, exp, "A", SHREC, "split10_distorted", "2", 2, 0.9, 0.8, covering)
     assert sweep in collect(uri)["split10_distorted"].commands
+
+
+def test_commands_that_differ_only_in_the_seed_are_one_sweep():
+    from gwcnn_repro.report.tables import merge_seed_commands
+
+    assert merge_seed_commands(["gwcnn-run cell=a seed=2", "other", "gwcnn-run cell=a seed=10",
+                                "gwcnn-run cell=b seed=0", "gwcnn-run -m cell=a seed=0,1"]) == [
+        "gwcnn-run -m cell=a seed=2,10", "other", "gwcnn-run cell=b seed=0",
+        "gwcnn-run -m cell=a seed=0,1"]  # a sweep's own command is not another's shape
+    assert merge_seed_commands(["X=1 gwcnn-run p=q seed=1", "X=1 gwcnn-run p=q seed=0"]) == [
+        "X=1 gwcnn-run -m p=q seed=0,1"]
+    assert merge_seed_commands(["gwcnn-run cell=a seed=0"]) == ["gwcnn-run cell=a seed=0"]
+    folds = [f"gwcnn-run cell=m seed=0 data.fold={f}" for f in (0, 1, 2)]
+    assert merge_seed_commands(folds, "data.fold") == [
+        "gwcnn-run -m cell=m seed=0 data.fold=0,1,2"]

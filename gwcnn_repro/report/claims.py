@@ -38,6 +38,7 @@ import numpy as np
 from gwcnn_repro.provenance import portable_uris
 from gwcnn_repro.report.compare import paired_difference
 from gwcnn_repro.report.paper import ROWS, TITLES
+from gwcnn_repro.report.tables import merge_seed_commands
 from gwcnn_repro.tracking.context import run_commit
 from gwcnn_repro.tracking.usage import ATTEMPT_TAG, run_wall_s
 
@@ -554,7 +555,8 @@ def _made_by(runs: dict[str, list[Run]]) -> list[str]:
         commits = sorted({run_commit(r.tags) for r in rs})
         protocol = sorted({r.params.get("metric_learning.protocol", "cold") for r in rs
                            if r.params.get("grid.kind") == "learned"})
-        commands = sorted({r.tags["command"] for r in rs if r.tags.get("command")})
+        commands = merge_seed_commands(merge_seed_commands(sorted(
+            {r.tags["command"] for r in rs if r.tags.get("command")})), "data.fold")
         lines.append(f"- `{cell}`: {len(rs)} run{'s' if len(rs) > 1 else ''}, seeds "
                      f"{sorted({r.seed for r in rs})}" + (f", folds {folds}" if folds else "")
                      + (f", protocol {', '.join(protocol)}" if protocol else "")

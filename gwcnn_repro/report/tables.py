@@ -249,7 +249,36 @@ def _cell_runs(client, cell: str, sh: str, runs: list, parent_commands: dict[str
         cmd = parent_cmd if sweep_covers(parent_cmd, cell) else t.get("command", "") or parent_cmd
         if cmd and cmd not in cr.commands:
             cr.commands.append(cmd)
+    cr.commands = merge_seed_commands(merge_seed_commands(cr.commands), "data.fold")
     return cr
+
+
+def merge_seed_commands(commands: list[str], key: str = "seed") -> list[str]:
+    """Commands that differ only in their ``<key>=`` value (``seed``, or ``data.fold``), as one
+    sweep over those values: ``gwcnn-run cell=a seed=0`` and ``... seed=1`` become
+    ``gwcnn-run -m cell=a seed=0,1`` (what reruns them all). Others, and a lone command, stay
+    as they are, in their order."""
+    groups: dict[tuple, list[tuple[int, str]]] = {}
+    for i, cmd in enumerate(commands):
+        words = cmd.split()
+        at = [j for j, w in enumerate(words) if w.startswith(f"{key}=")]
+        if len(at) != 1 or "gwcnn-run" not in words:
+            groups[(cmd,)] = [(i, "")]
+            continue
+        shape = tuple(w if j != at[0] else f"{key}=*" for j, w in enumerate(words))
+        groups.setdefault(shape, []).append((i, words[at[0]].split("=", 1)[1]))
+    out = []
+    for shape, members in groups.items():
+        if len(members) == 1:
+            out.append((members[0][0], commands[members[0][0]]))
+            continue
+        values = sorted({v for _, vs in members for v in vs.split(",")},
+                        key=lambda v: (not v.isdigit(), int(v) if v.isdigit() else 0, v))
+        words = [f"{key}={','.join(values)}" if w == f"{key}=*" else w for w in shape]
+        if "-m" not in words and "--multirun" not in words:
+            words.insert(words.index("gwcnn-run") + 1, "-m")
+        out.append((members[0][0], " ".join(words)))
+    return [cmd for _, cmd in sorted(out)]
 
 
 def collect_all(uri: str, experiment: str = "gwcnn", profile: str | None = None,
