@@ -513,6 +513,30 @@ def test_a_first_epoch_run_beside_other_work_is_priced_by_its_ratio_to_its_next_
     assert alone.first_epoch == pytest.approx(50.0) and alone.n_first == 1
 
 
+def test_the_validation_unit_takes_the_training_part_off_by_the_epochs_own_gw_seconds():
+    """Paper run p: epochs of 150 s, 100 s of them GW solves (ratio 1.5), 1.5 s a shape-epoch.
+    Cold run c (100 training, 20 validation shapes) ran at another time, its cores less busy:
+    epochs of 250 s with 80 s of GW. Its training part is 1.5 x 80 = 120 s, so validation
+    (250 - 120) / 20 = 6.5 s a shape; by the paper run's pace it would be (250 - 150) / 20 =
+    5.0. Without GW seconds the pace rule stays."""
+    from gwcnn_repro.report.progress import RunState, measure_paces
+
+    def state(epoch_s: float, gw_s: float | None) -> RunState:
+        eps = range(2, 12)
+        return RunState("r", "RUNNING", 0, None, None, True, {},
+                        siamese_epoch_s={e: epoch_s for e in eps},
+                        siamese_gw_s={} if gw_s is None else {e: gw_s for e in eps})
+
+    jp, jc = Job(1, "s", "p", 0), Job(1, "s", "c", 0)
+    shapes = {jp: JobShape("learned", 10, 20, 100, 50),
+              jc: JobShape("learned", 10, 20, 100, 50, n_val=20)}
+    p = measure_paces({jp: state(150.0, 100.0), jc: state(250.0, 80.0)}, shapes)
+    assert p.siamese == pytest.approx(1.5)
+    assert p.validation == pytest.approx(6.5) and p.n_validation == 1
+    q = measure_paces({jp: state(150.0, None), jc: state(250.0, None)}, shapes)
+    assert q.validation == pytest.approx(5.0)
+
+
 def test_a_runs_pace_is_the_median_of_its_latest_epochs_not_of_a_busy_half_hour():
     """PACE_EPOCHS warm epochs before a run has a pace of its own; then the median of its last
     PACE_WINDOW: five slow epochs (the cores shared with a test suite) do not set it."""

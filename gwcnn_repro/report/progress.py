@@ -25,9 +25,13 @@ model with six units, each priced by what the store's runs of the plan's profile
   cold map until one is measured;
 - a validation shape-epoch (protocol ``cold`` only: each epoch also maps the shapes of its fixed
   validation pairs cold and warm, ``n_val`` = 2 × ``metric_learning.val_pairs`` of them at most):
-  a cold-protocol run's warm epoch (median, as above) less its training shapes at the Siamese
-  shape-epoch pace, over its validation shapes; priced as a cold map until one is measured (a
-  validation shape is a cold map and a warm one);
+  a cold-protocol run's warm epoch (median, as above) less its training part, over its
+  validation shapes. The training part is the epoch's own GW seconds
+  (``time/siamese_epoch_gw_s``, the training steps' solves) × a paper-protocol epoch's ratio
+  of its seconds to its GW seconds (about 1.03), both measured within an epoch; runs without
+  GW seconds: the training shapes at the Siamese shape-epoch pace, which, measured in other
+  runs at other times, can be off by the load on the cores then. Priced as a cold map until
+  one is measured (a validation shape is a cold map and a warm one);
 - a cold map (the final maps of every shape at the kept D0): ``maps_s`` over the maps a
   FINISHED run solved (``n_train + n_test − maps_cached``), or, where every run read its maps
   from the Γ cache, the runs' timed cold solve per shape (``gw_initial_s``); a fixed grid's
@@ -257,6 +261,8 @@ class RunState:
     alive: bool  # RUNNING and its process alive (tracking.runs.run_alive)
     metrics: dict[str, float]
     siamese_epoch_s: dict[int, float] = field(default_factory=dict)  # epoch -> seconds
+    #: epoch -> the seconds of its training steps' GW solves (``time/siamese_epoch_gw_s``)
+    siamese_gw_s: dict[int, float] = field(default_factory=dict)
     classifier_epochs: int = 0
     params: dict[str, str] = field(default_factory=dict)
     #: the wall seconds its attempts ran so far (their ``usage.attempt<k>`` tags, or its
@@ -321,6 +327,8 @@ def read_run_states(uri: str, profile: str, experiment: str = "gwcnn", now: floa
         # The epochs' times price the cost model's units, a finished run's too.
         best.siamese_epoch_s = {int(m.step): float(m.value) for m in
                                 client.get_metric_history(best.run_id, "time/siamese_epoch_s")}
+        best.siamese_gw_s = {int(m.step): float(m.value) for m in client.get_metric_history(
+            best.run_id, "time/siamese_epoch_gw_s")}
         best.classifier_epochs = max((int(m.step) for m in client.get_metric_history(
             best.run_id, "time/classifier_epoch_s")), default=0)
         out[key] = best
@@ -455,10 +463,10 @@ def run_siamese_pace(state: RunState, n_train: int) -> float:
     """A run's seconds per Siamese shape-epoch: the median of its last PACE_WINDOW warm epochs
     (epoch >= 2) over its training shapes (a cold-protocol run's epochs include its validation
     maps); NaN before it has PACE_EPOCHS of them."""
-    warm = [v for e, v in sorted(state.siamese_epoch_s.items()) if e >= 2]
+    warm = _recent_warm(state)
     if len(warm) < PACE_EPOCHS or n_train <= 0:
         return math.nan
-    return statistics.median(warm[-PACE_WINDOW:]) / n_train
+    return statistics.median(state.siamese_epoch_s[e] for e in warm) / n_train
 
 
 def _first_epoch(firsts: list[tuple[float, float, int, int]], pace: float, val: float
@@ -480,6 +488,37 @@ def _first_epoch(firsts: list[tuple[float, float, int, int]], pace: float, val: 
     if ratios and not math.isnan(pace):
         return [r * pace for r in ratios]
     return absolute
+
+
+def _recent_warm(state: RunState) -> list[int]:
+    """The warm epochs (>= 2) a run's pace is the median of: its last PACE_WINDOW."""
+    return sorted(e for e in state.siamese_epoch_s if e >= 2)[-PACE_WINDOW:]
+
+
+def _validation(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape], pace: float,
+                cold_protocol: list[tuple[float, int, int]]) -> list[float]:
+    """The validation shape-epoch's measurements (module docstring). Where the runs logged
+    their training steps' GW seconds, a cold-protocol epoch's training part is those seconds
+    × how much longer a paper-protocol epoch is than its GW seconds (median; about 1.03): a
+    ratio within each epoch, whatever else shared the cores then. Else the epoch less its
+    training shapes at the paper runs' pace."""
+    ratios, cold = [], []
+    for job, st in states.items():
+        eps = [e for e in _recent_warm(st) if st.siamese_gw_s.get(e, 0.0) > 0]
+        if len(eps) < PACE_EPOCHS:
+            continue
+        if shapes[job].n_val:
+            cold.append((st, eps, shapes[job].n_val))
+        else:
+            ratios.append(statistics.median(st.siamese_epoch_s[e] / st.siamese_gw_s[e]
+                                            for e in eps))
+    if ratios and cold:
+        rho = statistics.median(ratios)
+        return [statistics.median(max(0.0, st.siamese_epoch_s[e] - rho * st.siamese_gw_s[e])
+                                  for e in eps) / n_val for st, eps, n_val in cold]
+    if math.isnan(pace):
+        return []
+    return [max(0.0, e - n_train * pace) / n_val for e, n_train, n_val in cold_protocol]
 
 
 def measure_paces(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape]) -> Paces:
@@ -514,8 +553,7 @@ def measure_paces(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape]
     if not cold:  # every map came from the Γ cache: the runs' timed cold solves instead
         cold = timed
     pace = _median(siamese)
-    val = ([] if math.isnan(pace) else
-           [max(0.0, e - n_train * pace) / n_val for e, n_train, n_val in cold_protocol])
+    val = _validation(states, shapes, pace, cold_protocol)
     first = _first_epoch(firsts, pace, _median(val))
     return Paces(pace, _median(cold), _median(clf), len(siamese), len(cold), len(clf),
                  first_epoch=_median(first), validation=_median(val), n_first=len(first),
