@@ -42,6 +42,8 @@ def folders(tmp_path):
 def test_each_cell_at_both_profiles_and_the_change(folders):
     text = render_scale(*folders)
     assert text.startswith("# What scale changes: profile fast against profile paper")
+    assert ("| row | cell | the paper's acc. / mAP | profile fast: acc. / mAP | runs | "
+            "profile paper: acc. / mAP | runs | change acc. / mAP |") in text
     # 95.7 - 94.8 = +0.9 points, 0.92 - 0.88 = +0.04
     assert ("| row split10_distorted | `split10_distorted` | 90.3 / 0.87 | 94.8 / 0.88 | 3 seeds "
             "| 95.7 / 0.92 | 3 seeds | +0.9 / +0.04 |") in text

@@ -108,8 +108,9 @@ def render_scale(small: str | Path, large: str | Path, provenance: str = "") -> 
     for t, title in sorted(TITLES.items()):
         keys = [k for k in dict.fromkeys([*a, *b]) if k[0] == t]
         lines += [f"## {title}", "",
-                  f"| row | cell | paper acc. / mAP | {pa} acc. / mAP | runs | {pb} acc. / mAP | "
-                  "runs | change acc. / mAP |", "|---|---|---|---|---|---|---|---|"]
+                  f"| row | cell | the paper's acc. / mAP | profile {pa}: acc. / mAP | runs | "
+                  f"profile {pb}: acc. / mAP | runs | change acc. / mAP |",
+                  "|---|---|---|---|---|---|---|---|"]
         for k in keys:
             ca, cb = a.get(k), b.get(k)
             ref = cb or ca
