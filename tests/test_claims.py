@@ -122,7 +122,7 @@ def test_one_sample_links_against_the_papers_figures(results):
     _, res = results
     acc16, map16 = res["4"]  # one run of split16_learned: no interval
     assert (acc16.n, acc16.method, acc16.verdict) == (1, "–", cl.INCONCLUSIVE)
-    assert cl._runs_col(acc16) == "1 run"
+    assert cl.runs_col(acc16) == "1 run"
     assert acc16.diff == pytest.approx(97.0 - 96.6) and map16.diff == pytest.approx(0.93 - 0.72)
     mn10, mn40 = res["5"]  # ModelNet10 folds against GI's 0.75, claimed above -0.05
     assert mn10.method == "one-sample t" and mn10.n == 5

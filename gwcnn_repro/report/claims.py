@@ -38,7 +38,7 @@ import numpy as np
 from gwcnn_repro.provenance import portable_uris
 from gwcnn_repro.report.compare import paired_difference
 from gwcnn_repro.report.paper import ROWS, TITLES
-from gwcnn_repro.report.tables import merge_seed_commands
+from gwcnn_repro.report.tables import sweep_commands
 from gwcnn_repro.tracking.context import run_commit
 from gwcnn_repro.tracking.usage import ATTEMPT_TAG, run_wall_s
 
@@ -477,7 +477,7 @@ def _ours_col(r: LinkResult) -> str:
     return f"{m.show(r.ours_a)} − {m.show(r.ours_b)}"
 
 
-def _runs_col(r: LinkResult) -> str:
+def runs_col(r: LinkResult) -> str:
     if r.method == "paired t":
         return f"{r.n} pairs ({r.n_a} + {r.n_b} runs)"
     if r.link.b is None:
@@ -491,7 +491,7 @@ def _link_row(number: str, r: LinkResult) -> str:
                 and math.isfinite(r.hi) else "–")
     return (f"| {number} | {r.link.text} | {m.name} | {_paper_col(r)} | {_ours_col(r)} | "
             f"{m.show(r.diff, True)} | {interval} | {r.link.claimed} | {r.method} | "
-            f"{_runs_col(r)} | {r.verdict} |")
+            f"{runs_col(r)} | {r.verdict} |")
 
 
 def _claims_tables(results: list[tuple[Claim, list[LinkResult]]], figure: str | None = None
@@ -555,8 +555,8 @@ def _made_by(runs: dict[str, list[Run]]) -> list[str]:
         commits = sorted({run_commit(r.tags) for r in rs})
         protocol = sorted({r.params.get("metric_learning.protocol", "cold") for r in rs
                            if r.params.get("grid.kind") == "learned"})
-        commands = merge_seed_commands(merge_seed_commands(sorted(
-            {r.tags["command"] for r in rs if r.tags.get("command")})), "data.fold")
+        commands = sweep_commands(sorted({r.tags["command"] for r in rs
+                                          if r.tags.get("command")}))
         lines.append(f"- `{cell}`: {len(rs)} run{'s' if len(rs) > 1 else ''}, seeds "
                      f"{sorted({r.seed for r in rs})}" + (f", folds {folds}" if folds else "")
                      + (f", protocol {', '.join(protocol)}" if protocol else "")
@@ -573,9 +573,11 @@ def claim_results(claims: Iterable[Claim], runs: dict[str, list[Run]], profile: 
 
 
 def render_claims(claims: Iterable[Claim], runs: dict[str, list[Run]], profile: str | None,
-                  provenance: str = "", store: str = "", figure: str | None = None) -> str:
+                  provenance: str = "", store: str = "", figure: str | None = None,
+                  results: list[tuple[Claim, list[LinkResult]]] | None = None) -> str:
     """The claims report (Markdown) of ``runs`` (those of one profile, :func:`select_runs`);
-    ``figure``: the file name of its forest plot, shown under the claims' table."""
+    ``figure``: the file name of its forest plot, shown under the claims' table; ``results``:
+    :func:`claim_results` of these, when the caller has them already."""
     lines = ["# The paper's claims, tested on our runs", ""]
     if profile == "smoke":
         lines += ["> Profile `smoke`: synthetic shapes, tiny settings. These verdicts show that "
@@ -584,7 +586,8 @@ def render_claims(claims: Iterable[Claim], runs: dict[str, list[Run]], profile: 
     lines += [f"- runs: the FINISHED cell runs of profile `{profile}` only ({n} runs of "
               f"{len(runs)} cells), each on its cell's data; store {store}",
               provenance.rstrip(), "", *_rules()]
-    results = claim_results(claims, runs, profile)
+    if results is None:
+        results = claim_results(claims, runs, profile)
     lines += _claims_tables(results, figure) + _compute_table(runs) + _made_by(runs)
     return "\n".join(line for line in lines if line is not None) + "\n"
 
@@ -604,8 +607,10 @@ def write_claims(uri: str, out, experiment: str = "gwcnn", profile: str | None =
 
     claims = paper_claims()
     n = sum(len(rs) for rs in runs.values())
-    fig = plot_claims(claim_results(claims, runs, profile), out.with_suffix(".png"),
+    results = claim_results(claims, runs, profile)  # once: the bootstraps are not free
+    fig = plot_claims(results, out.with_suffix(".png"),
                       f"The paper's claims on our runs: profile {profile}, {n} runs")
     out.write_text(render_claims(claims, runs, profile, provenance,
-                                 f"`{portable_uris(uri)}`, experiment `{experiment}`", fig.name))
+                                 f"`{portable_uris(uri)}`, experiment `{experiment}`", fig.name,
+                                 results))
     return out

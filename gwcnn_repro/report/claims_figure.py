@@ -26,6 +26,7 @@ from gwcnn_repro.report.claims import (
     REPRODUCED,
     Claim,
     LinkResult,
+    runs_col,
 )
 
 COLOURS = {REPRODUCED: "#2a9d8f", NOT_REPRODUCED: "#e76f51", INCONCLUSIVE: "#8d8d8d"}
@@ -56,12 +57,6 @@ def row_values(r: LinkResult) -> dict:
                 "threshold": 1 + lk.threshold / ref}
     paper = lk.paper_a - lk.paper_b if _finite(lk.paper_a, lk.paper_b) else None
     return {"ours": r.diff, "lo": r.lo, "hi": r.hi, "paper": paper, "threshold": lk.threshold}
-
-
-def _runs_text(r: LinkResult) -> str:
-    if r.link.b is None:
-        return f"{r.n_a} run" + ("" if r.n_a == 1 else "s")
-    return f"{r.n_a} + {r.n_b} runs"
 
 
 PANELS = (("acc", "accuracy links: Δ (a − b), % points"),
@@ -132,9 +127,9 @@ def _panel(ax, kind: str, rows: list[tuple[Claim, LinkResult]]) -> None:
             ax.plot(v["paper"], y, marker="D", mfc="none", color="black", ms=6)
         if math.isfinite(v["ours"]):
             ax.plot(v["ours"], y, marker="o", color=colour, ms=6)
-            note = f" {_runs_text(r)}"
+            note = f" {runs_col(r)}"
         else:
-            note = "  no runs yet" if r.n_a == 0 else f"  {_runs_text(r)}: no difference"
+            note = "  no runs yet" if r.n_a == 0 else f"  {runs_col(r)}: no difference"
         ax.annotate(note + f" · {r.verdict}", (1.0, y), xycoords=("axes fraction", "data"),
                     fontsize=7, va="center", color=colour)
     ax.set_xlim(lo, hi)

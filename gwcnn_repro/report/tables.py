@@ -249,8 +249,13 @@ def _cell_runs(client, cell: str, sh: str, runs: list, parent_commands: dict[str
         cmd = parent_cmd if sweep_covers(parent_cmd, cell) else t.get("command", "") or parent_cmd
         if cmd and cmd not in cr.commands:
             cr.commands.append(cmd)
-    cr.commands = merge_seed_commands(merge_seed_commands(cr.commands), "data.fold")
+    cr.commands = sweep_commands(cr.commands)
     return cr
+
+
+def sweep_commands(commands: list[str]) -> list[str]:
+    """:func:`merge_seed_commands` over the seeds, then over the ModelNet folds."""
+    return merge_seed_commands(merge_seed_commands(commands, "seed"), "data.fold")
 
 
 def merge_seed_commands(commands: list[str], key: str = "seed") -> list[str]:
