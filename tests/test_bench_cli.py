@@ -20,7 +20,7 @@ def test_gw_bench_prints_every_form_and_pot_and_writes_report(tmp_path, capsys, 
           "--repeats", "1", "--alpha", "0.05", "--d-rank", "8", "--d0-rank", "auto",
           "--batch", "2", "--report", str(report)])
     out = capsys.readouterr().out
-    for row in FORMS + POTS + ("forward, batch 2, 6 it, cold", "Load average"):
+    for row in FORMS + POTS + ("| shape by shape |", "| batched |", "Load average"):
         assert row in out, row
     # Same problem: POT's plan agrees with ours (eps = 4 alpha) far below the plan's scale.
     diffs = [float(x) for x in re.findall(r"max\|T_ours−T_POT\|/max T = ([0-9.e+-]+)", out)]

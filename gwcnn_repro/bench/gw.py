@@ -295,18 +295,84 @@ def _ratios(rows: list[FormRow], args) -> list[str]:
 
 
 def _bench_batch(D0, F, mu0, mu, args, settings, device) -> list[str]:
-    """B copies of the factored shape with small symmetric noise in U, so every map differs."""
-    B = args.batch
+    """A batch of B shapes (:func:`_batch_shapes`), D factored at the benchmark's rank; the
+    cold forward and the warm step (forward and backward in D0) with the CPU projections of
+    the batch shape by shape and batched (``_sinkhorn.PER_SHAPE``; the default picks by the
+    batch's kernel size, ``PER_SHAPE_MIN_BYTES``)."""
+    from gwcnn_repro.gw import _sinkhorn
+
+    B, ci, wi = args.batch, args.cold_iters, args.warm_iters
     g = torch.Generator().manual_seed(1)
-    noise = (torch.randn(B, *F.U.shape, generator=g) * 1e-3).to(device, F.dtype)
-    Fb = LowRankMetric(F.U[None] + noise, F.s[None].expand(B, -1).contiguous())
-    mub = mu[None].expand(B, -1).contiguous()
-    lines = ["", f"Batch of {B} (factored D, dense D0):", ""]
-    t = best_time(lambda: gw_solve(D0, Fb, mu0, mub, settings, n_iter=args.cold_iters), 1,
-                  device)
-    lines.append(f"- forward, batch {B}, {args.cold_iters} it, cold: {t:.4f} s "
-                 f"({t / B:.4f} s per shape)")
-    return lines
+    Fb, mub, what = _batch_shapes(args, F, mu, device)
+    W = torch.randn(B, D0.shape[0], mu.shape[-1], generator=g).to(device, D0.dtype)
+    kernel = torch.empty(B, D0.shape[0], mu.shape[-1], dtype=D0.dtype, device=device)
+    default = "shape by shape" if _sinkhorn._per_shape(kernel) else "batched"
+    del kernel
+    lines = ["", f"Batch of {B} {what} (factored D, dense D0), best of {args.repeats}; the "
+             "Sinkhorn projections of the batch shape by shape or batched (the default at this "
+             f"size: {default}):", "",
+             f"| Sinkhorn schedule | forward, {ci} it, cold (s per shape) | step, {wi} it, "
+             "warm, forward + backward in D0 (s per shape) | Sinkhorn its (cold / warm) |",
+             "|---|---:|---:|---:|"]
+    saved = _sinkhorn.PER_SHAPE, _sinkhorn.PER_SHAPE_MIN_BYTES
+    try:
+        for per_shape in ((True, False) if torch.device(device).type == "cpu" else (False,)):
+            _sinkhorn.PER_SHAPE, _sinkhorn.PER_SHAPE_MIN_BYTES = per_shape, 0
+            name = "shape by shape" if per_shape else "batched"
+            _progress(f"timing the batch of {B}, {name}")
+            t_cold, cold = timed(lambda: gw_solve(D0, Fb, mu0, mub, settings, n_iter=ci),
+                                 args.repeats, device)
+            t_step, warm = timed(_warm_step(D0, Fb, mu0, mub, settings, wi, cold.warm_start(), W),
+                                 args.repeats, device)
+            lines.append(f"| {name} | {t_cold / B:.4f} | {t_step / B:.4f} | "
+                         f"{sum(cold.inner_iters)} / {sum(warm.inner_iters)} |")
+    finally:
+        _sinkhorn.PER_SHAPE, _sinkhorn.PER_SHAPE_MIN_BYTES = saved
+    return lines + ["", "Sinkhorn its: the batch's iterations, the most any of its shapes ran "
+                    "(batched, every shape runs that many)."]
+
+
+def _batch_shapes(args, F, mu, device) -> tuple[LowRankMetric, torch.Tensor, str]:
+    """(factors (B,N,r), measures (B,N), a label) of the batch: the first training mesh of B
+    SHREC'11 classes when the data is there (real shapes converge at different rates), else B
+    copies of the benchmark's shape with noise of 3 % of U's entries (symmetric: D stays
+    U·diag(s)·Uᵀ)."""
+    from gwcnn_repro.settings import data_root
+
+    B = args.batch
+    classes = sorted(p for p in (data_root() / "shrec_16").glob("*") if p.is_dir())
+    paths = [next(iter(sorted(c.glob("train/*.obj"))), None) for c in classes[:B]]
+    if len(paths) == B and all(paths):
+        from gwcnn_repro.geometry import prepare_shape
+
+        Us, ss, mus = [], [], []
+        for path in paths:
+            _progress(f"batch shape {path.parent.parent.name}/{path.name}")
+            sh = prepare_shape(path, n_points=args.n, distance="geodesic", features=("gc",))
+            D = torch.as_tensor(sh.D, dtype=F.dtype, device=device)
+            f = factor_metric(D, rank=F.rank, tol=args.d_tol)
+            Us.append(f.U), ss.append(f.s)
+            mus.append(torch.as_tensor(sh.mu, dtype=F.dtype, device=device))
+        return (LowRankMetric(torch.stack(Us), torch.stack(ss)), torch.stack(mus),
+                f"SHREC'11 shapes ({', '.join(c.name for c in classes[:B])})")
+    g = torch.Generator().manual_seed(1)
+    scale = 3e-2 * float(F.U.abs().mean())
+    noise = (torch.randn(B, *F.U.shape, generator=g) * scale).to(device, F.dtype)
+    return (LowRankMetric(F.U[None] + noise, F.s[None].expand(B, -1).contiguous()),
+            mu[None].expand(B, -1).contiguous(), "copies of the shape, with noise in U")
+
+
+def _warm_step(D0, D, mu0, mu, settings, n_iter, init, W):
+    """A warm solve differentiated in D0 (a fresh leaf each call), its loss ⟨Γ, W⟩ backward;
+    returns the solution."""
+
+    def step():
+        D0g = D0.detach().clone().requires_grad_()
+        sol = gw_solve(D0g, D, mu0, mu, settings, n_iter=n_iter, init=init)
+        (sol.plan * W).sum().backward()
+        return sol
+
+    return step
 
 
 # -- the accuracy table ------------------------------------------------------------------

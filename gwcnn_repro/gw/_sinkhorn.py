@@ -13,7 +13,8 @@ such that the coupling P = exp(C + F ⊕ G) has P·1 = a and Pᵀ·1 = b. Two im
   CPU exp2 takes half the time of exp (1.1 against 2.2 ms for 1M float32 on one core), and
   the GW solver folds log2(e) into its products for free. It returns the plan factored,
   P = diag(u)·K·diag(v) (:class:`ScaledKernel`), since the next GW product does not need P
-  itself and forming it costs two (B,M,N) passes.
+  itself and forming it costs two (B,M,N) passes. A CPU batch whose kernels outgrow the cache
+  is projected shape by shape (``PER_SHAPE``).
 - :func:`sinkhorn_log`: the slow, obviously correct log-domain reference (logsumexp updates, in
   natural logs), differentiable by plain autograd; used by the unrolled reference mode and the
   tests.
@@ -23,8 +24,10 @@ Padded columns (``mask`` False) carry b = 0; their kernel entries are 0 and thei
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -104,7 +107,8 @@ class SinkhornResult:
         G: (B,N) column potentials (0 on padded columns), in the same base.
         n_iter: scaling iterations used.
         error: (B,) L1 error of the row marginal (columns are exact after the last v-update).
-        omega: the over-relaxation used at the end, to seed the next projection of a sequence.
+        omega: the over-relaxation used at the end, to seed the next projection of a sequence
+            (a tuple, one per shape, from a CPU batch projected shape by shape: ``PER_SHAPE``).
         kernel: the coupling as diag(u)·K·diag(v) (:func:`sinkhorn_stabilized`).
     """
 
@@ -113,12 +117,14 @@ class SinkhornResult:
     G: Tensor
     n_iter: int
     error: Tensor
-    omega: float | None = None
+    omega: float | tuple[float, ...] | None = None
     kernel: ScaledKernel | None = None
 
 
 def _masked_log_kernel(C: Tensor, mask: Tensor | None, inplace: bool = False) -> Tensor:
-    if mask is None:
+    # An all-True mask (every shape at full size, as at the paper's n) changes nothing; the
+    # fill would still be a read-write pass over (B,M,N): 5 % of a Siamese epoch's time here.
+    if mask is None or bool(mask.all()):
         return C
     if inplace:
         return C.masked_fill_(~mask[:, None, :], float("-inf"))
@@ -191,7 +197,7 @@ def sinkhorn_stabilized(
     tol: float = 1e-6,
     max_iter: int = 1000,
     omega: float | None = None,
-    omega_init: float = 1.0,
+    omega_init: float | Sequence[float] = 1.0,
     out: Tensor | None = None,
     row_shifted: bool = False,
 ) -> SinkhornResult:
@@ -214,7 +220,8 @@ def sinkhorn_stabilized(
             ``omega_init`` (the solver passes the previous projection's final ω). On a SHREC'11
             shape at alpha = 0.005 this cut 50 outer iterations from 853 scaling iterations to
             about 600, and it stays at ω ≈ 1 on easy problems, where relaxation would hurt.
-        omega_init: starting ω of the adaptive rule.
+        omega_init: starting ω of the adaptive rule: one, or one per shape (a previous
+            result's ``omega``).
         out: (B,M,N) buffer for the kernel K (saves an allocation); may alias nothing else that
             is read here.
         row_shifted: C already holds a row shift that puts each row's sum near 1 (the solver
@@ -228,6 +235,11 @@ def sinkhorn_stabilized(
     """
     if omega is not None and not 0 < omega < 2:
         raise ValueError(f"sinkhorn over-relaxation omega must be in (0, 2), got {omega}")
+    if _per_shape(C):
+        return _each_shape(C, a, b, mask=mask, tol=tol, max_iter=max_iter, omega=omega,
+                           omega_init=omega_init, out=out, row_shifted=row_shifted)
+    if not isinstance(omega_init, (int, float)):  # one shape's entry of a per-shape list
+        (omega_init,) = omega_init
     with torch.no_grad():
         C = _masked_log_kernel(C, mask, inplace=True)
         shifted = _shifted_kernel(C, a, out) if row_shifted else None
@@ -246,6 +258,56 @@ def sinkhorn_stabilized(
             P=None, F=F_out, G=G_out, n_iter=n_done, error=err, omega=state.w,
             kernel=ScaledKernel(state.K, u, v),
         )
+
+
+#: Project a large CPU batch shape by shape, each until its own error is below tol, with its
+#: own over-relaxation: a shape's result is then the same whatever its batch mates (batched,
+#: each runs until the batch's worst error is below tol). On this project's 2-core AMD EPYC
+#: (32 MiB L3) one scaling iteration of 8 shapes at M = 1024, N = 1000 float32 (31 MiB of
+#: kernel, streamed from memory twice an iteration when batched; one shape's 4 MiB stays in
+#: cache) took 2.0 ms shape by shape against 2.6 batched; they were even at 16 MiB and batched
+#: won below (the loop's per-call overhead). A 32-shape Siamese stage ran 79.7 / 73.8 s against
+#: 83.9 / 83.1 s batched, the gain in its cold epoch. Figures: docs/facts.md, "Sinkhorn schedule
+#: of a CPU batch". GPUs keep the batched loop.
+PER_SHAPE = True
+#: The kernel size (bytes, the whole batch) from which a CPU batch is projected shape by shape.
+PER_SHAPE_MIN_BYTES = 24 * 2**20
+
+
+def _per_shape(C: Tensor) -> bool:
+    """Whether :func:`sinkhorn_stabilized` projects the batch C shape by shape (``PER_SHAPE``)."""
+    return (PER_SHAPE and C.shape[0] > 1 and C.device.type == "cpu"
+            and C.numel() * C.element_size() >= PER_SHAPE_MIN_BYTES)
+
+
+def _each_shape(C, a, b, *, mask, tol, max_iter, omega, omega_init, out, row_shifted):
+    """:func:`sinkhorn_stabilized` of each shape of the batch alone, into slices of one kernel
+    buffer; ``omega_init`` is a float or one per shape, and the result's ``omega`` is a tuple
+    (one per shape), ``n_iter`` the most any shape used."""
+    B = C.shape[0]
+    w0 = [float(omega_init)] * B if isinstance(omega_init, (int, float)) else list(omega_init)
+    if len(w0) != B:
+        raise ValueError(f"sinkhorn: {len(w0)} over-relaxations for a batch of {B}")
+    K = torch.empty_like(C) if out is None else out
+    with _one_blas_thread():
+        parts = [
+            sinkhorn_stabilized(
+                C[i : i + 1], a[i : i + 1], b[i : i + 1],
+                mask=None if mask is None else mask[i : i + 1], tol=tol, max_iter=max_iter,
+                omega=omega, omega_init=w0[i], out=K[i : i + 1], row_shifted=row_shifted,
+            )
+            for i in range(B)
+        ]
+    for i, r in enumerate(parts):
+        if r.kernel.K.data_ptr() != K[i].data_ptr():  # pragma: no cover - out= is honoured
+            K[i : i + 1].copy_(r.kernel.K)
+    cat = lambda xs: torch.cat(xs, dim=0)  # noqa: E731
+    return SinkhornResult(
+        P=None, F=cat([r.F for r in parts]), G=cat([r.G for r in parts]),
+        n_iter=max(r.n_iter for r in parts), error=cat([r.error for r in parts]),
+        omega=tuple(float(r.omega) for r in parts),
+        kernel=ScaledKernel(K, cat([r.kernel.u for r in parts]), cat([r.kernel.v for r in parts])),
+    )
 
 
 #: Run the scaling loop of CPU projections on numpy views of the same memory (one OpenBLAS
@@ -305,7 +367,7 @@ class _Scalings:
         """Scaling iterations until the row error is below ``tol``; returns how many ran."""
         if not self.np:
             return self._run(C, tol, max_iter, adaptive, _torch_step)
-        with _openblas_limit()(limits=1, user_api="blas"):
+        with _one_blas_thread():
             return self._run(C, tol, max_iter, adaptive, _numpy_step)
 
     def _run(self, C, tol, max_iter, adaptive, step) -> int:
@@ -384,6 +446,30 @@ def _numpy_step(K, u, a, b, inv_mass, tiny, w):
         u_next *= u
     stats = (float(err.max()), float(u_next.max()), float(v.max()), float(u_next.min()))
     return v, err, u_next, stats
+
+
+_blas_depth = 0  # how many _one_blas_thread() blocks are open (the outermost sets the limit)
+
+
+@contextlib.contextmanager
+def _one_blas_thread():
+    """numpy's BLAS held to one thread; nested blocks cost nothing (entering threadpoolctl's
+    limit takes about 1 ms, which a batch projected shape by shape would pay per shape)."""
+    global _blas_depth
+    limit = _openblas_limit()
+    if _blas_depth or limit is None:
+        _blas_depth += 1
+        try:
+            yield
+        finally:
+            _blas_depth -= 1
+        return
+    with limit(limits=1, user_api="blas"):
+        _blas_depth += 1
+        try:
+            yield
+        finally:
+            _blas_depth -= 1
 
 
 @functools.cache
