@@ -286,29 +286,91 @@ def test_an_unmeasured_unit_is_unknown_not_zero(tmp_path):
     assert "**unknown h of campaign time**" in text  # not 0: every job's cost is unknown
 
 
-def test_the_disk_section_counts_the_datasets_not_started_against_the_free_space(
-        tmp_path, monkeypatch):
+def _hand_progress(rows):
+    """A Progress of hand-set jobs: rows of (cell, status, remaining h, shape), one sweep each
+    (cells named opt* are optional), planned in that order on 2 lanes."""
+    from gwcnn_repro.report.progress import JobProgress, Paces, Plan, Progress, Sweep
+
+    sweeps = {1: tuple(Sweep(name=c, group=1, cells=(c,), seeds=(0,),
+                             optional=c.startswith("opt")) for c, *_ in rows)}
+    plan = Plan(path=Path("plan.yaml"), profile="p", parallel=2, groups=sweeps)
+    jobs = plan.jobs()
+    return Progress(plan, [JobProgress(j, shape, status, None, "", 0.0, h * 3600.0)
+                           for j, (_, status, h, shape) in zip(jobs, rows, strict=True)],
+                    Paces(math.nan, math.nan, math.nan), NOW)
+
+
+def test_the_disk_peak_follows_the_lanes_schedule():
+    """Hand-computed. Lanes: `run` holds one until 10 h; a, b, c, d then take the first free
+    lane: a 0-5 h, b 5-9 h, opt 9-12 h (on the lane b leaves), d 10-11 h (when `run` ends).
+    Stores (n_train × Γ of 1024 × 1000 at 2 bytes + 256): run 10, a 8, b 20, opt 30, d 4
+    shapes; c is a baseline (no store). The 'big' cache (10 GB here) is written from a's start."""
+    from gwcnn_repro.diskspace import gamma_bytes
+    from gwcnn_repro.report.progress import disk_peak
+
+    def learned(n_train, dataset="big"):
+        return JobShape("learned", 10, 20, n_train, 5, dataset, 100, 1000, 1024)
+
+    g = gamma_bytes(1024, 1000)
+    rows = [("run", "running", 10.0, learned(10, "old")), ("a", "not started", 5.0, learned(8)),
+            ("b", "not started", 4.0, learned(20)),
+            ("opt", "not started", 3.0, learned(30)),
+            ("d", "not started", 1.0, learned(4)),
+            ("c", "not started", 0.5, JobShape("none", 0, 20, 100, 50, "big", 100, 1000, 1024))]
+    p = _hand_progress(rows)
+    sched = {j.cell: t for j, t in p.schedule().items()}
+    h = 3600.0
+    assert sched == {"run": (0, 10 * h), "a": (0, 5 * h), "b": (5 * h, 9 * h),
+                     "opt": (9 * h, 12 * h), "d": (10 * h, 11 * h), "c": (11 * h, 11.5 * h)}
+    caches = {"big": 10e9}
+    # Required only: a at 0 h needs 10 GB + 8 Γ; b at 5 h (a has ended) 10 GB + 20 Γ; d at
+    # 10 h 10 GB + 4 Γ less run's 10 Γ, freed; c nothing new. The peak is b's.
+    peak = disk_peak(p, caches, required_only=True)
+    assert peak.job.cell == "b" and peak.beside == () and peak.nbytes == 10e9 + 20 * g
+    # Every sweep: opt at 9 h (b ended at 9 h exactly, so not beside it) 10 GB + 30 Γ; d at
+    # 10 h beside opt: 10 GB + 34 Γ − 10 Γ = 10 GB + 24 Γ. The peak is opt's.
+    peak = disk_peak(p, caches)
+    assert peak.job.cell == "opt" and peak.nbytes == 10e9 + 30 * g
+    # Give d 12 shapes: at 10 h it is 10 GB + 42 Γ − 10 Γ, beside opt.
+    rows[4] = ("d", "not started", 1.0, learned(12))
+    peak = disk_peak(_hand_progress(rows), caches)
+    assert peak.job.cell == "d" and [k.cell for k in peak.beside] == ["opt"]
+    assert peak.nbytes == 10e9 + 32 * g
+    # A cost not measured yet: the schedule, hence the peak, is unknown.
+    rows[1] = ("a", "not started", math.nan, learned(8))
+    assert disk_peak(_hand_progress(rows), caches) is None
+
+
+def test_the_disk_section_gives_the_peak_against_the_free_space(tmp_path, monkeypatch):
     import collections
     import shutil
 
-    from gwcnn_repro.diskspace import gamma_bytes, shape_entry_bytes
+    from gwcnn_repro.diskspace import RESERVE_BYTES, gamma_bytes, shape_entry_bytes
     from gwcnn_repro.report.progress import disk_lines
 
-    plan_path = tmp_path / "plan.yaml"
-    plan_path.write_text(PLAN.replace("cells: [broken]", "cells: [broken, fresh]"))
-    shapes = {**SHAPES, "learned": JobShape("learned", 10, 20, 100, 50, "old", 150, 1000, 1024),
-              "fresh": JobShape("learned", 10, 20, 8, 2, "big", 10, 1000, 1024)}
-    p = collect_progress(_store(tmp_path), load_plan(plan_path),
-                         shape_of=lambda j, prof: shapes[j.cell], now=NOW)
-    need = 10 * shape_entry_bytes(1000) + 2 * 8 * gamma_bytes(1024, 1000)  # 8 training shapes
+    def learned(n_train, dataset="big"):
+        return JobShape("learned", 10, 20, n_train, 5, dataset, 10, 1000, 1024)
+
+    rows = [("run", "running", 10.0, learned(10, "old")), ("a", "not started", 5.0, learned(8)),
+            ("opt", "not started", 3.0, learned(30))]
+    p = _hand_progress(rows)
+    cache = 10 * shape_entry_bytes(1000)
+    g = gamma_bytes(1024, 1000)
+    required, every = cache + 8 * g, cache + 30 * g  # a at 0 h; opt at 5 h, a has ended
     Usage = collections.namedtuple("Usage", "total used free")
-    for free, verdict in ((need - 1, "**does not fit**"), (need + 1, ": fits.")):
+    for free, verdicts in ((required + RESERVE_BYTES - 1, ("**does not fit**",) * 2),
+                           (every + RESERVE_BYTES - 1, (": fits.", "**does not fit**")),
+                           (every + RESERVE_BYTES, (": fits.", ": fits."))):
         monkeypatch.setattr(shutil, "disk_usage", lambda path, f=free: Usage(f, 0, f))
         text = "\n".join(disk_lines(p, tmp_path))
-        assert f"Not started yet: {need / 1e9:.1f} GB" in text and verdict in text
+        req = next(x for x in text.splitlines() if x.startswith("- the required sweeps"))
+        all_ = next(x for x in text.splitlines() if x.startswith("- every sweep"))
+        assert f"{required / 1e9:.1f} GB, when `a/seed0` starts:" in req and verdicts[0] in req
+        assert f"{every / 1e9:.1f} GB, when `opt/seed0` starts:" in all_
+        assert verdicts[1] in all_
         # the started dataset is listed, not counted
-        assert "| old | 150 | 1000 |" in text and "| yes |" in text
-        assert f"| big | 10 | 1000 | {10 * shape_entry_bytes(1000) / 1e9:.1f} GB |" in text
+        assert "| old | 10 | 1000 |" in text and "| yes |" in text
+        assert f"| big | 10 | 1000 | {cache / 1e9:.1f} GB | {30 * g / 1e9:.1f} GB | no |" in text
 
 
 def test_write_progress_writes_the_page_and_its_figure(tmp_path):

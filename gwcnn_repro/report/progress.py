@@ -673,21 +673,28 @@ class Progress:
         its remaining time; the others (stopped and failed ones are run again) start in plan
         order, each on the lane that frees first. ``inf`` for a job of unknown cost, and for
         every later job on its lane (none is, while the lane's time is unknown)."""
+        return {job: end for job, (_, end) in self.schedule().items()}
+
+    def schedule(self) -> dict[Job, tuple[float, float]]:
+        """(start, end) in seconds of campaign time from now of each unfinished job, by the
+        simulation of :meth:`finish_times` (a running job starts at 0; a job starts exactly
+        when the job before it on its lane ends)."""
         import heapq
 
-        out: dict[Job, float] = {}
+        out: dict[Job, tuple[float, float]] = {}
         free: list[float] = []
         for j in self.jobs:
             if j.status == "running":
-                out[j.job] = _known(j.remaining_s)
-                free.append(out[j.job])
+                out[j.job] = (0.0, _known(j.remaining_s))
+                free.append(out[j.job][1])
         free += [0.0] * max(0, self.plan.parallel - len(free))
         heapq.heapify(free)
         for j in self.jobs:
             if j.status in ("finished", "running"):
                 continue
-            out[j.job] = heapq.heappop(free) + _known(j.remaining_s)
-            heapq.heappush(free, out[j.job])
+            start = heapq.heappop(free)
+            out[j.job] = (start, start + _known(j.remaining_s))
+            heapq.heappush(free, out[j.job][1])
         return out
 
     def campaign_s(self, required_only: bool = False) -> float:
@@ -808,15 +815,69 @@ def render_progress(p: Progress, provenance: str = "", resume: str = "",
     return "\n".join(lines)
 
 
+@dataclass(frozen=True)
+class DiskPeak:
+    """The most disk the lanes' schedule needs at once beyond what is written now.
+
+    Attributes:
+        nbytes: shape caches of the datasets no job has started, from the start of their first
+            job, plus the warm-start stores of the learned jobs running then that have not
+            started now, less the stores of the jobs running now that have ended by then.
+        job: the job whose start sets the peak (None when nothing new is written).
+        beside: the other jobs with a new warm-start store on disk then.
+    """
+
+    nbytes: float
+    job: Job | None
+    beside: tuple[Job, ...]
+
+
+def _store_bytes(s: JobShape) -> float:
+    """A learned job's warm-start store (a Γ per training shape, in its checkpoint folder, gone
+    when it FINISHES); 0 for a fixed grid or no map (their maps go to the shared Γ cache)."""
+    from gwcnn_repro.diskspace import gamma_bytes
+
+    return s.n_train * gamma_bytes(s.n_cells, s.n_points) if s.maps == "learned" else 0.0
+
+
+def disk_peak(p: Progress, caches: dict[str, float], required_only: bool = False
+              ) -> DiskPeak | None:
+    """The peak of what :meth:`Progress.schedule` writes (:class:`DiskPeak`), evaluated at
+    each job start; ``caches``: the shape-cache bytes of each dataset no job has started.
+    With ``required_only``, the optional sweeps are left out. None when a job's cost is
+    unknown (the schedule is then unknown past it)."""
+    sched = p.schedule()
+    if not all(math.isfinite(end) for _, end in sched.values()):
+        return None
+    live = [j for j in p.jobs if j.job in sched and not (required_only and j.job.optional)]
+    new = sorted((j for j in live if j.status != "running"), key=lambda j: sched[j.job][0])
+    first: dict[str, float] = {}
+    for j in new:
+        if j.shape.dataset in caches:
+            first.setdefault(j.shape.dataset, sched[j.job][0])
+    best = DiskPeak(0.0, None, ())
+    for j in new:
+        t = sched[j.job][0]
+        on = [k for k in new if sched[k.job][0] <= t < sched[k.job][1] and _store_bytes(k.shape)]
+        freed = sum(_store_bytes(k.shape) for k in live
+                    if k.status == "running" and sched[k.job][1] <= t)
+        need = (sum(b for d, b in caches.items() if d in first and first[d] <= t)
+                + sum(_store_bytes(k.shape) for k in on) - freed)
+        if need > best.nbytes:
+            best = DiskPeak(need, j.job, tuple(k.job for k in on if k is not j))
+    return best
+
+
 def disk_lines(p: Progress, cache_dir: str | Path) -> list[str]:
     """The disk the plan's datasets need (:mod:`gwcnn_repro.diskspace`'s estimates) against the
     free space of the cache: each dataset's shape cache (with or without the dense D, as its
-    jobs' ``data.dense_d``), and the largest learned job's warm-start store (a Γ per training
-    shape, in its checkpoint folder; its maps keep only images) times ``parallel``.
-    A dataset with a started job is taken as cached already."""
+    jobs' ``data.dense_d``) and its largest learned job's warm-start store, then the peak of
+    what the lanes' schedule writes at once (:func:`disk_peak`), with and without the optional
+    sweeps, against the free space less ``diskspace.RESERVE_BYTES`` (what a stage's own check
+    keeps spare). A dataset with a started job is taken as cached already."""
     import shutil
 
-    from gwcnn_repro.diskspace import _existing, gamma_bytes, gb, shape_entry_bytes
+    from gwcnn_repro.diskspace import RESERVE_BYTES, _existing, gb, shape_entry_bytes
 
     data: dict[str, dict] = {}
     for j in p.jobs:
@@ -826,9 +887,7 @@ def disk_lines(p: Progress, cache_dir: str | Path) -> list[str]:
         d = data.setdefault(s.dataset, {"shapes": 0, "n": s.n_points, "gamma": 0,
                                         "started": False, "dense": s.dense_d})
         d["shapes"] = max(d["shapes"], s.n_shapes)
-        if s.maps == "learned":
-            own = s.n_train * gamma_bytes(s.n_cells, s.n_points)  # its warm-start store
-            d["gamma"] = max(d["gamma"], own)
+        d["gamma"] = max(d["gamma"], _store_bytes(s))
         d["started"] |= j.status != "not started"
     if not data:
         return []
@@ -839,7 +898,7 @@ def disk_lines(p: Progress, cache_dir: str | Path) -> list[str]:
              "(0.58 MB: D's eigenpairs only); a stored Γ is 2 bytes a cell and point.", "",
              "| dataset | shapes | n | shape cache | a learned job's warm-start store | started |",
              "|---|---|---|---|---|---|"]
-    caches, peak = 0.0, 0.0
+    caches: dict[str, float] = {}
     for name, d in data.items():
         cache = d["shapes"] * shape_entry_bytes(d["n"], dense_d=d["dense"])
         lines.append(f"| {name} | {d['shapes']} | {d['n']} | {gb(cache)}"
@@ -847,14 +906,30 @@ def disk_lines(p: Progress, cache_dir: str | Path) -> list[str]:
                      f"{gb(d['gamma']) if d['gamma'] else '–'} | "
                      f"{'yes' if d['started'] else 'no'} |")
         if not d["started"]:
-            caches += cache
-            peak = max(peak, d["gamma"])
-    need = caches + p.plan.parallel * peak
-    verdict = ("fits" if need < free else "**does not fit**: the stages refuse to start "
-               "(DiskSpaceError) until entries are made smaller or the cache moves")
-    lines += ["", f"Not started yet: {gb(need)} (their shape caches, and {p.plan.parallel} "
-              f"learned jobs' warm-start stores at once): {verdict}.", ""]
-    return lines
+            caches[name] = cache
+    lines += ["", "The most the lanes' schedule writes at once (the caches of the datasets not "
+              "started, from their first job; the warm-start stores of the learned jobs running "
+              "together, each gone when its job finishes), against the free space less the "
+              f"{gb(RESERVE_BYTES)} a stage keeps spare:", ""]
+    room = free - RESERVE_BYTES
+    optional = any(j.job.optional for j in p.jobs if j.status != "finished")
+    for required_only in ((True, False) if optional else (False,)):
+        peak = disk_peak(p, caches, required_only)
+        what = "the required sweeps" if required_only else "every sweep"
+        if peak is None:
+            lines.append(f"- {what}: unknown (a job's cost is not measured yet)")
+            continue
+        if peak.job is None:
+            lines.append(f"- {what}: nothing new to write: fits.")
+            continue
+        beside = (f", beside {', '.join(f'`{k.label}`' for k in peak.beside)}"
+                  if peak.beside else "")
+        verdict = ("fits" if peak.nbytes <= room else "**does not fit**: that job's stages "
+                   "would refuse to start (DiskSpaceError) until space is freed, the cache "
+                   "moves, or its sweep runs alone")
+        lines.append(f"- {what}: {gb(peak.nbytes)}, when `{peak.job.label}` starts{beside}: "
+                     f"{verdict}.")
+    return lines + [""]
 
 
 def _rel(path: Path) -> str:
