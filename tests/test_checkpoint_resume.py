@@ -247,6 +247,32 @@ def test_two_identical_sweeps_at_once_run_each_cell_and_seed_once(tmp_path, cach
         assert sorted(cell.seeds) == [0, 1]  # the report counts each seed once
 
 
+def test_a_sigterm_stops_the_whole_sweep_and_a_rerun_finishes_it(tmp_path, cache):
+    """A local sweep running its jobs in its own process (joblib with n_jobs=1, as the
+    campaign's lanes run) SIGTERMed mid-job stops there, exit 143: the job
+    is KILLED and checkpointed and no later job starts (Hydra would record the job failed and
+    start the next one, which no signal then stops). The rerun resumes it and runs the rest."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    args = ["-m", "cell=split10_learned", "profile=smoke", "seed=8,9", "hydra.launcher.n_jobs=1",
+            "resources.checkpoint_every_s=0", "paths.output_dir=null", f"tracking.uri={uri}",
+            f"paths.gamma_dir={tmp_path / 'gamma'}", f"hydra.sweep.dir={tmp_path / 'sweep'}"]
+    p = subprocess.run([*_cmd("gwcnn-run"), *args], cwd=tmp_path,
+                       env={**_env(cache), "GWCNN_TEST_KILL_AT": "siamese:1:step0:TERM"},
+                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=900)
+    assert p.returncode == 128 + signal.SIGTERM, p.stdout[-3000:]
+    assert "the sweep stops here (rerun it to resume)" in p.stdout
+    (first,) = _children(uri)  # seed 9 never started
+    assert first.info.status == "KILLED" and first.data.tags["seed"] == "8"
+    p = subprocess.run([*_cmd("gwcnn-run"), *args], cwd=tmp_path, env=_env(cache),
+                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=900)
+    assert p.returncode == 0, p.stdout[-3000:]
+    runs = {r.data.tags["seed"]: r for r in _children(uri)}
+    assert set(runs) == {"8", "9"} and {r.info.status for r in runs.values()} == {"FINISHED"}
+    assert runs["8"].info.run_id == first.info.run_id  # the same run, resumed
+    assert runs["8"].data.tags["resume_count"] == "1"
+    assert runs["9"].data.tags.get("resume_count", "0") == "0"
+
+
 def test_a_requeued_submitit_job_resumes_from_its_checkpoint(tmp_path, cache, reference):
     """submitit's own requeue path: the job receives submitit's preemption/timeout signal
     (SIGUSR2, sent here by the test hook after classifier epoch 5); gwcnn-run checkpoints,

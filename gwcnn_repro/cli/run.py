@@ -324,10 +324,20 @@ def main(cfg: DictConfig) -> dict | float:
         print(setting_error_line(e, cfg), file=sys.stderr)
         raise SystemExit(2) from None
     except Preempted as e:
-        if multirun:  # a failed job of the sweep (the sweep exits non-zero)
+        import multiprocessing
+        import signal
+
+        in_process = multiprocessing.current_process().name == "MainProcess"
+        if multirun and (e.signum not in (signal.SIGTERM, signal.SIGINT) or not in_process):
+            # submitit's requeue signal (its handler takes over), or a job in a worker of the
+            # launcher's pool: a failed job of the sweep (the sweep exits non-zero)
             raise
-        print(f"gwcnn-run: {e}; checkpointed, the run is KILLED (rerun to resume)",
-              file=sys.stderr)
+        # SIGTERM / SIGINT ask the process to stop: in a sweep that runs its jobs in its own
+        # process (the basic launcher, joblib with n_jobs=1, as the campaign's lanes run),
+        # Hydra would record the job failed and start the next one, which no signal would
+        # then stop. SystemExit is no Exception: it ends the sweep.
+        what = "the sweep stops here (rerun it to resume)" if multirun else "rerun to resume"
+        print(f"gwcnn-run: {e}; checkpointed, the run is KILLED; {what}", file=sys.stderr)
         raise SystemExit(128 + e.signum) from None
 
 
