@@ -398,6 +398,10 @@ def test_the_kept_epoch_follows_the_protocols_rule_and_flags_a_disagreement():
         curve_lines([paper], None))
     grid = Curve("b", "cold", False, 5, {VAL_COLD: {0: 1.0, 1: 1.5}, TRAIN: {1: 0.5}})
     assert grid.kept_epoch() == 0  # the cold protocol may keep the initial grid
+    # An unfinished run is named by the page's status: running unless told (stopped here)
+    stopped = Curve("c", "paper", False, 5, {TRAIN: {1: 2.0}}, state="stopped")
+    rows = "\n".join(curve_lines([grid, stopped], None))
+    assert "| `b` (running) |" in rows and "| `c` (stopped) |" in rows
     untrained = Curve("c", "paper", False, 5, {VAL_COLD: {0: 1.0}})
     assert untrained.kept_epoch() == 0 and math.isnan(untrained.kept_loss())
     assert Curve("d", "cold", False, 5).kept_epoch() is None

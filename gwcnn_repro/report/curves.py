@@ -35,6 +35,12 @@ class Curve:
     epochs_total: int | None
     series: dict[str, dict[int, float]] = field(default_factory=dict)
     logged_best: int | None = None  # siamese_best_epoch of a finished run
+    #: the progress page's word for the run: finished, running, stopped (resumable), failed
+    state: str = ""
+
+    @property
+    def status(self) -> str:
+        return self.state or ("finished" if self.finished else "running")
 
     @property
     def selects_on(self) -> str:
@@ -80,6 +86,8 @@ def read_curves(uri: str, runs: Iterable[tuple[str, object]]) -> list[Curve]:
     paper-protocol run has none before its epoch 1)."""
     from mlflow import MlflowClient
 
+    from gwcnn_repro.report.progress import _status
+
     client = MlflowClient(tracking_uri=uri)
     out = []
     for label, st in runs:
@@ -88,7 +96,7 @@ def read_curves(uri: str, runs: Iterable[tuple[str, object]]) -> list[Curve]:
             continue
         total = p.get("metric_learning.epochs", "")
         c = Curve(label, p.get("metric_learning.protocol", "cold"), st.status == "FINISHED",
-                  int(total) if str(total).isdigit() else None)
+                  int(total) if str(total).isdigit() else None, state=_status(st))
         for k in KEYS:
             vals = {int(m.step): float(m.value) for m in client.get_metric_history(st.run_id, k)}
             vals = {e: v for e, v in vals.items() if math.isfinite(v)}
@@ -126,7 +134,7 @@ def curve_lines(curves: list[Curve], figure: str | None) -> list[str]:
             kept += f" (the run logged {c.logged_best})"
         total = f" of {c.epochs_total}" if c.epochs_total else ""
         since = "–" if k is None else str(c.epochs_done - k)
-        lines.append(f"| `{c.label}`{'' if c.finished else ' (running)'} | {c.protocol} | "
+        lines.append(f"| `{c.label}`{'' if c.finished else f' ({c.status})'} | {c.protocol} | "
                      f"{c.epochs_done}{total} | {kept} | {_num(c.kept_loss())} | "
                      f"{_num(c.kept_vs_trend(), '+.1f')} | {_num(last)} | {since} |")
     return lines + [""]
@@ -197,7 +205,7 @@ def plot_curves(curves: list[Curve], out: str | Path) -> Path:
         ax.set_yscale("log")
         ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
         ax.yaxis.set_minor_formatter(ticker.FuncFormatter(_minor_label))
-        state = "finished" if c.finished else f"running, epoch {c.epochs_done}"
+        state = "finished" if c.finished else f"{c.status}, epoch {c.epochs_done}"
         ax.set_title(f"{c.label}: protocol {c.protocol}, {state}; kept epoch {kept}",
                      fontsize=8)
         ax.set_xlabel("Siamese epoch", fontsize=7)
