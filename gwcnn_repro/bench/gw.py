@@ -138,13 +138,7 @@ def _time_form(name, D0x, Dx, mu0, mu, args, settings, device, W, exact) -> Form
     row.inner = f"{sum(cold.inner_iters)} / {sum(warm.inner_iters)}"
     row.gamma_error = f"{_rel_error(cold.gamma, exact):.1e}"
     if not isinstance(D0x, LowRankMetric):  # a factored D0 is a fixed grid: no gradient
-
-        def step() -> None:
-            D0g = D0x.detach().clone().requires_grad_()
-            sol = gw_solve(D0g, Dx, mu0, mu, settings, n_iter=wi, init=init)
-            (sol.plan * W).sum().backward()
-
-        row.step = best_time(step, r, device)
+        row.step = best_time(_warm_step(D0x, Dx, mu0, mu, settings, wi, init, W), r, device)
     return row
 
 
@@ -305,9 +299,8 @@ def _bench_batch(D0, F, mu0, mu, args, settings, device) -> list[str]:
     g = torch.Generator().manual_seed(1)
     Fb, mub, what = _batch_shapes(args, F, mu, device)
     W = torch.randn(B, D0.shape[0], mu.shape[-1], generator=g).to(device, D0.dtype)
-    kernel = torch.empty(B, D0.shape[0], mu.shape[-1], dtype=D0.dtype, device=device)
-    default = "shape by shape" if _sinkhorn._per_shape(kernel) else "batched"
-    del kernel
+    per_shape = _sinkhorn.projects_per_shape((B, D0.shape[0], mu.shape[-1]), D0.dtype, device)
+    default = "shape by shape" if per_shape else "batched"
     lines = ["", f"Batch of {B} {what} (factored D, dense D0), best of {args.repeats}; the "
              "Sinkhorn projections of the batch shape by shape or batched (the default at this "
              f"size: {default}):", "",

@@ -274,10 +274,17 @@ PER_SHAPE = True
 PER_SHAPE_MIN_BYTES = 24 * 2**20
 
 
+def projects_per_shape(shape: tuple[int, ...], dtype: torch.dtype,
+                       device: torch.device | str) -> bool:
+    """Whether :func:`sinkhorn_stabilized` projects a (B,M,N) batch of this dtype and device
+    shape by shape (``PER_SHAPE``, ``PER_SHAPE_MIN_BYTES``)."""
+    nbytes = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
+    return (PER_SHAPE and shape[0] > 1 and torch.device(device).type == "cpu"
+            and nbytes >= PER_SHAPE_MIN_BYTES)
+
+
 def _per_shape(C: Tensor) -> bool:
-    """Whether :func:`sinkhorn_stabilized` projects the batch C shape by shape (``PER_SHAPE``)."""
-    return (PER_SHAPE and C.shape[0] > 1 and C.device.type == "cpu"
-            and C.numel() * C.element_size() >= PER_SHAPE_MIN_BYTES)
+    return projects_per_shape(tuple(C.shape), C.dtype, C.device)
 
 
 def _each_shape(C, a, b, *, mask, tol, max_iter, omega, omega_init, out, row_shifted):
@@ -298,9 +305,6 @@ def _each_shape(C, a, b, *, mask, tol, max_iter, omega, omega_init, out, row_shi
             )
             for i in range(B)
         ]
-    for i, r in enumerate(parts):
-        if r.kernel.K.data_ptr() != K[i].data_ptr():  # pragma: no cover - out= is honoured
-            K[i : i + 1].copy_(r.kernel.K)
     cat = lambda xs: torch.cat(xs, dim=0)  # noqa: E731
     return SinkhornResult(
         P=None, F=cat([r.F for r in parts]), G=cat([r.G for r in parts]),
@@ -457,14 +461,8 @@ def _one_blas_thread():
     limit takes about 1 ms, which a batch projected shape by shape would pay per shape)."""
     global _blas_depth
     limit = _openblas_limit()
-    if _blas_depth or limit is None:
-        _blas_depth += 1
-        try:
-            yield
-        finally:
-            _blas_depth -= 1
-        return
-    with limit(limits=1, user_api="blas"):
+    outer = limit is not None and not _blas_depth
+    with limit(limits=1, user_api="blas") if outer else contextlib.nullcontext():
         _blas_depth += 1
         try:
             yield
