@@ -20,7 +20,16 @@
 # in reports/fast/) after each group, and the campaign's progress page
 # ($REPORTS/paper_progress.md), then once more when every lane is done.
 #
-# Env: PLAN (default scripts/paper_plan.yaml), STORE, REPORTS, LOGS, LANES.
+# Archive: the machine is not kept between sessions (a new session may find no store, no cache
+# and no checkpoint), so the campaign's state lives in the repository, in $ARCHIVE (default
+# reports/<profile>_store; gwcnn_repro/tracking/archive.py). At the start, the archive's runs
+# that the store lacks are imported into it and their checkpoints written back under
+# $GWCNN_CACHE/checkpoints (so a cell stopped on another machine resumes here); while the lanes
+# run, the store and the checkpoints are exported into it every $ARCHIVE_EVERY_S seconds
+# (default 600) and once more at the end. Commit $ARCHIVE before the session ends.
+#
+# Env: PLAN (default scripts/paper_plan.yaml), STORE, REPORTS, LOGS, LANES, ARCHIVE,
+# ARCHIVE_EVERY_S, GWCNN_CACHE (default .cache/gwcnn, as conf/paths).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 . .venv/bin/activate
@@ -40,6 +49,22 @@ if [ ${#groups[@]} -eq 0 ]; then
   read -r -a groups <<< "$all"
 fi
 lanes="${LANES:-$(progress parallel)}" || exit 2
+archive="${ARCHIVE:-reports/${profile}_store}"
+checkpoints="${GWCNN_CACHE:-.cache/gwcnn}/checkpoints"
+
+archive_export() {
+  gwcnn-store export --tracking-uri "$MLFLOW_TRACKING_URI" --checkpoints "$checkpoints" \
+    --out "$archive" 2>&1 | grep -v "Downloading artifacts" || echo "archive export: rc=$?"
+}
+if [ -d "$archive/runs" ]; then
+  gwcnn-store import "$archive" --tracking-uri "$MLFLOW_TRACKING_URI" \
+    --checkpoints "$checkpoints" || { echo "archive import failed: $archive"; exit 2; }
+fi
+# the exporter's sleep is killed with it (an orphaned sleep would hold this script's stdout open)
+( trap 'kill "$nap" 2>/dev/null; exit 0' TERM
+  while :; do sleep "${ARCHIVE_EVERY_S:-600}" & nap=$!; wait "$nap"; archive_export; done ) &
+exporter=$!
+trap 'kill "$exporter" 2>/dev/null' EXIT
 
 report() {
   gwcnn-report --tracking-uri "$MLFLOW_TRACKING_URI" --profile "$profile" --out "$reports" \
@@ -69,5 +94,7 @@ for ((k = 1; k < lanes; k++)); do
 done
 lane 0
 for p in "${pids[@]}"; do wait "$p"; done
+kill "$exporter" 2>/dev/null
+archive_export
 report
 echo "=== $(date -u +%FT%TZ) paper runs: groups ${groups[*]} done"

@@ -427,7 +427,8 @@ def test_paper_runs_lanes_run_every_job_of_the_plan_once(tmp_path):
     plan.write_text(SMOKE_PLAN)
     store, reports = tmp_path / "store" / "mlflow.db", tmp_path / "reports"
     env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
-    env.update(PLAN=str(plan), STORE=str(store), REPORTS=str(reports),
+    archive = tmp_path / "archive"
+    env.update(PLAN=str(plan), STORE=str(store), REPORTS=str(reports), ARCHIVE=str(archive),
                GWCNN_CACHE=str(tmp_path / "cache"), MLFLOW_DISABLE_TELEMETRY="true")
     t0 = time.time()
     p = subprocess.run(["bash", str(REPO / "scripts" / "paper_runs.sh")], env=env,
@@ -449,6 +450,24 @@ def test_paper_runs_lanes_run_every_job_of_the_plan_once(tmp_path):
     assert "3 finished" in page and "**0.0 job-hours**" in page
     assert (reports / "claims.md").exists() and (reports / "table1.md").exists()
     assert time.time() - t0 < 900
+    # the campaign's archive holds the store at the end; on a fresh machine (a new store, an
+    # empty cache) the same command imports it and reruns nothing
+    every = c.search_runs([e.experiment_id for e in c.search_experiments()], "")
+    assert len(list((archive / "runs").glob("*.json"))) == len(every) > len(runs)
+    store2 = tmp_path / "store2" / "mlflow.db"
+    env.update(STORE=str(store2), GWCNN_CACHE=str(tmp_path / "cache2"))
+    p = subprocess.run(["bash", str(REPO / "scripts" / "paper_runs.sh")], env=env,
+                       capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    assert f"{len(list((archive / 'runs').glob('*.json')))} runs imported" in p.stdout
+    c2 = MlflowClient(tracking_uri=f"sqlite:///{store2}")
+    runs2 = c2.search_runs([c2.get_experiment_by_name("gwcnn").experiment_id],
+                           "tags.kind = 'cell'")
+    assert sorted((r.data.tags["cell"], r.data.tags["seed"], r.info.status,
+                   r.data.metrics["test_accuracy"]) for r in runs2) == sorted(
+        (r.data.tags["cell"], r.data.tags["seed"], r.info.status,
+         r.data.metrics["test_accuracy"]) for r in runs)
+    assert not (tmp_path / "cache2" / "shapes").exists()  # nothing was rerun
 
 
 def test_the_tables_say_which_cells_are_under_way_and_where(tmp_path):

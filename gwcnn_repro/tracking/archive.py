@@ -1,0 +1,503 @@
+"""A store's runs and its cells' checkpoints as plain files a repository can hold (issue 18).
+
+The paper-size campaign runs for days in sessions of three hours, and the machine it runs on is
+not kept between sessions: on 2026-12-18 a new session found a fresh machine, without the MLflow
+store of 15 finished runs (27 h of compute) or the checkpoints of the three cells under way. Only
+what was committed survived. So the campaign's state goes into the repository:
+
+    gwcnn-store export --tracking-uri URI --checkpoints CACHE/checkpoints --out DIR
+    gwcnn-store import DIR --tracking-uri URI --checkpoints CACHE/checkpoints
+
+``export`` writes, for every run of the store (parents and cells, every status):
+
+    DIR/runs/<archive id>.json    the run: experiment, name, status, start and end times,
+                                  params, tags, every metric's whole history (step, timestamp,
+                                  value), its dataset inputs and the list of its artifacts
+    DIR/artifacts/<archive id>/   its artifacts up to ``max_artifact_bytes`` each (config, logs,
+                                  plots, the learned D0); larger ones are listed, not copied
+    DIR/checkpoints/<run hash>/   for a run that has not finished, its cell's checkpoint
+                                  (manifest.json and the stages' .pt, gzipped) when the folder
+                                  ``CACHE/checkpoints/<run hash>`` belongs to it
+
+The archive id is the run id the run had in the store where it was first made (kept in the tag
+``gwcnn.archive_id`` by an import), so exporting again after an import rewrites the same files:
+a run's file changes only when the run did. Runs are never removed from an archive by an export
+(a fresh store exports only what it holds); the checkpoint of a run that has since FINISHED is.
+
+``import`` makes each archived run in the store (skipping those already there, by archive id),
+with its start and end times, params, tags, metric histories, inputs and archived artifacts,
+the parent links mapped to the new run ids. A run that was RUNNING when exported is imported as
+KILLED (no process runs it any more). Each archived checkpoint is written back under
+``CACHE/checkpoints/<run hash>`` with its manifest pointing at the new run id, so the next
+``gwcnn-run`` of that cell finds a KILLED run with a checkpoint and resumes it
+(:mod:`~gwcnn_repro.tracking.claim`).
+
+What is not archived, and what that costs:
+
+- the Siamese warm-start store's Γ files (about 1.2 GB for SHREC'11 at n = 1000): an export
+  empties the checkpoint's warm-start index, so the first epoch after an import maps every
+  training shape cold (50 iterations instead of I = 5), as epoch 1 did; the epoch's record
+  shows it (``n_cold``), and the run is tagged ``gwcnn.warm_store_dropped`` with the epoch;
+- the Γ and shape caches (recomputed: about 100 s for SHREC'11's shapes);
+- the LoggedModel of a finished cell (``runs:/<id>/gwcnn``, 4.6 MB, MLflow 3's model entity,
+  not a run artifact): :func:`gwcnn_repro.predict.load_model` needs the original store. The
+  learned D0 (the run's ``model/`` artifacts) is archived.
+"""
+
+from __future__ import annotations
+
+import gzip
+import hashlib
+import json
+import logging
+import os
+import shutil
+import tempfile
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from gwcnn_repro.errors import SettingError
+
+log = logging.getLogger(__name__)
+
+FORMAT = 1
+#: The tag that keeps a run's id in the store where it was first made.
+ARCHIVE_TAG = "gwcnn.archive_id"
+#: The tag an import sets on a run whose Siamese warm-start store was not archived: the Siamese
+#: epochs done at the export (the next one starts cold).
+WARM_DROPPED_TAG = "gwcnn.warm_store_dropped"
+#: Artifacts larger than this are listed in the run's file, not copied (the learned D0 of a
+#: k = 32 grid is 4.2 MB as .npy; a LoggedModel is not a run artifact at all).
+MAX_ARTIFACT_BYTES = 8 << 20
+#: A metric history is written in pages of this many points (MLflow's log_batch limit).
+BATCH = 1000
+#: Stage checkpoints a cell writes (gwcnn_repro.train.checkpoint.STAGES).
+CHECKPOINT_FILES = ("siamese.pt", "classifier.pt")
+MANIFEST = "manifest.json"
+TERMINAL = ("FINISHED", "FAILED", "KILLED")
+
+
+class ArchiveError(SettingError):
+    """An archive folder that cannot be read or written (names the file and the problem)."""
+
+
+@dataclass
+class ExportSummary:
+    runs: int = 0
+    written: int = 0           # run files new or changed
+    artifacts: int = 0         # artifact files copied
+    artifacts_skipped: list[str] = field(default_factory=list)   # "<archive id>/<path> (bytes)"
+    checkpoints: list[str] = field(default_factory=list)         # run hashes
+    checkpoints_removed: list[str] = field(default_factory=list)
+    bytes: int = 0             # the archive's size on disk after the export
+
+
+@dataclass
+class ImportSummary:
+    created: dict[str, str] = field(default_factory=dict)   # archive id -> new run id
+    skipped: list[str] = field(default_factory=list)        # archive ids already in the store
+    checkpoints: list[str] = field(default_factory=list)    # run hashes written
+    checkpoints_skipped: list[str] = field(default_factory=list)  # "<hash>: why"
+
+
+# --- writing ------------------------------------------------------------------------------------
+
+
+def _is_numbers(v) -> bool:
+    return isinstance(v, list) and bool(v) and all(
+        isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+
+
+def _dumps(obj, level: int = 0) -> str:
+    """JSON with sorted keys, one key per line, but a list of numbers on one line (a metric
+    history of 3,000 points is one line, not 3,000). Strings are JSON-escaped as they are."""
+    pad, inner = " " * level, " " * (level + 1)
+    if isinstance(obj, dict) and obj:
+        items = [f"{inner}{json.dumps(str(k))}: {_dumps(obj[k], level + 1).rstrip()}"
+                 for k in sorted(obj)]
+        text = "{\n" + ",\n".join(items) + "\n" + pad + "}"
+    elif isinstance(obj, list) and obj and not _is_numbers(obj):
+        text = "[\n" + ",\n".join(inner + _dumps(v, level + 1).rstrip() for v in obj) + \
+            "\n" + pad + "]"
+    else:
+        text = json.dumps(obj, separators=(",", ":"))
+    return text + "\n" if level == 0 else text
+
+
+def _write_if_changed(path: Path, data: bytes) -> bool:
+    if path.is_file() and path.read_bytes() == data:
+        return False
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+    return True
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def archive_id(run) -> str:
+    return run.data.tags.get(ARCHIVE_TAG) or run.info.run_id
+
+
+def _artifacts(client, run_id: str, path: str | None = None) -> Iterable:
+    for f in client.list_artifacts(run_id, path):
+        if f.is_dir:
+            yield from _artifacts(client, run_id, f.path)
+        else:
+            yield f
+
+
+def _inputs(run) -> list[dict]:
+    out = []
+    for di in (run.inputs.dataset_inputs if run.inputs else []) or []:
+        d = di.dataset
+        out.append({"name": d.name, "digest": d.digest, "source_type": d.source_type,
+                    "source": d.source, "schema": d.schema, "profile": d.profile,
+                    "tags": {t.key: t.value for t in di.tags}})
+    return out
+
+
+def run_record(client, run, ids: dict[str, str]) -> dict:
+    """The archive's record of ``run`` (``ids``: run id -> archive id of the store's runs)."""
+    info, data = run.info, run.data
+    tags = dict(data.tags)
+    parent = tags.get("mlflow.parentRunId")
+    if parent is not None:
+        tags["mlflow.parentRunId"] = ids.get(parent, parent)
+    tags.pop(ARCHIVE_TAG, None)
+    metrics = {}
+    for key in sorted(data.metrics):
+        hist = sorted(client.get_metric_history(info.run_id, key),
+                      key=lambda m: (m.step, m.timestamp))
+        metrics[key] = {"step": [m.step for m in hist], "timestamp": [m.timestamp for m in hist],
+                        "value": [m.value for m in hist]}
+    exp = client.get_experiment(info.experiment_id)
+    return {"format": FORMAT, "archive_id": ids[info.run_id], "experiment": exp.name,
+            "run_name": info.run_name, "status": info.status, "start_time": info.start_time,
+            "end_time": info.end_time, "params": dict(data.params), "tags": tags,
+            "metrics": metrics, "inputs": _inputs(run)}
+
+
+def _strip_warm(state: dict) -> tuple[dict, int]:
+    """A Siamese state with an empty warm-start index (its Γ files are not archived)."""
+    warm = state.get("warm")
+    if not warm or warm.get("kind") != "snapshot":
+        return state, 0
+    n = len(warm.get("ids", []))
+    state = dict(state)
+    state["warm"] = {**warm, "ids": [], "fingerprints": [], "potentials": [], "files": [],
+                     "shapes": [], "slots": []}
+    return state, n
+
+
+def _export_checkpoint(src: Path, dst: Path, run_id: str) -> dict | None:
+    """Copy ``src`` (a cell's checkpoint folder) to ``dst`` if it belongs to ``run_id``."""
+    import io
+
+    import torch
+
+    try:
+        manifest = json.loads((src / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return None
+    if manifest.get("run_id") != run_id:
+        return None
+    info = {"manifest": manifest, "files": {}}
+    for name in CHECKPOINT_FILES:
+        p = src / name
+        if not p.is_file():
+            continue
+        try:
+            state = torch.load(p, weights_only=True, map_location="cpu")
+        except Exception as e:  # a checkpoint being replaced is renamed atomically: not this
+            log.warning("checkpoint %s is unreadable (%s); not archived", p, e)
+            continue
+        dropped = 0
+        if name == "siamese.pt":
+            state, dropped = _strip_warm(state)
+        buf = io.BytesIO()
+        torch.save(state, buf)
+        data = gzip.compress(buf.getvalue(), compresslevel=6, mtime=0)
+        _write_if_changed(dst / f"{name}.gz", data)
+        info["files"][name] = {"label": str(state.get("label")), "bytes": len(data),
+                               "warm_entries_dropped": dropped}
+    if not info["files"]:
+        return None
+    for stale in dst.glob("*.gz"):
+        if stale.name[:-3] not in info["files"]:
+            stale.unlink()
+    _write_if_changed(dst / "checkpoint.json", _dumps(info).encode())
+    return info
+
+
+def export_store(uri: str, out: str | os.PathLike, checkpoints: str | os.PathLike | None = None,
+                 max_artifact_bytes: int = MAX_ARTIFACT_BYTES) -> ExportSummary:
+    """Write every run of the store at ``uri`` (and the checkpoints under ``checkpoints`` that
+    belong to its unfinished runs) into the archive folder ``out``; see the module docstring."""
+    from mlflow import MlflowClient
+    from mlflow.entities import ViewType
+
+    out = Path(out)
+    client = MlflowClient(tracking_uri=uri)
+    summary = ExportSummary()
+    runs = []
+    for exp in client.search_experiments(view_type=ViewType.ACTIVE_ONLY):
+        from gwcnn_repro.tracking.runs import search_all
+
+        runs += search_all(client, exp.experiment_id, "")
+    ids = {r.info.run_id: archive_id(r) for r in runs}
+    ck_root = Path(checkpoints) if checkpoints is not None else None
+    for run in runs:
+        aid = ids[run.info.run_id]
+        rec = run_record(client, run, ids)
+        listed = []
+        for f in _artifacts(client, run.info.run_id):
+            size = int(f.file_size or 0)
+            entry = {"path": f.path, "bytes": size}
+            if size <= max_artifact_bytes:
+                dst = out / "artifacts" / aid / f.path
+                if not (dst.is_file() and dst.stat().st_size == size):
+                    with tempfile.TemporaryDirectory() as tmp:
+                        local = Path(client.download_artifacts(run.info.run_id, f.path, tmp))
+                        dst.parent.mkdir(parents=True, exist_ok=True)
+                        shutil.copyfile(local, dst)
+                    summary.artifacts += 1
+                entry["sha256"] = _sha256(dst)
+                entry["archived"] = True
+            else:
+                entry["archived"] = False
+                summary.artifacts_skipped.append(f"{aid}/{f.path} ({size} bytes)")
+            listed.append(entry)
+        rec["artifacts"] = listed
+        h = run.data.tags.get("config_hash")
+        ck_dst = out / "checkpoints" / h if h else None
+        if ck_dst is not None and run.info.status != "FINISHED" and ck_root is not None:
+            info = _export_checkpoint(ck_root / h, ck_dst, run.info.run_id)
+            if info is not None:
+                rec["checkpoint"] = {"run_hash": h, **info["files"]}
+                summary.checkpoints.append(h)
+        elif ck_dst is not None and run.info.status == "FINISHED" and ck_dst.is_dir():
+            shutil.rmtree(ck_dst)
+            summary.checkpoints_removed.append(h)
+        if _write_if_changed(out / "runs" / f"{aid}.json", _dumps(rec).encode()):
+            summary.written += 1
+        summary.runs += 1
+    summary.bytes = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    return summary
+
+
+# --- reading ------------------------------------------------------------------------------------
+
+
+def read_records(folder: str | os.PathLike) -> list[dict]:
+    """The archive's run records, parents before their children."""
+    folder = Path(folder)
+    runs_dir = folder / "runs"
+    if not runs_dir.is_dir():
+        raise ArchiveError(f"{folder}: not a run archive (no runs/ folder)")
+    recs = []
+    for p in sorted(runs_dir.glob("*.json")):
+        try:
+            rec = json.loads(p.read_text())
+        except ValueError as e:
+            raise ArchiveError(f"{p}: not valid JSON ({e})") from e
+        if rec.get("format") != FORMAT:
+            raise ArchiveError(f"{p}: archive format {rec.get('format')!r}, this code reads "
+                               f"{FORMAT}")
+        for key in ("archive_id", "experiment", "status", "params", "tags", "metrics"):
+            if key not in rec:
+                raise ArchiveError(f"{p}: no {key!r}")
+        recs.append(rec)
+    by_id = {r["archive_id"]: r for r in recs}
+
+    def depth(r, seen=()):
+        parent = r["tags"].get("mlflow.parentRunId")
+        if parent not in by_id or parent in seen:
+            return 0
+        return 1 + depth(by_id[parent], (*seen, r["archive_id"]))
+
+    return sorted(recs, key=lambda r: (depth(r), r.get("start_time") or 0, r["archive_id"]))
+
+
+def _metrics(rec: dict):
+    from mlflow.entities import Metric
+
+    for key, h in rec["metrics"].items():
+        for step, ts, value in zip(h["step"], h["timestamp"], h["value"], strict=True):
+            yield Metric(key, float(value), int(ts), int(step))
+
+
+def _chunks(items: list, n: int):
+    for i in range(0, len(items), n):
+        yield items[i:i + n]
+
+
+def _log_inputs(client, run_id: str, inputs: list[dict]) -> None:
+    if not inputs:
+        return
+    from mlflow.entities import Dataset, DatasetInput, InputTag
+
+    client.log_inputs(run_id, datasets=[
+        DatasetInput(Dataset(name=d["name"], digest=d["digest"], source_type=d["source_type"],
+                             source=d["source"], schema=d.get("schema"),
+                             profile=d.get("profile")),
+                     tags=[InputTag(k, v) for k, v in sorted(d.get("tags", {}).items())])
+        for d in inputs])
+
+
+def _import_checkpoint(folder: Path, rec: dict, run_id: str, uri: str, root: Path,
+                       summary: ImportSummary) -> None:
+    h = rec["checkpoint"]["run_hash"]
+    src = folder / "checkpoints" / h
+    dst = root / h
+    try:
+        info = json.loads((src / "checkpoint.json").read_text())
+    except (OSError, ValueError) as e:
+        summary.checkpoints_skipped.append(f"{h}: {src / 'checkpoint.json'} unreadable ({e})")
+        return
+    if dst.exists():
+        try:
+            owner = json.loads((dst / MANIFEST).read_text()).get("run_id")
+        except (OSError, ValueError):
+            owner = None
+        if owner not in (None, run_id):
+            summary.checkpoints_skipped.append(f"{h}: {dst} belongs to run {owner}")
+            return
+        shutil.rmtree(dst)
+    dst.mkdir(parents=True)
+    for name in info["files"]:
+        gz = src / f"{name}.gz"
+        try:
+            data = gzip.decompress(gz.read_bytes())
+        except (OSError, EOFError, gzip.BadGzipFile) as e:
+            shutil.rmtree(dst)
+            summary.checkpoints_skipped.append(f"{h}: {gz} unreadable ({e})")
+            return
+        (dst / name).write_bytes(data)
+    manifest = {**info["manifest"], "run_id": run_id, "store": uri}
+    (dst / MANIFEST).write_text(json.dumps(manifest, indent=1))
+    summary.checkpoints.append(h)
+
+
+def import_archive(folder: str | os.PathLike, uri: str,
+                   checkpoints: str | os.PathLike | None = None) -> ImportSummary:
+    """Make the archive's runs in the store at ``uri`` and put their checkpoints back under
+    ``checkpoints``; runs already there (by archive id) are skipped. See the module docstring."""
+    from mlflow import MlflowClient
+    from mlflow.entities import Param, RunTag
+
+    from gwcnn_repro.tracking.runs import search_all
+    from gwcnn_repro.tracking.store import ensure_store, store_lock
+
+    folder = Path(folder)
+    recs = read_records(folder)
+    client = MlflowClient(tracking_uri=uri)
+    summary = ImportSummary()
+    new_ids: dict[str, str] = {}
+    exps: dict[str, str] = {}
+    for rec in recs:
+        name = rec["experiment"]
+        if name not in exps:
+            exps[name] = ensure_store(uri, name)
+            for r in search_all(client, exps[name], ""):
+                new_ids[archive_id(r)] = r.info.run_id
+    with store_lock(uri):
+        for rec in recs:
+            aid = rec["archive_id"]
+            if aid in new_ids:
+                summary.skipped.append(aid)
+                continue
+            tags = dict(rec["tags"])
+            parent = tags.get("mlflow.parentRunId")
+            if parent is not None:
+                tags["mlflow.parentRunId"] = new_ids.get(parent, parent)
+            tags[ARCHIVE_TAG] = aid
+            status = rec["status"] if rec["status"] in TERMINAL else "KILLED"
+            ck = rec.get("checkpoint") or {}
+            dropped = (ck.get("siamese.pt") or {}).get("warm_entries_dropped", 0)
+            if dropped:
+                tags[WARM_DROPPED_TAG] = str(ck["siamese.pt"]["label"])
+            run = client.create_run(exps[rec["experiment"]], start_time=rec.get("start_time"),
+                                    run_name=rec.get("run_name"))
+            rid = run.info.run_id
+            new_ids[aid] = rid
+            params = [Param(k, str(v)) for k, v in sorted(rec["params"].items())]
+            for page in _chunks(params, 100):
+                client.log_batch(rid, params=page)
+            run_tags = [RunTag(k, str(v)) for k, v in sorted(tags.items())
+                        if k != "mlflow.runName"]
+            for page in _chunks(run_tags, 100):
+                client.log_batch(rid, tags=page)
+            for page in _chunks(list(_metrics(rec)), BATCH):
+                client.log_batch(rid, metrics=page)
+            _log_inputs(client, rid, rec.get("inputs") or [])
+            for a in rec.get("artifacts", []):
+                src = folder / "artifacts" / aid / a["path"]
+                if not a.get("archived"):
+                    continue
+                if not src.is_file():
+                    raise ArchiveError(f"{src}: listed in {aid}.json but missing")
+                sub = str(Path(a["path"]).parent)
+                client.log_artifact(rid, str(src), None if sub == "." else sub)
+            client.set_terminated(rid, status, end_time=rec.get("end_time"))
+            summary.created[aid] = rid
+            if ck and checkpoints is not None:
+                _import_checkpoint(folder, rec, rid, uri, Path(checkpoints), summary)
+    return summary
+
+
+# --- the command --------------------------------------------------------------------------------
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``gwcnn-store export|import``: see the module docstring."""
+    import argparse
+
+    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+    p = argparse.ArgumentParser(prog="gwcnn-store", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    e = sub.add_parser("export", help="write the store's runs and checkpoints into a folder")
+    e.add_argument("--out", required=True, help="the archive folder")
+    i = sub.add_parser("import", help="make an archive's runs in a store")
+    i.add_argument("folder", help="the archive folder")
+    for q in (e, i):
+        q.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI",
+                                                                "sqlite:///mlflow.db"))
+        q.add_argument("--checkpoints", default=None,
+                       help="the cells' checkpoint folder (<paths.cache_dir>/checkpoints)")
+    e.add_argument("--max-artifact-bytes", type=int, default=MAX_ARTIFACT_BYTES)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    try:
+        if args.cmd == "export":
+            s = export_store(args.tracking_uri, args.out, args.checkpoints,
+                             args.max_artifact_bytes)
+            print(f"{s.runs} runs ({s.written} files new or changed), {s.artifacts} artifacts "
+                  f"copied, {len(s.artifacts_skipped)} too large, checkpoints of "
+                  f"{len(s.checkpoints)} unfinished runs, {len(s.checkpoints_removed)} "
+                  f"removed (finished); archive {s.bytes / 2**20:.1f} MiB in {args.out}")
+            for a in s.artifacts_skipped:
+                print(f"  not copied: {a}")
+        else:
+            s = import_archive(args.folder, args.tracking_uri, args.checkpoints)
+            print(f"{len(s.created)} runs imported, {len(s.skipped)} already in the store, "
+                  f"{len(s.checkpoints)} checkpoints written back")
+            for c in s.checkpoints_skipped:
+                print(f"  checkpoint not written: {c}")
+    except ArchiveError as err:
+        print(f"gwcnn-store: {err}")
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
