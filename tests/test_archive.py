@@ -91,6 +91,10 @@ def test_a_stopped_cell_resumes_on_a_fresh_machine_from_the_archive(tmp_path):
     assert info["manifest"]["run_id"] == run_a.info.run_id
     assert info["files"]["siamese.pt"]["label"] == "siamese:2:step1"
     assert info["files"]["siamese.pt"]["warm_entries_dropped"] > 0  # Γ files are not archived
+    page = (archive / "README.md").read_text()
+    assert "- runs: 2 (1 cell runs: 1 KILLED; the rest are sweep parents)" in page
+    assert f"| `split10_learned` | 8 | – | KILLED | – | – | `siamese:2:step1` | " \
+           f"`{run_a.info.run_id}` |" in page
     # exporting again changes nothing: the same files, byte for byte
     before = {q: q.read_bytes() for q in archive.rglob("*") if q.is_file()}
     s2 = export_store(uri_a, archive, a / "cache" / "checkpoints")
@@ -194,3 +198,34 @@ def test_records_are_read_parents_first_and_bad_files_are_named(tmp_path):
     with pytest.raises(ArchiveError, match=r"z\.json: no 'experiment'"):
         read_records(tmp_path)
     assert issubclass(ArchiveError, ValueError)
+
+
+@pytest.mark.parametrize("dtype", ["float16", "float32", "float64"])
+def test_packed_matrices_come_back_bit_for_bit(dtype):
+    """A checkpoint's square matrices are archived as an upper triangle and a mirror XOR: the
+    unpacked tensor has exactly the original bits (NaN, -0.0 and asymmetric entries included),
+    and anything else passes through untouched."""
+    import torch
+
+    from gwcnn_repro.tracking.archive import SYM_KEY, SYM_MIN, _pack, _unpack
+
+    g = torch.Generator().manual_seed(0)
+    dt = getattr(torch, dtype)
+    sym = torch.rand(SYM_MIN, SYM_MIN, generator=g, dtype=torch.float64)
+    sym = (sym + sym.T).to(dt)
+    asym = sym.clone()
+    asym[3, 5] = float("nan")
+    asym[7, 2] = -0.0
+    asym[10, 40] += 1.0
+    small = torch.rand(SYM_MIN - 1, SYM_MIN - 1, generator=g).to(dt)
+    state = {"a": [sym, asym], "b": (small, 3, "x"), "c": torch.arange(5)}
+    packed = _pack(state)
+    assert SYM_KEY in packed["a"][0] and SYM_KEY in packed["a"][1]
+    assert packed["b"][0] is small and packed["c"] is state["c"]
+    assert int((packed["a"][0]["xor"] != 0).sum()) == 0  # a symmetric matrix: an all-zero XOR
+    assert int((packed["a"][1]["xor"] != 0).sum()) == 3
+    back = _unpack(packed)
+    bits = getattr(torch, {2: "int16", 4: "int32", 8: "int64"}[sym.element_size()])
+    for x, y in zip(state["a"], back["a"], strict=True):
+        assert y.dtype == x.dtype and torch.equal(x.view(bits), y.view(bits))
+    assert back["b"][1:] == (3, "x") and torch.equal(back["c"], state["c"])

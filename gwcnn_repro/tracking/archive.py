@@ -16,8 +16,9 @@ what was committed survived. So the campaign's state goes into the repository:
     DIR/artifacts/<archive id>/   its artifacts up to ``max_artifact_bytes`` each (config, logs,
                                   plots, the learned D0); larger ones are listed, not copied
     DIR/checkpoints/<run hash>/   for a run that has not finished, its cell's checkpoint
-                                  (manifest.json and the stages' .pt, gzipped) when the folder
-                                  ``CACHE/checkpoints/<run hash>`` belongs to it
+                                  (manifest.json and the stages' .pt, gzipped, each large
+                                  square matrix as its upper triangle and a mirror XOR)
+                                  when ``CACHE/checkpoints/<run hash>`` belongs to it
 
 The archive id is the run id the run had in the store where it was first made (kept in the tag
 ``gwcnn.archive_id`` by an import), so exporting again after an import rewrites the same files:
@@ -198,6 +199,58 @@ def _strip_warm(state: dict) -> tuple[dict, int]:
     return state, n
 
 
+#: A square float matrix at least this wide is archived as its upper triangle and, for the
+#: strict lower one, the XOR of its bits with the mirrored upper entries: exact, and about half
+#: the bytes once gzipped, since the learnable metric W, Adam's moments of it and the best D0 are
+#: symmetric, or nearly (measured on a paper-size Siamese checkpoint: 0 % of D0's entries differ
+#: from their mirror, 3 % of W's, 32-36 % of the moments', in their last bits; 14.7 MB of
+#: gzipped matrices became 7.9 MB).
+SYM_MIN = 64
+SYM_KEY = "__gwcnn_mirrored__"
+_INT_OF = {2: "int16", 4: "int32", 8: "int64"}
+
+
+def _pack(obj):
+    """``obj`` with each large square float tensor replaced by (upper triangle, XOR of the
+    strict lower triangle's bits with the mirrored upper ones)."""
+    import torch
+
+    if isinstance(obj, torch.Tensor):
+        if (obj.ndim == 2 and obj.shape[0] == obj.shape[1] >= SYM_MIN
+                and obj.is_floating_point() and obj.element_size() in _INT_OF):
+            n, t = obj.shape[0], obj.contiguous()
+            ints = t.view(getattr(torch, _INT_OF[t.element_size()]))
+            i, j = torch.triu_indices(n, n)
+            k, m = torch.triu_indices(n, n, 1)
+            return {SYM_KEY: n, "triu": t[i, j].clone(), "xor": ints[m, k] ^ ints[k, m]}
+        return obj
+    if isinstance(obj, dict):
+        return {k: _pack(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_pack(v) for v in obj)
+    return obj
+
+
+def _unpack(obj):
+    """The inverse of :func:`_pack`, bit for bit."""
+    import torch
+
+    if isinstance(obj, dict):
+        if SYM_KEY in obj:
+            n, triu = int(obj[SYM_KEY]), obj["triu"]
+            out = torch.empty(n, n, dtype=triu.dtype)
+            i, j = torch.triu_indices(n, n)
+            out[i, j] = triu
+            ints = out.view(getattr(torch, _INT_OF[out.element_size()]))
+            k, m = torch.triu_indices(n, n, 1)
+            ints[m, k] = ints[k, m] ^ obj["xor"]
+            return out
+        return {k: _unpack(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_unpack(v) for v in obj)
+    return obj
+
+
 def _export_checkpoint(src: Path, dst: Path, run_id: str) -> dict | None:
     """Copy ``src`` (a cell's checkpoint folder) to ``dst`` if it belongs to ``run_id``."""
     import io
@@ -224,7 +277,7 @@ def _export_checkpoint(src: Path, dst: Path, run_id: str) -> dict | None:
         if name == "siamese.pt":
             state, dropped = _strip_warm(state)
         buf = io.BytesIO()
-        torch.save(state, buf)
+        torch.save(_pack(state), buf)
         data = gzip.compress(buf.getvalue(), compresslevel=6, mtime=0)
         _write_if_changed(dst / f"{name}.gz", data)
         info["files"][name] = {"label": str(state.get("label")), "bytes": len(data),
@@ -290,8 +343,56 @@ def export_store(uri: str, out: str | os.PathLike, checkpoints: str | os.PathLik
         if _write_if_changed(out / "runs" / f"{aid}.json", _dumps(rec).encode()):
             summary.written += 1
         summary.runs += 1
+    _write_if_changed(out / "README.md", archive_readme(read_records(out)).encode())
     summary.bytes = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     return summary
+
+
+def _last(metrics: dict, key: str) -> float | None:
+    values = metrics.get(key, {}).get("value") or []
+    return values[-1] if values else None
+
+
+def archive_readme(recs: list[dict]) -> str:
+    """The archive's own page: what it holds (a row per cell run) and how to use it. It names
+    no time of export, so it changes only when a run does."""
+    cells = [r for r in recs if r["tags"].get("kind") == "cell"]
+    rows = []
+    for r in sorted(cells, key=lambda r: (r["tags"].get("cell", ""), r["tags"].get("seed", ""),
+                                          r["params"].get("data.fold", ""), r["archive_id"])):
+        t = r["tags"]
+        acc, mAP = (_last(r["metrics"], k) for k in ("test_accuracy", "test_map"))
+        ck = r.get("checkpoint") or {}
+        where = ", ".join(f"`{v['label']}`" for k, v in sorted(ck.items()) if k != "run_hash")
+        fold = r["params"].get("data.fold")
+        rows.append(f"| `{t.get('cell', '?')}` | {t.get('seed', '?')} | "
+                    f"{fold if fold not in (None, 'None', 'null') else '–'} | {r['status']} | "
+                    f"{'–' if acc is None else f'{100 * acc:.1f}'} | "
+                    f"{'–' if mAP is None else f'{mAP:.3f}'} | {where or '–'} | "
+                    f"`{r['archive_id']}` |")
+    status = {}
+    for r in cells:
+        status[r["status"]] = status.get(r["status"], 0) + 1
+    counts = ", ".join(f"{n} {k}" for k, n in sorted(status.items())) or "none"
+    return "\n".join([
+        "# A run archive (gwcnn-store export)",
+        "",
+        "Every run of an MLflow store and the checkpoints of its unfinished cells, as files "
+        "(`gwcnn_repro/tracking/archive.py`). Written by `gwcnn-store export`; do not edit.",
+        "",
+        f"- runs: {len(recs)} ({len(cells)} cell runs: {counts}; the rest are sweep parents)",
+        f"- checkpoints: {sum(1 for r in cells if r.get('checkpoint'))} "
+        "(`checkpoints/<run hash>/`)",
+        "- rebuild a store and its reports from it:",
+        "  `gwcnn-store import <this folder> --tracking-uri sqlite:///store.db` "
+        "(add `--checkpoints $GWCNN_CACHE/checkpoints` to resume the unfinished cells), then "
+        "`gwcnn-report --tracking-uri sqlite:///store.db --profile <profile> --out DIR`",
+        "",
+        "| cell | seed | fold | status | test accuracy % | test mAP | checkpoint | archive id |",
+        "|---|---|---|---|---|---|---|---|",
+        *rows,
+        "",
+    ])
 
 
 # --- reading ------------------------------------------------------------------------------------
@@ -355,6 +456,10 @@ def _log_inputs(client, run_id: str, inputs: list[dict]) -> None:
 
 def _import_checkpoint(folder: Path, rec: dict, run_id: str, uri: str, root: Path,
                        summary: ImportSummary) -> None:
+    import io
+
+    import torch
+
     h = rec["checkpoint"]["run_hash"]
     src = folder / "checkpoints" / h
     dst = root / h
@@ -381,7 +486,15 @@ def _import_checkpoint(folder: Path, rec: dict, run_id: str, uri: str, root: Pat
             shutil.rmtree(dst)
             summary.checkpoints_skipped.append(f"{h}: {gz} unreadable ({e})")
             return
-        (dst / name).write_bytes(data)
+        try:
+            state = torch.load(io.BytesIO(data), weights_only=True, map_location="cpu")
+        except Exception as e:
+            shutil.rmtree(dst)
+            summary.checkpoints_skipped.append(f"{h}: {gz} unreadable ({e})")
+            return
+        buf = io.BytesIO()
+        torch.save(_unpack(state), buf)
+        (dst / name).write_bytes(buf.getvalue())
     manifest = {**info["manifest"], "run_id": run_id, "store": uri}
     (dst / MANIFEST).write_text(json.dumps(manifest, indent=1))
     summary.checkpoints.append(h)
