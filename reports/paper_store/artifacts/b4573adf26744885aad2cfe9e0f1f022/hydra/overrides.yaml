@@ -1,0 +1,3 @@
+- profile=paper
+- cell=split16_baseline
+- seed=0
