@@ -773,7 +773,9 @@ def render_progress(p: Progress, provenance: str = "", resume: str = "",
     if provenance:
         lines.append(provenance.rstrip("\n"))
     if resume:
-        lines.append(f"- resume (skips what is FINISHED, resumes what stopped): `{resume}`")
+        lines.append(f"- resume (skips what is FINISHED, resumes what stopped, on this machine or "
+                     f"a new one, from the run archive `reports/{p.plan.profile}_store`): "
+                     f"`{resume}`")
     lines += ["", "The estimate prices six units by what this store's runs measured (the "
               "module docstring of `gwcnn_repro/report/progress.py` says how); preprocessing "
               "and the initial D0's scoring are not counted. Wall time so far: the time a job's "
@@ -1009,7 +1011,7 @@ def write_progress(uri: str, out: str | Path, plan_path: str | Path = PLAN_FILE,
     p = collect_progress(uri, plan, experiment, shape_of=shape_of)
     out = Path(out)
     fig = plot_progress(p, out.with_suffix(".png"))
-    text = render_progress(p, provenance, resume="bash scripts/paper_runs.sh",
+    text = render_progress(p, provenance, resume="bash scripts/paper_resume.sh",
                            cache_dir=cache_root())
     text += f"\n![progress]({fig.name})\n"
     curves = read_curves(uri, [(j.job.label, j.state) for j in p.jobs if j.state is not None])
