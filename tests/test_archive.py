@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import signal
 import subprocess
 from pathlib import Path
@@ -34,8 +35,9 @@ from gwcnn_repro.tracking.archive import (
 )
 
 
-def _job(work: Path, cache: Path, attempt: int, kill: str | None = None):
-    args = [*CELL, f"tracking.uri=sqlite:///{work / 'mlflow.db'}",
+def _job(work: Path, cache: Path, attempt: int, kill: str | None = None,
+         cell: str = "split10_learned"):
+    args = [f"cell={cell}", *CELL[1:], f"tracking.uri=sqlite:///{work / 'mlflow.db'}",
             f"paths.gamma_dir={work / 'gamma'}", f"hydra.run.dir={work / f'run{attempt}'}"]
     env = {"GWCNN_TEST_KILL_AT": kill} if kill else {}
     return subprocess.run([*_cmd("gwcnn-run"), *args], cwd=work, env={**_env(cache), **env},
@@ -70,7 +72,9 @@ def _artifacts(uri: str, run_id: str) -> dict[str, str]:
 
 
 @pytest.mark.slow
-def test_a_stopped_cell_resumes_on_a_fresh_machine_from_the_archive(tmp_path):
+@pytest.mark.parametrize("cell", ["split10_learned", "split10_learned_paper"])
+def test_a_stopped_cell_resumes_on_a_fresh_machine_from_the_archive(tmp_path, cell):
+    """Both Siamese protocols: the paper's warm chain restarts cold after the import."""
     import torch
     from mlflow import MlflowClient
 
@@ -78,7 +82,7 @@ def test_a_stopped_cell_resumes_on_a_fresh_machine_from_the_archive(tmp_path):
     for d in (a, b):
         (d / "cache").mkdir(parents=True)
     # machine A: stopped mid-epoch 2, checkpointed
-    p = _job(a, a / "cache", 0, kill="siamese:2:step1:TERM")
+    p = _job(a, a / "cache", 0, kill="siamese:2:step1:TERM", cell=cell)
     assert p.returncode == 128 + signal.SIGTERM, p.stdout[-3000:]
     uri_a = f"sqlite:///{a / 'mlflow.db'}"
     (run_a,) = _children(uri_a)
@@ -93,7 +97,7 @@ def test_a_stopped_cell_resumes_on_a_fresh_machine_from_the_archive(tmp_path):
     assert info["files"]["siamese.pt"]["warm_entries_dropped"] > 0  # Γ files are not archived
     page = (archive / "README.md").read_text()
     assert "- runs: 2 (1 cell runs: 1 KILLED; the rest are sweep parents)" in page
-    assert f"| `split10_learned` | 8 | – | KILLED | – | – | `siamese:2:step1` | " \
+    assert f"| `{cell}` | 8 | – | KILLED | – | – | `siamese:2:step1` | " \
            f"`{run_a.info.run_id}` |" in page
     # exporting again changes nothing: the same files, byte for byte
     before = {q: q.read_bytes() for q in archive.rglob("*") if q.is_file()}
@@ -133,9 +137,14 @@ def test_a_stopped_cell_resumes_on_a_fresh_machine_from_the_archive(tmp_path):
     assert not again.created and len(again.skipped) == 2
 
     # the rerun on B resumes the imported run and finishes it
-    p = _job(b, b / "cache", 1)
+    p = _job(b, b / "cache", 1, cell=cell)
     assert p.returncode == 0, p.stdout[-4000:]
     assert f"resuming run {run_b.info.run_id} from checkpoint siamese:2:step1" in p.stdout
+    # the warm-start Γ files stayed on A: epoch 2's maps on B start cold (an uninterrupted run
+    # maps every shape warm after epoch 1; the smoke profile has 2 Siamese epochs)
+    solves = {int(e): (int(c), int(w)) for e, c, w in re.findall(
+        r"metric learning epoch (\d+)/\d+: .*\((\d+) cold / (\d+) warm solves\)", p.stdout)}
+    assert list(solves) == [2] and solves[2][0] > 0, solves
     (done,) = _children(uri_b)
     assert done.info.run_id == run_b.info.run_id and done.info.status == "FINISHED"
     assert done.data.tags["resume_count"] == "1"
