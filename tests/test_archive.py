@@ -238,3 +238,39 @@ def test_packed_matrices_come_back_bit_for_bit(dtype):
     for x, y in zip(state["a"], back["a"], strict=True):
         assert y.dtype == x.dtype and torch.equal(x.view(bits), y.view(bits))
     assert back["b"][1:] == (3, "x") and torch.equal(back["c"], state["c"])
+
+
+def test_a_checkpoint_saved_during_the_export_makes_it_read_the_run_again(tmp_path, monkeypatch):
+    """The run's record and its checkpoint must say the same epoch: a checkpoint written while
+    the record is read (a cell ending an epoch during an export) makes the export read both
+    again, so the archive holds the later checkpoint with the record read after it."""
+    import torch
+    from mlflow import MlflowClient
+
+    from gwcnn_repro.tracking import archive
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(uri)
+    run = client.create_run(client.create_experiment("gwcnn"),
+                            tags={"kind": "cell", "config_hash": "h1", "cell": "c"})
+    ck = tmp_path / "checkpoints" / "h1"
+    ck.mkdir(parents=True)
+    (ck / "manifest.json").write_text(json.dumps({"run_id": run.info.run_id}))
+    torch.save({"label": "siamese:1"}, ck / "siamese.pt")
+    calls = []
+    real = archive.run_record
+
+    def record_then_epoch_ends(client_, run_, ids):
+        calls.append(run_.info.run_id)
+        rec = real(client_, run_, ids)
+        if len(calls) == 1:  # the cell saves its next epoch while the record is being read
+            client.log_metric(run.info.run_id, "train/loss", 1.0, step=2)
+            torch.save({"label": "siamese:2", "pad": torch.zeros(8)}, ck / "siamese.pt")
+        return rec
+
+    monkeypatch.setattr(archive, "run_record", record_then_epoch_ends)
+    s = export_store(uri, tmp_path / "archive", tmp_path / "checkpoints")
+    assert calls == [run.info.run_id] * 2 and s.checkpoints == ["h1"]
+    (rec,) = read_records(tmp_path / "archive")
+    assert rec["checkpoint"]["siamese.pt"]["label"] == "siamese:2"
+    assert rec["metrics"]["train/loss"]["step"] == [2]

@@ -8,7 +8,9 @@ what was committed survived. So the campaign's state goes into the repository:
     gwcnn-store export --tracking-uri URI --checkpoints CACHE/checkpoints --out DIR
     gwcnn-store import DIR --tracking-uri URI --checkpoints CACHE/checkpoints
 
-``export`` writes, for every run of the store (parents and cells, every status):
+``export`` writes, for every run of the store (parents and cells, every status; a running
+cell's record and checkpoint are read again if it saved a checkpoint meanwhile, so the two
+agree on how far the run got):
 
     DIR/runs/<archive id>.json    the run: experiment, name, status, start and end times,
                                   params, tags, every metric's whole history (step, timestamp,
@@ -291,6 +293,23 @@ def _export_checkpoint(src: Path, dst: Path, run_id: str) -> dict | None:
     return info
 
 
+#: How often a run's record and checkpoint are read again when the checkpoint changed while
+#: they were read (an epoch ends every few minutes at paper size: a retry is rare, two rarer).
+RECORD_TRIES = 3
+
+
+def _stamp(folder: Path) -> tuple:
+    """What changes when a cell saves a checkpoint: each stage file's (name, mtime, size)."""
+    out = []
+    for name in CHECKPOINT_FILES:
+        try:
+            st = (folder / name).stat()
+        except OSError:
+            continue
+        out.append((name, st.st_mtime_ns, st.st_size))
+    return tuple(out)
+
+
 def export_store(uri: str, out: str | os.PathLike, checkpoints: str | os.PathLike | None = None,
                  max_artifact_bytes: int = MAX_ARTIFACT_BYTES) -> ExportSummary:
     """Write every run of the store at ``uri`` (and the checkpoints under ``checkpoints`` that
@@ -310,7 +329,16 @@ def export_store(uri: str, out: str | os.PathLike, checkpoints: str | os.PathLik
     ck_root = Path(checkpoints) if checkpoints is not None else None
     for run in runs:
         aid = ids[run.info.run_id]
-        rec = run_record(client, run, ids)
+        h = run.data.tags.get("config_hash")
+        live = ck_root is not None and h is not None and run.info.status != "FINISHED"
+        for _ in range(RECORD_TRIES):  # a checkpoint saved meanwhile: read the run again
+            stamp = _stamp(ck_root / h) if live else None
+            run = client.get_run(run.info.run_id) if live else run
+            rec = run_record(client, run, ids)
+            info = _export_checkpoint(ck_root / h, out / "checkpoints" / h,
+                                      run.info.run_id) if live else None
+            if not live or _stamp(ck_root / h) == stamp:
+                break
         listed = []
         for f in _artifacts(client, run.info.run_id):
             size = int(f.file_size or 0)
@@ -330,13 +358,10 @@ def export_store(uri: str, out: str | os.PathLike, checkpoints: str | os.PathLik
                 summary.artifacts_skipped.append(f"{aid}/{f.path} ({size} bytes)")
             listed.append(entry)
         rec["artifacts"] = listed
-        h = run.data.tags.get("config_hash")
         ck_dst = out / "checkpoints" / h if h else None
-        if ck_dst is not None and run.info.status != "FINISHED" and ck_root is not None:
-            info = _export_checkpoint(ck_root / h, ck_dst, run.info.run_id)
-            if info is not None:
-                rec["checkpoint"] = {"run_hash": h, **info["files"]}
-                summary.checkpoints.append(h)
+        if info is not None:
+            rec["checkpoint"] = {"run_hash": h, **info["files"]}
+            summary.checkpoints.append(h)
         elif ck_dst is not None and run.info.status == "FINISHED" and ck_dst.is_dir():
             shutil.rmtree(ck_dst)
             summary.checkpoints_removed.append(h)
