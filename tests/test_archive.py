@@ -95,6 +95,7 @@ def test_a_stopped_cell_resumes_on_a_fresh_machine_from_the_archive(tmp_path, ce
     assert info["manifest"]["run_id"] == run_a.info.run_id
     assert info["files"]["siamese.pt"]["label"] == "siamese:2:step1"
     assert info["files"]["siamese.pt"]["warm_entries_dropped"] > 0  # Γ files are not archived
+    assert info["files"]["siamese.pt"]["encoding"] == "shuffle4+gzip"
     page = (archive / "README.md").read_text()
     assert "- runs: 2 (1 cell runs: 1 KILLED; the rest are sweep parents)" in page
     assert f"| `{cell}` | 8 | – | KILLED | – | – | `siamese:2:step1` | " \
@@ -238,6 +239,15 @@ def test_packed_matrices_come_back_bit_for_bit(dtype):
     for x, y in zip(state["a"], back["a"], strict=True):
         assert y.dtype == x.dtype and torch.equal(x.view(bits), y.view(bits))
     assert back["b"][1:] == (3, "x") and torch.equal(back["c"], state["c"])
+
+
+@pytest.mark.parametrize("n", [0, 1, 5, 8, 4099])
+def test_byte_planes_come_back(n):
+    from gwcnn_repro.tracking.archive import _shuffle, _unshuffle
+
+    raw = bytes((i * 37 + 11) % 256 for i in range(n))
+    assert _unshuffle(_shuffle(raw), n) == raw
+    assert len(_shuffle(raw)) == n + (-n) % 4
 
 
 def test_a_checkpoint_saved_during_the_export_makes_it_read_the_run_again(tmp_path, monkeypatch):
