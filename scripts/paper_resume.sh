@@ -11,7 +11,8 @@
 #    and reports under $RUNS (default ../runs/paper), the caches under $CACHE (default
 #    ../cache), and ARCHIVE = this checkout's reports/paper_store: it first imports the runs its
 #    store lacks and writes their checkpoints back, then exports into the archive every
-#    10 minutes. Commit reports/paper_store before the session ends.
+#    10 minutes. Commit reports/paper_store before the session ends (its checkpoints once a
+#    session: 6-8 MB per learned cell each time).
 #
 # It refuses to start while a paper_runs.sh runs. To stop the lanes (each job checkpoints):
 #   pkill -f scripts/paper_runs.sh; pkill -TERM -f gwcnn-run

@@ -26,7 +26,9 @@
 # that the store lacks are imported into it and their checkpoints written back under
 # $GWCNN_CACHE/checkpoints (so a cell stopped on another machine resumes here); while the lanes
 # run, the store and the checkpoints are exported into it every $ARCHIVE_EVERY_S seconds
-# (default 600) and once more at the end. Commit $ARCHIVE before the session ends.
+# (default 600) and once more at the end. Commit $ARCHIVE before the session ends: the run
+# records (a few hundred KB) as often as you like, the checkpoints (6-8 MB per learned cell,
+# rewritten each epoch) once a session, at its end, to keep the repository's history small.
 #
 # Env: PLAN (default scripts/paper_plan.yaml), STORE, REPORTS, LOGS, LANES, ARCHIVE,
 # ARCHIVE_EVERY_S, GWCNN_CACHE (default .cache/gwcnn, as conf/paths).

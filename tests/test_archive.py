@@ -13,6 +13,7 @@ is kept), now FINISHED, and drops the checkpoint.
 
 from __future__ import annotations
 
+import gzip
 import json
 import math
 import re
@@ -28,6 +29,7 @@ from gwcnn_repro.tracking.archive import (
     ARCHIVE_TAG,
     WARM_DROPPED_TAG,
     ArchiveError,
+    _decode,
     _dumps,
     export_store,
     import_archive,
@@ -105,6 +107,19 @@ def test_a_stopped_cell_resumes_on_a_fresh_machine_from_the_archive(tmp_path, ce
     s2 = export_store(uri_a, archive, a / "cache" / "checkpoints")
     assert s2.written == 0 and before == {q: q.read_bytes() for q in archive.rglob("*")
                                           if q.is_file()}
+
+    # an archive written before the byte planes (encoding "gzip") keeps its file as long as
+    # the checkpoint is the same state, and imports as well (machine B reads this one)
+    gz, ckj = archive / "checkpoints" / h / "siamese.pt.gz", archive / "checkpoints" / h / \
+        "checkpoint.json"
+    meta = json.loads(ckj.read_text())
+    raw = _decode(gz, meta["files"]["siamese.pt"])
+    gz.write_bytes(gzip.compress(raw, mtime=0))
+    meta["files"]["siamese.pt"] = {**meta["files"]["siamese.pt"], "encoding": "gzip"}
+    ckj.write_text(_dumps(meta))
+    old = gz.read_bytes()
+    export_store(uri_a, archive, a / "cache" / "checkpoints")
+    assert gz.read_bytes() == old and json.loads(ckj.read_text()) == meta
 
     # machine B: a new store and an empty cache
     uri_b = f"sqlite:///{b / 'mlflow.db'}"

@@ -272,6 +272,24 @@ def _unshuffle(data: bytes, n: int) -> bytes:
     return np.frombuffer(data, np.uint8).reshape(4, -1).T.tobytes()[:n]
 
 
+def _decode(path: Path, meta: dict) -> bytes:
+    """The checkpoint bytes of an archived file, by its ``encoding`` (OSError if unknown)."""
+    data = gzip.decompress(path.read_bytes())
+    encoding = meta.get("encoding", "gzip")
+    if encoding == ENCODING:
+        return _unshuffle(data, int(meta["raw_bytes"]))
+    if encoding != "gzip":
+        raise OSError(f"encoding {encoding!r} unknown to this code")
+    return data
+
+
+def _decoded(path: Path, meta: dict) -> bytes | None:
+    try:
+        return _decode(path, meta)
+    except (OSError, EOFError, ValueError, KeyError, gzip.BadGzipFile):
+        return None
+
+
 def _export_checkpoint(src: Path, dst: Path, run_id: str) -> dict | None:
     """Copy ``src`` (a cell's checkpoint folder) to ``dst`` if it belongs to ``run_id``."""
     import io
@@ -285,6 +303,10 @@ def _export_checkpoint(src: Path, dst: Path, run_id: str) -> dict | None:
     if manifest.get("run_id") != run_id:
         return None
     info = {"manifest": manifest, "files": {}}
+    try:
+        old_files = json.loads((dst / "checkpoint.json").read_text())["files"]
+    except (OSError, ValueError, KeyError):
+        old_files = {}
     for name in CHECKPOINT_FILES:
         p = src / name
         if not p.is_file():
@@ -300,6 +322,10 @@ def _export_checkpoint(src: Path, dst: Path, run_id: str) -> dict | None:
         buf = io.BytesIO()
         torch.save(_pack(state), buf)
         raw = buf.getvalue()
+        kept = old_files.get(name)
+        if kept is not None and _decoded(dst / f"{name}.gz", kept) == raw:
+            info["files"][name] = kept  # the same state: its archived file stays as it is
+            continue
         data = gzip.compress(_shuffle(raw), compresslevel=6, mtime=0)
         _write_if_changed(dst / f"{name}.gz", data)
         info["files"][name] = {"label": str(state.get("label")), "bytes": len(data),
@@ -527,12 +553,7 @@ def _import_checkpoint(folder: Path, rec: dict, run_id: str, uri: str, root: Pat
     for name in info["files"]:
         gz = src / f"{name}.gz"
         try:
-            data = gzip.decompress(gz.read_bytes())
-            meta = info["files"][name]
-            if meta.get("encoding", "gzip") == ENCODING:
-                data = _unshuffle(data, int(meta["raw_bytes"]))
-            elif meta.get("encoding", "gzip") != "gzip":
-                raise OSError(f"encoding {meta['encoding']!r} unknown to this code")
+            data = _decode(gz, info["files"][name])
         except (OSError, EOFError, gzip.BadGzipFile) as e:
             shutil.rmtree(dst)
             summary.checkpoints_skipped.append(f"{h}: {gz} unreadable ({e})")
