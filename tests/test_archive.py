@@ -130,9 +130,13 @@ def test_a_stopped_cell_resumes_on_a_fresh_machine_from_the_archive(tmp_path, ce
     assert run_b.info.status == "KILLED" and run_b.info.run_id != run_a.info.run_id
     assert run_b.data.tags[ARCHIVE_TAG] == run_a.info.run_id
     assert run_b.data.tags[WARM_DROPPED_TAG] == "siamese:2:step1"
-    assert run_b.data.params == run_a.data.params
+    # the record names no folder of A; B's import puts B's own store folder where A's was
+    rec_a = json.loads((archive / "runs" / f"{run_a.info.run_id}.json").read_text())
+    assert str(a) not in json.dumps({k: rec_a[k] for k in ("params", "tags", "inputs")})
+    as_a = lambda d: {k: v.replace(str(b), str(a)) for k, v in d.items()}  # noqa: E731
+    assert as_a(run_b.data.params) == run_a.data.params
     tags_a = {k: v for k, v in run_a.data.tags.items() if k != "mlflow.parentRunId"}
-    assert {k: v for k, v in run_b.data.tags.items()
+    assert {k: v for k, v in as_a(run_b.data.tags).items()
             if k not in ("mlflow.parentRunId", ARCHIVE_TAG, WARM_DROPPED_TAG)} == tags_a
     assert (run_b.info.start_time, run_b.info.end_time) == (run_a.info.start_time,
                                                             run_a.info.end_time)
@@ -184,10 +188,14 @@ def test_a_stopped_cell_resumes_on_a_fresh_machine_from_the_archive(tmp_path, ce
     assert rec["tags"]["mlflow.parentRunId"] == run_a.data.tags["mlflow.parentRunId"]
 
     # and a third store made from it holds the finished run as B has it: what the reports read
-    uri_c = f"sqlite:///{tmp_path / 'c.db'}"
+    c = tmp_path / "c"
+    c.mkdir()
+    uri_c = f"sqlite:///{c / 'c.db'}"
     import_archive(archive, uri_c)
     (run_c,) = _children(uri_c)
-    assert run_c.info.status == "FINISHED" and run_c.data.params == done.data.params
+    as_b = lambda d: {k: v.replace(str(c), str(b)).replace(  # noqa: E731
+        "$GWCNN_CACHE", str(b / "cache")) for k, v in d.items()}  # no cache given: placeholder
+    assert run_c.info.status == "FINISHED" and as_b(run_c.data.params) == done.data.params
     assert run_c.data.metrics == done.data.metrics
     assert _history(uri_c, run_c.info.run_id) == _history(uri_b, done.info.run_id)
     ins = lambda r: sorted((d.dataset.name, d.dataset.digest, d.dataset.profile,  # noqa: E731

@@ -8,6 +8,11 @@ what was committed survived. So the campaign's state goes into the repository:
     gwcnn-store export --tracking-uri URI --checkpoints CACHE/checkpoints --out DIR
     gwcnn-store import DIR --tracking-uri URI --checkpoints CACHE/checkpoints
 
+Paths of the exporting machine in a record's params, tags and inputs are written as
+``$STORE_DIR``, ``$GWCNN_DATA``, ``$GWCNN_CACHE`` or ``$WORKDIR`` (:func:`path_roots`); an
+import puts its own machine's folders back for the first three. Text artifacts (config.yaml,
+logs) are copied as they are.
+
 ``export`` writes, for every run of the store (parents and cells, every status; a running
 cell's record and checkpoint are read again if it saved a checkpoint meanwhile, so the two
 agree on how far the run got):
@@ -166,6 +171,40 @@ def _inputs(run) -> list[dict]:
                     "source": d.source, "schema": d.schema, "profile": d.profile,
                     "tags": {t.key: t.value for t in di.tags}})
     return out
+
+
+def path_roots(uri: str, checkpoints: str | os.PathLike | None) -> list[tuple[str, str]]:
+    """This machine's folders a run record names, each with the placeholder an archive writes
+    for it (longest first): the store's folder, ``$GWCNN_DATA``, ``$GWCNN_CACHE`` (the
+    checkpoints' parent) and, last, the folder that holds them all (``$WORKDIR``)."""
+    from gwcnn_repro.tracking.store import sqlite_path
+
+    found = {}
+    db = sqlite_path(uri)
+    if db is not None:
+        found["$STORE_DIR"] = str(db.parent)
+    if os.environ.get("GWCNN_DATA"):
+        found["$GWCNN_DATA"] = str(Path(os.environ["GWCNN_DATA"]).resolve())
+    if checkpoints is not None:
+        found["$GWCNN_CACHE"] = str(Path(checkpoints).resolve().parent)
+    if len(found) > 1:
+        common = os.path.commonpath(list(found.values()))
+        if common not in ("/", "") and common not in found.values():
+            found["$WORKDIR"] = common
+    return sorted(((path, name) for name, path in found.items()), key=lambda r: -len(r[0]))
+
+
+def _swap(obj, pairs: list[tuple[str, str]]):
+    """``obj`` with each string's occurrences of ``a`` replaced by ``b``, for (a, b) in order."""
+    if isinstance(obj, str):
+        for a, b in pairs:
+            obj = obj.replace(a, b)
+        return obj
+    if isinstance(obj, dict):
+        return {k: _swap(v, pairs) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_swap(v, pairs) for v in obj]
+    return obj
 
 
 def run_record(client, run, ids: dict[str, str]) -> dict:
@@ -374,6 +413,7 @@ def export_store(uri: str, out: str | os.PathLike, checkpoints: str | os.PathLik
         runs += search_all(client, exp.experiment_id, "")
     ids = {r.info.run_id: archive_id(r) for r in runs}
     ck_root = Path(checkpoints) if checkpoints is not None else None
+    roots = path_roots(uri, checkpoints)
     for run in runs:
         aid = ids[run.info.run_id]
         h = run.data.tags.get("config_hash")
@@ -386,6 +426,8 @@ def export_store(uri: str, out: str | os.PathLike, checkpoints: str | os.PathLik
                                       run.info.run_id) if live else None
             if not live or _stamp(ck_root / h) == stamp:
                 break
+        for key in ("params", "tags", "inputs"):  # no path of this machine in the record
+            rec[key] = _swap(rec[key], roots)
         listed = []
         for f in _artifacts(client, run.info.run_id):
             size = int(f.file_size or 0)
@@ -586,6 +628,8 @@ def import_archive(folder: str | os.PathLike, uri: str,
     recs = read_records(folder)
     client = MlflowClient(tracking_uri=uri)
     summary = ImportSummary()
+    local = [(name, path) for path, name in path_roots(uri, checkpoints)
+             if name != "$WORKDIR"]  # the placeholders back to this machine's folders
     new_ids: dict[str, str] = {}
     exps: dict[str, str] = {}
     for rec in recs:
@@ -600,6 +644,8 @@ def import_archive(folder: str | os.PathLike, uri: str,
             if aid in new_ids:
                 summary.skipped.append(aid)
                 continue
+            rec = {**rec, **{k: _swap(rec.get(k) or ({} if k != "inputs" else []), local)
+                             for k in ("params", "tags", "inputs")}}
             tags = dict(rec["tags"])
             parent = tags.get("mlflow.parentRunId")
             if parent is not None:
