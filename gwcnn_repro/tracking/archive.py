@@ -403,13 +403,13 @@ def export_store(uri: str, out: str | os.PathLike, checkpoints: str | os.PathLik
     from mlflow import MlflowClient
     from mlflow.entities import ViewType
 
+    from gwcnn_repro.tracking.runs import search_all
+
     out = Path(out)
     client = MlflowClient(tracking_uri=uri)
     summary = ExportSummary()
     runs = []
     for exp in client.search_experiments(view_type=ViewType.ACTIVE_ONLY):
-        from gwcnn_repro.tracking.runs import search_all
-
         runs += search_all(client, exp.experiment_id, "")
     ids = {r.info.run_id: archive_id(r) for r in runs}
     ck_root = Path(checkpoints) if checkpoints is not None else None
