@@ -571,7 +571,9 @@ def test_cold_protocol_jobs_pay_their_validation_and_wall_time_is_the_time_attem
     assert by["paper/seed1"].elapsed_s == pytest.approx(1000)
     assert [k for k, j in by.items() if j.wall_has_stops] == ["paper/seed1"]
     text = render_progress(p)
-    assert "| `paper/seed1` | s | stopped | preparing / cold maps | 100 / 50 | 0.3 * |" in text
+    # a learned job stopped before its first Siamese epoch ended says so (not "preparing")
+    assert "| `paper/seed1` | s | stopped | Siamese epoch 1 of 10 under way (its maps start " \
+           "cold) | 100 / 50 | 0.3 * |" in text
     assert "| `cold/seed0` | s | running | Siamese epoch 6 of 10, 250 s per epoch | 100 / 50 | " \
            "0.4 |" in text
     assert "- validation shape-epoch (protocol cold): 5 s (median of 1 run)" in text
@@ -710,3 +712,13 @@ def test_a_run_with_no_loss_yet_has_no_curve(tmp_path):
     c.log_metric(rid, "train/siamese_loss_warm", 2.0, step=1)
     (curve,) = read_curves(uri, [("x/seed0", states[("x", 0, -1)])])
     assert curve.kept_epoch() == 1 and not curve.finished
+
+
+def test_a_learned_run_in_its_first_siamese_epoch_is_not_called_preparing():
+    from gwcnn_repro.report.progress import _stage
+
+    assert _stage(0, 100, 0, 200, learned=True) == \
+        "Siamese epoch 1 of 100 under way (its maps start cold)"
+    assert _stage(0, 100, 0, 200) == "preparing / cold maps"  # a fixed grid's cold maps
+    assert _stage(0, None, 0, None, learned=True) == "preparing / cold maps"  # total unknown
+    assert _stage(3, 100, 0, 200, learned=True) == "Siamese epoch 3 of 100"

@@ -342,17 +342,21 @@ def where_it_is(state: RunState) -> str:
     total = {k: int(p[k]) if str(p.get(k, "")).isdigit() else None
              for k in ("metric_learning.epochs", "trainer.epochs")}
     stage = _stage(max(state.siamese_epoch_s, default=0), total["metric_learning.epochs"],
-                   state.classifier_epochs, total["trainer.epochs"])
+                   state.classifier_epochs, total["trainer.epochs"],
+                   learned=p.get("grid.kind") == "learned")
     return f"{_status(state)}: {stage}"
 
 
 def _stage(sia_done: int, sia_total: int | None, clf_done: int, clf_total: int | None,
-           epoch_s: float = math.nan) -> str:
+           epoch_s: float = math.nan, learned: bool = False) -> str:
     """What a started run does now, from its epochs done (totals None: unknown, "?");
-    ``epoch_s``: its Siamese seconds per epoch, when measured."""
+    ``epoch_s``: its Siamese seconds per epoch, when measured; ``learned``: the run learns D0
+    (a learned run with no Siamese epoch logged is in its first, whose maps start cold)."""
     if clf_done:
         return f"classifier epoch {clf_done} of {'?' if clf_total is None else clf_total}"
     if not sia_done:
+        if learned and sia_total:
+            return f"Siamese epoch 1 of {sia_total} under way (its maps start cold)"
         return "preparing / cold maps"
     if sia_total is not None and sia_done >= sia_total:
         return "cold maps at the kept D0"
@@ -645,7 +649,7 @@ def estimate(job: Job, shape: JobShape, state: RunState | None, paces: Paces,
         left += max(0, shape.classifier_epochs - clf_done) * shape.n_train * paces.classifier
     stage = "–" if state is None else _stage(
         sia_done if shape.maps == "learned" else 0, shape.siamese_epochs, clf_done,
-        shape.classifier_epochs, own * shape.n_train)
+        shape.classifier_epochs, own * shape.n_train, learned=shape.maps == "learned")
     return JobProgress(job, shape, status, state, stage, elapsed, left)
 
 

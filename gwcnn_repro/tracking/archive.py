@@ -10,8 +10,10 @@ what was committed survived. So the campaign's state goes into the repository:
 
 Paths of the exporting machine in a record's params, tags and inputs are written as
 ``$STORE_DIR``, ``$GWCNN_DATA``, ``$GWCNN_CACHE`` or ``$WORKDIR`` (:func:`path_roots`); an
-import puts its own machine's folders back for the first three. Text artifacts (config.yaml,
-logs) are copied as they are.
+import puts its own machine's folders back for ``$STORE_DIR`` and ``$GWCNN_CACHE``.
+``$GWCNN_DATA`` stays as it is: it is how ``gwcnn-run`` itself logs a path under the data root
+(:func:`gwcnn_repro.provenance.portable_path`), so a run imported on machine B reads exactly as
+one made there. Text artifacts (config.yaml, logs) are copied as they are.
 
 ``export`` writes, for every run of the store (parents and cells, every status; a running
 cell's record and checkpoint are read again if it saved a checkpoint meanwhile, so the two
@@ -229,14 +231,16 @@ def run_record(client, run, ids: dict[str, str]) -> dict:
 
 
 def _strip_warm(state: dict) -> tuple[dict, int]:
-    """A Siamese state with an empty warm-start index (its Γ files are not archived)."""
+    """A Siamese state with an empty warm-start index (its Γ and Schur-factor files are not
+    archived)."""
     warm = state.get("warm")
     if not warm or warm.get("kind") != "snapshot":
         return state, 0
     n = len(warm.get("ids", []))
     state = dict(state)
     state["warm"] = {**warm, "ids": [], "fingerprints": [], "potentials": [], "files": [],
-                     "shapes": [], "slots": []}
+                     "shapes": [], "slots": [],
+                     **({"factors": []} if "factors" in warm else {})}  # their Schur factors
     return state, n
 
 
@@ -628,8 +632,10 @@ def import_archive(folder: str | os.PathLike, uri: str,
     recs = read_records(folder)
     client = MlflowClient(tracking_uri=uri)
     summary = ImportSummary()
+    # the placeholders back to this machine's folders; $GWCNN_DATA is the runner's own notation
+    # (a run made here logs it too), and $WORKDIR names no one folder
     local = [(name, path) for path, name in path_roots(uri, checkpoints)
-             if name != "$WORKDIR"]  # the placeholders back to this machine's folders
+             if name not in ("$WORKDIR", "$GWCNN_DATA")]
     new_ids: dict[str, str] = {}
     exps: dict[str, str] = {}
     for rec in recs:
