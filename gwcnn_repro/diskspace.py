@@ -68,3 +68,11 @@ def shape_entry_bytes(n_points: int, eig_rank: int = 128, dense_d: bool = True) 
 def gamma_bytes(n_cells: int, n_points: int, itemsize: int = 2) -> int:
     """One stored Γ (the Γ cache, the warm-start store): (cells, points) at ``itemsize``."""
     return int(n_cells) * int(n_points) * int(itemsize) + 256
+
+
+def warm_entry_bytes(n_cells: int, n_points: int, itemsize: int = 2) -> int:
+    """One warm-start store entry of a learned D0: its Γ and the Schur factor its backward
+    keeps (the lower triangle of the smaller side's n×n factor, float16: n(n+1) bytes, 1 MB at
+    n = 1000; ``gwcnn_repro/gw/warm_store.py``)."""
+    n = min(int(n_cells), int(n_points))
+    return gamma_bytes(n_cells, n_points, itemsize) + n * (n + 1) + 256

@@ -303,15 +303,16 @@ def _hand_progress(rows):
 def test_the_disk_peak_follows_the_lanes_schedule():
     """Hand-computed. Lanes: `run` holds one until 10 h; a, b, c, d then take the first free
     lane: a 0-5 h, b 5-9 h, opt 9-12 h (on the lane b leaves), d 10-11 h (when `run` ends).
-    Stores (n_train × Γ of 1024 × 1000 at 2 bytes + 256): run 10, a 8, b 20, opt 30, d 4
+    Stores (n_train × a Γ of 1024 × 1000 at 2 bytes and its Schur factor): run 10, a 8, b 20,
+    opt 30, d 4
     shapes; c is a baseline (no store). The 'big' cache (10 GB here) is written from a's start."""
-    from gwcnn_repro.diskspace import gamma_bytes
+    from gwcnn_repro.diskspace import warm_entry_bytes
     from gwcnn_repro.report.progress import disk_peak
 
     def learned(n_train, dataset="big"):
         return JobShape("learned", 10, 20, n_train, 5, dataset, 100, 1000, 1024)
 
-    g = gamma_bytes(1024, 1000)
+    g = warm_entry_bytes(1024, 1000)
     rows = [("run", "running", 10.0, learned(10, "old")), ("a", "not started", 5.0, learned(8)),
             ("b", "not started", 4.0, learned(20)),
             ("opt", "not started", 3.0, learned(30)),
@@ -345,7 +346,7 @@ def test_the_disk_section_gives_the_peak_against_the_free_space(tmp_path, monkey
     import collections
     import shutil
 
-    from gwcnn_repro.diskspace import RESERVE_BYTES, gamma_bytes, shape_entry_bytes
+    from gwcnn_repro.diskspace import RESERVE_BYTES, shape_entry_bytes, warm_entry_bytes
     from gwcnn_repro.report.progress import disk_lines
 
     def learned(n_train, dataset="big"):
@@ -355,7 +356,7 @@ def test_the_disk_section_gives_the_peak_against_the_free_space(tmp_path, monkey
             ("opt", "not started", 3.0, learned(30))]
     p = _hand_progress(rows)
     cache = 10 * shape_entry_bytes(1000)
-    g = gamma_bytes(1024, 1000)
+    g = warm_entry_bytes(1024, 1000)
     required, every = cache + 8 * g, cache + 30 * g  # a at 0 h; opt at 5 h, a has ended
     Usage = collections.namedtuple("Usage", "total used free")
     for free, verdicts in ((required + RESERVE_BYTES - 1, ("**does not fit**",) * 2),

@@ -9,6 +9,7 @@ Each figure is measured in the run that prints it (ours beside POT, dense beside
     gwcnn-bench preprocess      all SHREC'11 meshes cold into a fresh cache, then from it
     gwcnn-bench dataset-memory  memory of a lazy pass over SHREC'11
     gwcnn-bench step-memory     peak RSS over consecutive Siamese steps
+    gwcnn-bench factors         the Siamese stage with and without Schur factors in the store
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ COMMANDS = {
     "preprocess": "preprocess",
     "dataset-memory": "dataset_memory",
     "step-memory": "step_memory",
+    "factors": "factors",
 }
 
 

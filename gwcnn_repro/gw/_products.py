@@ -52,6 +52,11 @@ class GWProducts:
         if (D0 is None) == (F0 is None) or (D is None) == (F is None):
             raise ValueError("GWProducts: give each metric exactly one form")
         self.D0, self.F0, self.D, self.F, self.scale = D0, F0, D, F, scale
+        #: T·U of the last :meth:`kernel_into` in the "left" form (else None): the backward's
+        #: gradient in D0 needs T·U at each differentiated coupling, the very product the
+        #: forward formed (bit for bit: the same GEMM on the same operands), so the forward keeps
+        #: it for the couplings it keeps and :meth:`adjoint` takes it instead of recomputing.
+        self.last_TU: Tensor | None = None
 
     @property
     def dense(self) -> bool:
@@ -146,7 +151,8 @@ class GWProducts:
             return out
         k = self._k
         if self._left:
-            self._L[:, :, :k] = self._d0(_times(T, self.F.U))  # D0·(T·U)
+            self.last_TU = _times(T, self.F.U)
+            self._L[:, :, :k] = self._d0(self.last_TU)  # D0·(T·U)
         else:
             Y = _transposed_times(self._U0t, T)  # (B,q,N) U0ᵀ·T
             if self.F is None:
@@ -169,18 +175,19 @@ class GWProducts:
 
     def adjoint(
         self, gC: Tensor, T: Tensor, gD0: Tensor | None, gD: Tensor | None, need_T: bool,
-        out: Tensor | None = None,
+        out: Tensor | None = None, TU: Tensor | None = None,
     ) -> Tensor | None:
         """Accumulate ∂L/∂D0 into ``gD0`` and ∂L/∂D into ``gD`` (when given) for gC (B,M,N) =
         ∂L/∂C at the coupling T (B,M,N), where C = scale·D0·T·D (so gA = scale·gC is
         ∂L/∂(D0·T·D); the scale is folded into the smaller operands); return
-        ∂L/∂T = D0ᵀ·gA·Dᵀ if ``need_T`` (in ``out`` when given)."""
+        ∂L/∂T = D0ᵀ·gA·Dᵀ if ``need_T`` (in ``out`` when given). ``TU``: T·U as the forward
+        formed it (:attr:`last_TU`), when it kept it."""
         if self.F is None:
             return self._adjoint_dense_d(gC, T, gD0, gD, need_T, out)
         U = self.F.U
         Y = torch.bmm(gC, U).mul_((self.F.s * self.scale)[:, None, :])  # (B,M,r) gA·U·diag(s)
         if gD0 is not None:  # gA·D·Tᵀ = Y·(T·U)ᵀ: an (M,M) product of rank r per shape
-            K = torch.bmm(T, U)  # (B,M,r)
+            K = torch.bmm(T, U) if TU is None else TU  # (B,M,r), the forward's when kept
             if gD0.ndim == 2:
                 M = gD0.shape[0]
                 gD0.addmm_(Y.transpose(0, 1).reshape(M, -1), K.transpose(0, 1).reshape(M, -1).T)

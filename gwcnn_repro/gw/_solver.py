@@ -18,6 +18,7 @@ as η = 1 here when ε = 4α (checked in ``tests/test_gw_solver.py``).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Literal
@@ -26,7 +27,7 @@ import torch
 from torch import Tensor
 
 from gwcnn_repro.errors import GWInputError
-from gwcnn_repro.gw._implicit import sinkhorn_implicit_vjp
+from gwcnn_repro.gw._implicit import SchurFactor, sinkhorn_implicit_vjp
 from gwcnn_repro.gw._products import GWProducts
 from gwcnn_repro.gw._sinkhorn import LOG2E, ScaledKernel, sinkhorn_log, sinkhorn_stabilized
 from gwcnn_repro.gw.lowrank import LowRankMetric
@@ -204,6 +205,12 @@ def _check_measures(mu0: Tensor, mu: Tensor, mask: Tensor | None) -> None:
             _fail(f"{name} must sum to 1 (off by {err:.3g}); normalise the measure")
 
 
+#: The forward keeps T·U of each differentiated coupling for the backward's gradient in D0
+#: (``GWProducts.last_TU``: the same product, bit for bit); False recomputes it there (a switch
+#: for benchmarks: (B,M,r) floats a coupling, against one (B,M,N)x(N,r) GEMM each).
+KEEP_TU = True
+
+
 def _gw_forward(
     prod: GWProducts,
     a: Tensor,
@@ -213,8 +220,9 @@ def _gw_forward(
     mask: Tensor | None,
     cfg: _Run,
     n_keep: int,
-) -> tuple[list[Tensor], Tensor, list[int], Tensor]:
-    """Outer loop of Alg. 1 without autograd; returns the couplings T^(I−n_keep)..T^I.
+) -> tuple[list[Tensor], Tensor, list[int], Tensor, list[Tensor]]:
+    """Outer loop of Alg. 1 without autograd; returns the couplings T^(I−n_keep)..T^I (and,
+    last, T·U for each of them but T^I where the products formed it: ``GWProducts.last_TU``).
 
     ``n_keep`` = I keeps T^0..T^I (a backward through every iteration); ``n_keep`` = k < I keeps
     only what a backward through the last k iterations needs; 0 keeps T^I alone (no backward).
@@ -225,6 +233,7 @@ def _gw_forward(
     """
     first_kept = cfg.n_iter - n_keep  # index of the first coupling returned
     Ts = [T0] if first_kept == 0 else []
+    TUs: list[Tensor] = []
     G = None if G0 is None else G0 * LOG2E  # base-2 column potentials
     G_prev = None
     inner: list[int] = []
@@ -249,6 +258,8 @@ def _gw_forward(
         # Row shift: the last row potentials, less log2 a so that the rows sum to about 1.
         f = None if F is None else F - log2a
         prod.kernel_into(T, G_start, out=C, f=f)  # C = log2(e)·(η·D0·T·D/α + G) (+ f)
+        if KEEP_TU and n_keep and i - 1 >= first_kept and prod.last_TU is not None:
+            TUs.append(prod.last_TU)  # T^(i−1)·U, which the backward's gradient in D0 needs
         if loga_logb is not None:
             C.add_(((1.0 - cfg.eta) * LOG2E) * (torch.log(T) - loga_logb))
         res = sinkhorn_stabilized(
@@ -274,7 +285,9 @@ def _gw_forward(
         inner.append(res.n_iter)
         err = res.error
     G = torch.zeros_like(b) if G is None else G / LOG2E
-    return Ts, G, inner, err
+    if len(TUs) != len(Ts) - 1:
+        TUs = []  # not every coupling's (the dense product): the backward forms them itself
+    return Ts, G, inner, err, TUs
 
 
 def _extrapolate(G: Tensor | None, G_prev: Tensor | None) -> Tensor | None:
@@ -304,24 +317,29 @@ class _EntropicGW(torch.autograd.Function):
         n_keep = diag["n_grad"] if diag["need_grad"] else 0
         F0, F = forms
         prod = GWProducts(D0, F0, D, F, cfg.scale * LOG2E)  # the loop's base-2 kernel
-        Ts, G, inner, err = _gw_forward(prod, a, b, T0, G0, mask, cfg, n_keep)
+        Ts, G, inner, err, TUs = _gw_forward(prod, a, b, T0, G0, mask, cfg, n_keep)
         diag["G"], diag["inner"], diag["err"] = G, inner, err
         ctx.cfg = cfg
         ctx.mask = mask
+        # A factor of each shape's Schur complement at a nearby coupling (the warm store's, see
+        # _implicit), and who is told of the rows the backward factorises afresh.
+        ctx.precond, ctx.on_factor = diag.get("precond"), diag.get("on_factor")
         # Saved (not kept as a ctx attribute) so autograd frees them after the backward: as an
         # attribute they lived as long as anything referenced the graph, and a Siamese loop's
         # peak RSS grew by ~0.5 GB a step (scripts/bench_step_memory.py).
         ctx.n_couplings = len(Ts)
+        ctx.n_tu = len(TUs)
         # Truncated (k < I): T^(I−k) is treated as a constant, as a detached warm start is.
         ctx.reaches_T0 = n_keep == cfg.n_iter
         factors = [t for f in (F0, F) for t in ((f.U, f.s) if f is not None else (None, None))]
-        ctx.save_for_backward(D0, D, *factors, a, b, *Ts)
+        ctx.save_for_backward(D0, D, *factors, a, b, *TUs, *Ts)  # couplings last
         return Ts[-1]
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, gT):  # type: ignore[override]
-        D0, D, U0, s0, U, s, a, b, *Ts = ctx.saved_tensors
+        D0, D, U0, s0, U, s, a, b, *rest = ctx.saved_tensors
+        TUs, Ts = rest[:ctx.n_tu], rest[ctx.n_tu:]
         F0 = None if U0 is None else LowRankMetric(U0, s0)
         F = None if U is None else LowRankMetric(U, s)
         cfg: _Run = ctx.cfg
@@ -336,8 +354,9 @@ class _EntropicGW(torch.autograd.Function):
         valid_b = b > 0
         b_safe = torch.where(valid_b, b, torch.ones_like(b))
         W = Ts[-1] * gT  # ∂L/∂log T^I
-        # The Schur factor at T^I preconditions the systems at T^(I-1), ... (see _implicit).
-        factor = None
+        # The Schur factor at T^I preconditions the systems at T^(I-1), ... (see _implicit);
+        # a factor passed in (a previous epoch's) preconditions T^I's as well.
+        factor = ctx.precond
         # Two (B,M,N) buffers for every iteration (fresh 4 MB allocations page-fault): x ⊕ y
         # in the VJP, and ∂L/∂T^{i−1}; ∂L/∂C takes W's memory, and the next W takes its.
         work, gT_buf = torch.empty_like(W), torch.empty_like(W)
@@ -346,6 +365,9 @@ class _EntropicGW(torch.autograd.Function):
                 Ts[i], a, b, W, ctx.mask, cfg.solve_dtype, return_xy=True, precond=factor,
                 return_factor=True, overwrite_W=True, work=work,
             )
+            if ctx.on_factor is not None and factor is not None and factor.fresh is not None \
+                    and bool(factor.fresh.any()):
+                ctx.on_factor(factor)
             if need_a:
                 ga += x
             if need_b:
@@ -359,7 +381,8 @@ class _EntropicGW(torch.autograd.Function):
             T_prev = Ts[i - 1]
             need_T = not (i == 1 and not need_T0)
             # ∂L/∂T^{i−1} through A^i; gC·(η/α) = ∂L/∂(D0·T·D), the scale applied inside.
-            gT_prev = prod.adjoint(gC, T_prev, gD0, gD, need_T, out=gT_buf)
+            gT_prev = prod.adjoint(gC, T_prev, gD0, gD, need_T, out=gT_buf,
+                                   TU=TUs[i - 1] if TUs else None)
             if not need_T:
                 break
             if i > 1:
@@ -415,6 +438,8 @@ def gw_solve(
     mask: Tensor | None = None,
     backward: Backward = "implicit",
     solve_dtype: torch.dtype | None = None,
+    precond: SchurFactor | None = None,
+    on_factor: Callable[[SchurFactor], None] | None = None,
 ) -> GWSolution:
     """Entropic GW soft map Γ between the grid (D0, μ0) and a shape (D, μ), Alg. 1 of [SPKS16].
 
@@ -446,6 +471,14 @@ def gw_solve(
         solve_dtype: dtype of the implicit Schur-complement solve; None uses the inputs' dtype.
             A float32 solve changed SHREC'11 gradients by < 1e-5 relative at alpha 1e-3..2e-2,
             below the float32 pipeline's own error against float64 (2e-6..4e-4), at 0.6x the cost.
+        precond: (implicit backward) a :class:`~gwcnn_repro.gw._implicit.SchurFactor` of each
+            shape's Schur complement at a nearby coupling, e.g. the shape's previous epoch
+            (:func:`~gwcnn_repro.gw._implicit.assemble_factor`; in the solve dtype): the first
+            Schur system of the backward is then solved by CG instead of being factorised.
+            Rows it does not fit are factorised directly; the gradient is the same to the CG
+            tolerance.
+        on_factor: called during the backward with each factor that has rows factorised
+            afresh (``factor.fresh``), so a store can keep them for the next solve.
 
     Returns:
         A :class:`GWSolution`; ``.gamma`` is differentiable with respect to D0, D, mu0 and mu.
@@ -484,7 +517,8 @@ def gw_solve(
     if backward == "implicit":
         dense = [t for t in (D0d, Dd, mu0, mu) if t is not None]
         need_grad = torch.is_grad_enabled() and any(t.requires_grad for t in dense)
-        diag: dict = {"need_grad": need_grad, "n_grad": n_iter_grad}
+        diag: dict = {"need_grad": need_grad, "n_grad": n_iter_grad, "precond": precond,
+                      "on_factor": on_factor}
         T = _EntropicGW.apply(D0d, Dd, a, b, T0, G0, mask, (F0, F), cfg, diag)
         G, inner, err = diag["G"], diag["inner"], diag["err"]
     else:

@@ -15,6 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from gwcnn_repro.errors import GWInputError
+from gwcnn_repro.gw._implicit import SchurFactor, assemble_factor
 from gwcnn_repro.gw._solver import Backward, GWSolution, Metric, WarmStart, gw_solve
 from gwcnn_repro.gw.grid import LearnableMetric, images_from_cells, make_grid_metric
 from gwcnn_repro.gw.lowrank import (
@@ -27,6 +28,11 @@ from gwcnn_repro.gw.settings import GWSettings
 from gwcnn_repro.gw.warm_store import make_store, tensor_fingerprint
 
 log = logging.getLogger(__name__)
+
+#: Keep each shape's Schur factor in the warm-start store and precondition the next epoch's
+#: backward with it (``gwcnn_repro/gw/_implicit.py``, :mod:`gwcnn_repro.gw.warm_store`). A switch
+#: for benchmarks (``gwcnn-bench factors``, its A/B); the gradients agree to the CG tolerance.
+FACTORS_IN_STORE = True
 
 
 class MetricAlignment(nn.Module):
@@ -65,8 +71,10 @@ class MetricAlignment(nn.Module):
         stats: counts since construction (or :meth:`reset_stats`): ``solves`` (shapes solved),
             ``cold``, ``warm``, ``stale`` (cold because the stored fingerprint differed) and
             ``not_converged`` (shapes whose Sinkhorn projections missed the tolerance; each is
-            also logged as a warning with its shape id) and ``factored_prefix`` (cold solves of
-            a learned D0 whose undifferentiated iterations ran on its factors).
+            also logged as a warning with its shape id), ``factored_prefix`` (cold solves of
+            a learned D0 whose undifferentiated iterations ran on its factors),
+            ``factors_in`` (differentiated solves given a stored Schur factor) and
+            ``factors_kept`` (factors the backward made and the store kept).
     """
 
     def __init__(
@@ -165,7 +173,8 @@ class MetricAlignment(nn.Module):
 
     # -- solving -----------------------------------------------------------------------------
 
-    def _solve(self, D0, D, mu0, mu, mask, n_iter, init) -> GWSolution:
+    def _solve(self, D0, D, mu0, mu, mask, n_iter, init, precond=None,
+               on_factor=None) -> GWSolution:
         n_grad = self.settings.grad_iters_for(n_iter)
         if init is None and n_iter > n_grad:
             prefix_D0 = self._prefix_grid_metric(D0)
@@ -189,6 +198,8 @@ class MetricAlignment(nn.Module):
             init=init,
             mask=mask,
             backward=self.backward_mode,
+            precond=precond,
+            on_factor=on_factor,
         )
 
     def _prefix_grid_metric(self, D0) -> LowRankMetric | None:
@@ -283,6 +294,10 @@ class MetricAlignment(nn.Module):
                     self.stats["stale"] += 1
         warm = sorted(entries)
         cold = [i for i in range(B) if i not in entries]
+        # Schur factors travel with the store only for solves that will be differentiated
+        keep_factors = (FACTORS_IN_STORE and use_store and update_store
+                        and self.backward_mode == "implicit" and torch.is_grad_enabled()
+                        and isinstance(D0, Tensor) and D0.requires_grad)
         groups: list[tuple[list[int], GWSolution]] = []
         self.last_solutions = []
         for idx, n_iter in ((cold, self.settings.n_iter_cold), (warm, self.settings.n_iter_warm)):
@@ -291,6 +306,8 @@ class MetricAlignment(nn.Module):
             whole = len(idx) == B  # the common case: no gather copies of D, μ, mask
             sel = None if whole else torch.tensor(idx, device=mu.device)
             init = self._load([entries[i] for i in idx], valid, sel, mu) if idx is warm else None
+            precond, on_factor = (self._factors(idx, shape_ids, fps, valid, mu)
+                                  if keep_factors else (None, None))
             sol = self._solve(
                 D0,
                 D if whole else _take(D, sel),
@@ -299,11 +316,34 @@ class MetricAlignment(nn.Module):
                 mask if (mask is None or whole) else mask[sel],
                 n_iter,
                 init,
+                precond,
+                on_factor,
             )
             self.last_solutions.append(sol)
             groups.append((idx, sol))
             self._record(idx, sol, valid, shape_ids, fps if update_store else None, idx is cold)
         return groups
+
+    def _factors(self, idx, shape_ids, fps, valid, like: Tensor):
+        """(the stored Schur factors of the group ``idx`` as one preconditioner, or None; the
+        callback through which the backward hands back the factors it makes). Only unpadded
+        rows take part: a padded row's system has the batch's width, not the shape's."""
+        M, N = self.n_cells, valid.shape[1]
+        side, n = ("N", N) if N <= M else ("M", M)
+        full = valid[idx].all(dim=1).tolist()
+        got = [self.store.factor(shape_ids[i], fps[i], side, n) if full[j] else None
+               for j, i in enumerate(idx)]
+        precond = assemble_factor(got, n, side, like.dtype, like.device)
+        self.stats["factors_in"] += sum(f is not None for f in got)
+        store, stats = self.store, self.stats
+
+        def on_factor(factor: SchurFactor) -> None:
+            for j in factor.fresh.nonzero()[:, 0].tolist():
+                if full[j] and store.put_factor(shape_ids[idx[j]], fps[idx[j]], side,
+                                                factor.L[j]):
+                    stats["factors_kept"] += 1
+
+        return precond, on_factor
 
     def _record(self, idx, sol: GWSolution, valid, shape_ids, fps, cold: bool) -> None:
         self.stats["solves"] += len(idx)

@@ -9,6 +9,13 @@ or a hash of its D and μ) together with the layer settings that define Γ (the 
 shape under the same id, the same mesh resampled, Euclidean instead of geodesic D) starts cold.
 Measured before fingerprints: such stale starts were accepted silently and left Γ 0.42–0.77 away
 (total variation) from a cold solve.
+
+An entry may also hold the Cholesky factor of the shape's Schur complement that the GW backward
+made at its last direct solve (:meth:`WarmStartStore.put_factor`, packed as float16, 1 MB at
+n = 1000): the next epoch's backward uses it as a preconditioner instead of factorising again
+(``gwcnn_repro/gw/_implicit.py``). It belongs to the entry's fingerprint and goes with it; it is
+part of the store's state and of a checkpoint's snapshot, so a resumed run solves the same
+systems the same way as an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -44,6 +51,31 @@ class WarmEntry:
     potentials: Tensor
 
 
+@dataclass
+class FactorEntry:
+    """A shape's stored Schur factor (see the module docstring).
+
+    Attributes:
+        fingerprint: the entry's problem (a factor never outlives a change of it).
+        side: the Schur system's side ("N" or "M"); n: its size.
+        scale: the packed triangle's scale (:func:`~gwcnn_repro.gw._implicit.pack_factor`).
+        packed: the (n(n+1)/2,) float16 triangle on the CPU (None where a file holds it).
+    """
+
+    fingerprint: str
+    side: str
+    n: int
+    scale: float
+    packed: Tensor | None
+
+
+def _factor_state(f: FactorEntry | None, packed: Tensor | None = None) -> dict | None:
+    if f is None:
+        return None
+    return {"side": f.side, "n": f.n, "scale": f.scale,
+            "packed": f.packed if packed is None else packed}
+
+
 def tensor_fingerprint(*tensors: Tensor) -> str:
     """Hex blake2b digest of the tensors' shapes, dtypes and bytes (moved to the CPU).
 
@@ -75,6 +107,7 @@ class WarmStartStore:
         self.dtype = dtype
         self.device = torch.device(device)
         self._entries: dict[Hashable, WarmEntry] = {}
+        self._factors: dict[Hashable, FactorEntry] = {}
 
     def __len__(self) -> int:
         return len(self._entries)
@@ -87,6 +120,43 @@ class WarmStartStore:
 
     def clear(self) -> None:
         self._entries.clear()
+        self._factors.clear()
+
+    # -- Schur factors (module docstring) -------------------------------------------------------
+
+    def put_factor(self, shape_id: Hashable, fingerprint: str, side: str, L: Tensor) -> bool:
+        """Keep the (n,n) lower-triangular factor ``L`` with the entry of ``shape_id`` if that
+        entry solves ``fingerprint``'s problem; returns whether it was kept."""
+        from gwcnn_repro.gw._implicit import pack_factor
+
+        e = self._entries.get(shape_id)
+        if e is None or e.fingerprint != fingerprint:
+            return False
+        packed, scale = pack_factor(L)
+        self._write_factor(shape_id, FactorEntry(fingerprint, side, int(L.shape[-1]), scale,
+                                                 packed))
+        return True
+
+    def _write_factor(self, shape_id: Hashable, f: FactorEntry) -> None:
+        self._factors[shape_id] = f
+
+    def _read_factor(self, shape_id: Hashable) -> Tensor | None:
+        return self._factors[shape_id].packed
+
+    def _drop_factor(self, shape_id: Hashable) -> None:
+        self._factors.pop(shape_id, None)
+
+    def factor(self, shape_id: Hashable, fingerprint: str, side: str,
+               n: int) -> tuple[Tensor, float] | None:
+        """(packed, scale) of the factor stored for this problem and system, else None."""
+        f = self._factors.get(shape_id)
+        if f is None or f.fingerprint != fingerprint or f.side != side or f.n != n:
+            return None
+        packed = self._read_factor(shape_id)
+        return None if packed is None else (packed, f.scale)
+
+    def n_factors(self) -> int:
+        return len(self._factors)
 
     def lookup(self, shape_id: Hashable, fingerprint: str, n_points: int) -> WarmEntry | None:
         """The entry for ``shape_id`` if it solves the same problem, else None.
@@ -113,12 +183,19 @@ class WarmStartStore:
     def put(
         self, shape_id: Hashable, fingerprint: str, gamma: Tensor, potentials: Tensor
     ) -> None:
-        """Store detached copies of Γ (M,n) and the potentials (n,)."""
+        """Store detached copies of Γ (M,n) and the potentials (n,) (a stored factor stays
+        while the fingerprint does)."""
+        self._keep_factor_if(shape_id, fingerprint)
         self._entries[shape_id] = WarmEntry(
             fingerprint,
             gamma.detach().to(self.device, self.dtype),
             potentials.detach().to(self.device, torch.float32),
         )
+
+    def _keep_factor_if(self, shape_id: Hashable, fingerprint: str) -> None:
+        f = self._factors.get(shape_id)
+        if f is not None and f.fingerprint != fingerprint:
+            self._drop_factor(shape_id)
 
     def apply(self, fn: Callable[[Tensor], Tensor]) -> None:
         """Apply a module's ``_apply`` function (a move) to every entry, keeping the dtypes."""
@@ -139,7 +216,29 @@ class WarmStartStore:
             "fingerprints": [e.fingerprint for e in self._entries.values()],
             "gammas": [e.gamma for e in self._entries.values()],
             "potentials": [e.potentials for e in self._entries.values()],
+            "factors": [self._factor_dict(i) for i in self._entries],
         }
+
+    def _factor_dict(self, shape_id: Hashable) -> dict | None:
+        f = self._factors.get(shape_id)
+        return None if f is None else _factor_state(f, self._read_factor(shape_id))
+
+    def _load_factors(self, ids: list, fps: list, factors: list | None) -> None:
+        """Put back the factors of a state (a list parallel to ``ids``; None: none)."""
+        if factors is None:
+            return
+        if len(factors) != len(ids):
+            raise GWInputError("bad warm-start store state: lists of different lengths")
+        for sid, fp, f in zip(ids, fps, factors, strict=True):
+            if f is None:
+                continue
+            try:
+                entry = FactorEntry(fp, str(f["side"]), int(f["n"]), float(f["scale"]),
+                                    f["packed"].to("cpu", torch.float16))
+            except (KeyError, TypeError, AttributeError) as e:
+                raise GWInputError(f"bad warm-start store state: factor of {sid!r}: {e}") \
+                    from None
+            self._write_factor(sid, entry)
 
     def load_state_dict(self, state: dict) -> None:
         """Replace the entries with those of :meth:`state_dict` output, on this store's device."""
@@ -154,14 +253,16 @@ class WarmStartStore:
             i: WarmEntry(f, g.to(self.device, self.dtype), p.to(self.device, torch.float32))
             for i, f, g, p in zip(ids, fps, gammas, pots, strict=True)
         }
+        self._factors = {}
+        self._load_factors(ids, fps, state.get("factors"))
 
     def nbytes(self) -> int:
-        """Bytes held by the entries' tensors."""
+        """Bytes held by the entries' tensors (the factors' too)."""
         return sum(
             e.gamma.numel() * e.gamma.element_size()
             + e.potentials.numel() * e.potentials.element_size()
             for e in self._entries.values()
-        )
+        ) + sum(f.packed.numel() * 2 for f in self._factors.values() if f.packed is not None)
 
 
 STORE_BACKINGS = ("memory", "disk")
@@ -203,6 +304,27 @@ class DiskWarmStartStore(WarmStartStore):
     def _path(self, shape_id: Hashable) -> Path:
         return self.directory / f"{self._slots[shape_id]}.bin"
 
+    def _factor_path(self, shape_id: Hashable) -> Path:
+        return self.directory / f"{self._slots[shape_id]}.L"
+
+    def _write_factor(self, shape_id: Hashable, f: FactorEntry) -> None:
+        f.packed.contiguous().view(torch.uint8).numpy().tofile(self._factor_path(shape_id))
+        self._factors[shape_id] = FactorEntry(f.fingerprint, f.side, f.n, f.scale, None)
+
+    def _read_factor(self, shape_id: Hashable) -> Tensor | None:
+        f = self._factors[shape_id]
+        try:
+            raw = np.fromfile(self._factor_path(shape_id), dtype=np.uint8)
+        except OSError:
+            return None
+        if raw.size != f.n * (f.n + 1):  # n(n+1)/2 float16 values
+            return None
+        return torch.from_numpy(raw).view(torch.float16)
+
+    def _drop_factor(self, shape_id: Hashable) -> None:
+        if self._factors.pop(shape_id, None) is not None:
+            self._factor_path(shape_id).unlink(missing_ok=True)
+
     def _read(self, shape_id: Hashable) -> Tensor:
         raw = np.fromfile(self._path(shape_id), dtype=np.uint8)
         gamma = torch.from_numpy(raw).view(self.dtype).reshape(self._shapes[shape_id])
@@ -211,6 +333,8 @@ class DiskWarmStartStore(WarmStartStore):
     def clear(self) -> None:
         for sid in list(self._slots):
             self._path(sid).unlink(missing_ok=True)
+        for sid in list(self._factors):
+            self._drop_factor(sid)
         self._entries.clear()
         self._slots.clear()
         self._shapes.clear()
@@ -225,6 +349,7 @@ class DiskWarmStartStore(WarmStartStore):
         g = gamma.detach().to("cpu", self.dtype).contiguous()
         if shape_id not in self._slots:
             self._slots[shape_id] = len(self._slots)
+        self._keep_factor_if(shape_id, fingerprint)
         g.view(torch.uint8).numpy().tofile(self._path(shape_id))
         self._shapes[shape_id] = tuple(g.shape)
         # The entry keeps an empty placeholder for Γ with the right column count for lookup's
@@ -251,6 +376,8 @@ class DiskWarmStartStore(WarmStartStore):
         self.clear()
         for sid, e in plain._entries.items():
             self.put(sid, e.fingerprint, e.gamma, e.potentials)
+        for sid, f in plain._factors.items():
+            self._write_factor(sid, f)
 
     def nbytes(self) -> int:
         """Bytes held in memory (the potentials); :meth:`disk_bytes` counts the files."""
@@ -262,7 +389,7 @@ class DiskWarmStartStore(WarmStartStore):
         return sum(
             int(np.prod(s)) * torch.empty(0, dtype=self.dtype).element_size()
             for s in self._shapes.values()
-        )
+        ) + sum(f.n * (f.n + 1) for f in self._factors.values())
 
 
 class PersistentDiskStore(DiskWarmStartStore):
@@ -291,11 +418,13 @@ class PersistentDiskStore(DiskWarmStartStore):
         self._slots: dict[Hashable, int] = {}
         self._shapes: dict[Hashable, tuple[int, int]] = {}
         self._files: dict[Hashable, str] = {}
+        self._factor_files: dict[Hashable, str] = {}
         self._pinned: set[str] = set()
         self._version = self._next_version()
 
     def _next_version(self) -> int:
-        versions = [int(p.stem.rsplit("_", 1)[-1]) for p in self.directory.glob("*_*.bin")
+        versions = [int(p.stem.rsplit("_", 1)[-1]) for suffix in ("bin", "L")
+                    for p in self.directory.glob(f"*_*.{suffix}")
                     if p.stem.rsplit("_", 1)[-1].isdigit()]
         return max(versions, default=-1) + 1
 
@@ -306,7 +435,24 @@ class PersistentDiskStore(DiskWarmStartStore):
         if name and name not in self._pinned:
             (self.directory / name).unlink(missing_ok=True)
 
+    def _factor_path(self, shape_id: Hashable) -> Path:
+        return self.directory / self._factor_files[shape_id]
+
+    def _write_factor(self, shape_id: Hashable, f: FactorEntry) -> None:
+        name = f"{self._slots[shape_id]}_{self._version}.L"  # a new file, as put()'s
+        self._version += 1
+        f.packed.contiguous().view(torch.uint8).numpy().tofile(self.directory / name)
+        old, self._factor_files[shape_id] = self._factor_files.get(shape_id), name
+        self._drop_file(old)
+        self._factors[shape_id] = FactorEntry(f.fingerprint, f.side, f.n, f.scale, None)
+
+    def _drop_factor(self, shape_id: Hashable) -> None:
+        if self._factors.pop(shape_id, None) is not None:
+            self._drop_file(self._factor_files.pop(shape_id, None))
+
     def clear(self) -> None:
+        for sid in list(self._factors):
+            self._drop_factor(sid)
         for name in self._files.values():
             self._drop_file(name)
         self._entries.clear()
@@ -320,6 +466,7 @@ class PersistentDiskStore(DiskWarmStartStore):
         g = gamma.detach().to("cpu", self.dtype).contiguous()
         if shape_id not in self._slots:
             self._slots[shape_id] = len(self._slots)
+        self._keep_factor_if(shape_id, fingerprint)
         name = f"{self._slots[shape_id]}_{self._version}.bin"
         self._version += 1
         g.view(torch.uint8).numpy().tofile(self.directory / name)
@@ -343,13 +490,16 @@ class PersistentDiskStore(DiskWarmStartStore):
             "files": [self._files[i] for i in ids],
             "shapes": [list(self._shapes[i]) for i in ids],
             "slots": [self._slots[i] for i in ids],
+            "factors": [None if i not in self._factors else {
+                "side": self._factors[i].side, "n": self._factors[i].n,
+                "scale": self._factors[i].scale, "file": self._factor_files[i]} for i in ids],
             "version": self._version,
         }
 
     def pin(self, snap: dict) -> None:
         """``snap`` is now held by a checkpoint on disk: keep its files until the next pin."""
-        keep = set(snap["files"])
-        current = set(self._files.values())
+        keep = set(snap["files"]) | {f["file"] for f in snap.get("factors") or [] if f}
+        current = set(self._files.values()) | set(self._factor_files.values())
         for name in self._pinned - keep - current:
             (self.directory / name).unlink(missing_ok=True)
         self._pinned = keep
@@ -362,10 +512,13 @@ class PersistentDiskStore(DiskWarmStartStore):
         self._slots.clear()
         self._shapes.clear()
         self._files.clear()
+        self._factors.clear()
+        self._factor_files.clear()
         size = torch.empty(0, dtype=self.dtype).element_size()
+        factors = snap.get("factors") or [None] * len(snap["ids"])
         rows = zip(snap["ids"], snap["fingerprints"], snap["potentials"], snap["files"],
-                   snap["shapes"], snap["slots"], strict=True)
-        for sid, fp, pot, name, shape, slot in rows:
+                   snap["shapes"], snap["slots"], factors, strict=True)
+        for sid, fp, pot, name, shape, slot, fac in rows:
             p = self.directory / name
             if not p.is_file() or p.stat().st_size != int(np.prod(shape)) * size:
                 logging.getLogger(__name__).warning(
@@ -375,11 +528,19 @@ class PersistentDiskStore(DiskWarmStartStore):
             self._entries[sid] = WarmEntry(
                 fp, torch.empty(0, shape[1], dtype=self.dtype), pot.to(self.device, torch.float32)
             )
-        self._pinned = set(self._files.values())
+            fpath = None if not fac else self.directory / fac["file"]
+            if fpath is not None and fpath.is_file() \
+                    and fpath.stat().st_size == int(fac["n"]) * (int(fac["n"]) + 1):
+                # a factor only preconditions: one that is gone is made again, silently
+                self._factor_files[sid] = fac["file"]
+                self._factors[sid] = FactorEntry(fp, str(fac["side"]), int(fac["n"]),
+                                                 float(fac["scale"]), None)
+        self._pinned = set(self._files.values()) | set(self._factor_files.values())
         self._version = max(int(snap["version"]), self._next_version())
-        for p in self.directory.glob("*.bin"):
-            if p.name not in self._pinned:
-                p.unlink(missing_ok=True)
+        for suffix in ("bin", "L"):
+            for p in self.directory.glob(f"*.{suffix}"):
+                if p.name not in self._pinned:
+                    p.unlink(missing_ok=True)
 
 
 def make_store(

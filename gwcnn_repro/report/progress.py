@@ -839,11 +839,12 @@ class DiskPeak:
 
 
 def _store_bytes(s: JobShape) -> float:
-    """A learned job's warm-start store (a Γ per training shape, in its checkpoint folder, gone
-    when it FINISHES); 0 for a fixed grid or no map (their maps go to the shared Γ cache)."""
-    from gwcnn_repro.diskspace import gamma_bytes
+    """A learned job's warm-start store (a Γ and a Schur factor per training shape, in its
+    checkpoint folder, gone when it FINISHES); 0 for a fixed grid or no map (their maps go to
+    the shared Γ cache)."""
+    from gwcnn_repro.diskspace import warm_entry_bytes
 
-    return s.n_train * gamma_bytes(s.n_cells, s.n_points) if s.maps == "learned" else 0.0
+    return s.n_train * warm_entry_bytes(s.n_cells, s.n_points) if s.maps == "learned" else 0.0
 
 
 def disk_peak(p: Progress, caches: dict[str, float], required_only: bool = False

@@ -292,12 +292,12 @@ def learn_metric(
     state = hooks.load("siamese")
     warm_dir = hooks.scratch_dir("warm") if cfg.store_backing == "disk" else None
     if cfg.store_backing == "disk" and state is None and len(train):
-        from gwcnn_repro.diskspace import gamma_bytes, require_space
+        from gwcnn_repro.diskspace import require_space, warm_entry_bytes
 
         n = int(train[0].mu.shape[-1])
         item = torch.empty((), dtype=settings.store_torch_dtype).element_size()
         require_space(warm_dir or store_dir or tempfile.gettempdir(),
-                      len(train) * gamma_bytes(D0_init.shape[0], n, item),
+                      len(train) * warm_entry_bytes(D0_init.shape[0], n, item),
                       f"the warm-start store of {len(train)} training shapes")
     with hooks.guarded("siamese"):
         run = SiameseRun(train, cfg, settings, D0_init, seed=seed, device=device,
