@@ -50,3 +50,22 @@ def test_gw_accuracy_mode_writes_its_table(tmp_path, capsys, shrec_dir):
         assert rank in out
     text = report.read_text()
     assert "Low-rank distance factors" in text and "coupling total variation" in text
+
+
+def test_factors_bench_runs_both_arms_and_the_kept_factors_save_factorisations(
+        tmp_path, capsys, shrec_dir):
+    """`gwcnn-bench factors` on 4 real shapes: an "off" and an "on" run of the same Siamese
+    stage; the "on" run factorises only in its cold epoch, and learns the same D0 to within
+    the CG tolerance's effect."""
+    report = tmp_path / "factors.md"
+    main(["factors", "--shapes", "4", "--epochs", "3", "--rounds", "1", "--n", "60", "--grid",
+          "4", "--pairs", "2", "--report", str(report)])
+    out = capsys.readouterr().out
+    rows = [line.split("|")[1:-1] for line in out.splitlines()
+            if re.match(r"\| [12] \| (on|off) \|", line)]
+    assert [r[1].strip() for r in rows] == ["off", "on"]
+    direct = {r[1].strip(): int(r[5].split("/")[1]) for r in rows}
+    assert direct["on"] < direct["off"], direct  # warm epochs: no factorisation when kept
+    assert float(rows[1][6]) < 1e-4  # max |ΔD0| / max D0 against the "off" run
+    assert re.search(r"\*\*[0-9.]+x\*\*", out)
+    assert "Schur factors in the warm-start store" in report.read_text()

@@ -1,12 +1,15 @@
-"""``gwcnn-bench factors``: the Siamese stage with and without each shape's Schur factor kept in
-the warm-start store, on real SHREC'11 shapes, in one process.
+"""``gwcnn-bench factors``: the Siamese stage with and without what the GW backward keeps between
+solves (each shape's Schur factor in the warm-start store, and the forward's T·U), on real
+SHREC'11 shapes, in one process.
 
 The GW backward solves one Schur system per differentiated outer iteration; the first of them
 used to be factorised by Cholesky at every step, the rest solved by CG preconditioned with that
 factor (``gwcnn_repro/gw/_implicit.py``). With ``layer.FACTORS_IN_STORE`` the factor a shape's
 backward made is kept with its warm start and preconditions the next epoch's first system too,
-so a warm epoch factorises nothing. This benchmark runs the cell's own Siamese stage
-(``experiment.fit_d0``, protocol ``--protocol``) on ``--shapes`` training shapes, ``--epochs``
+so a warm epoch factorises nothing; with ``_solver.KEEP_TU`` the backward takes each coupling's
+T·U from the forward instead of forming it again. "off" runs with both switched off (the code
+before issue 18's tenth session), "on" with both on. This benchmark runs the cell's own Siamese
+stage (``experiment.fit_d0``, protocol ``--protocol``) on ``--shapes`` training shapes, ``--epochs``
 epochs (epoch 1 cold, the rest warm), alternately without and with the factors (``off, on, on,
 off`` for ``--rounds 2``: the machine's drift falls on both), and prints per run: the cold and the
 warm epochs' seconds, the Schur rows solved by CG and directly, and how far each run's learned D0
@@ -44,9 +47,10 @@ class FactorRun:
 
 
 def one_run(data, cfg, factors: bool) -> FactorRun:
-    from gwcnn_repro.gw import _implicit, layer
+    from gwcnn_repro.gw import _implicit, _solver, layer
 
     layer.FACTORS_IN_STORE = factors
+    _solver.KEEP_TU = factors
     _implicit.SOLVE_STATS.__init__()
     t0 = time.perf_counter()
     fit = experiment.fit_d0(data, cfg)
@@ -60,12 +64,12 @@ def one_run(data, cfg, factors: bool) -> FactorRun:
 
 
 def bench_factors(args) -> str:
-    from gwcnn_repro.gw import layer
+    from gwcnn_repro.gw import _solver, layer
     from gwcnn_repro.settings import data_root
 
     torch.set_num_threads(args.threads)
     root = Path(args.root) if args.root else data_root() / "shrec_16"
-    saved = layer.FACTORS_IN_STORE
+    saved = layer.FACTORS_IN_STORE, _solver.KEEP_TU
     with tempfile.TemporaryDirectory(prefix="gwcnn-bench-factors-") as tmp:
         cfg = bench_config(args, root, args.split)
         records = experiment.index_records(cfg)
@@ -80,7 +84,7 @@ def bench_factors(args) -> str:
         try:
             runs = [one_run(data, cfg, f) for f in order]
         finally:
-            layer.FACTORS_IN_STORE = saved
+            layer.FACTORS_IN_STORE, _solver.KEEP_TU = saved
     return _report(args, cfg, len(data.train), runs)
 
 
@@ -93,7 +97,7 @@ def _report(args, cfg, n_train: int, runs: list[FactorRun]) -> str:
         f"(epoch 1 cold), {args.pairs} pairs a step, solver.d_rank={args.d_rank}, "
         f"{args.threads} torch thread(s); runs in this order, in one process.",
         "",
-        "| run | factors in the store | epoch 1 (cold), s | warm epochs, s each | "
+        "| run | factors in the store, T·U kept | epoch 1 (cold), s | warm epochs, s each | "
         "warm GW, s each | Schur rows by CG / directly | max abs ΔD0 / max D0 vs run 1 | "
         "max abs Δ train loss vs run 1 |",
         "|---:|---|---:|---:|---:|---:|---:|---:|",
@@ -111,14 +115,15 @@ def _report(args, cfg, n_train: int, runs: list[FactorRun]) -> str:
     on = [w for r in runs if r.factors for w in r.epoch_s[1:]]
     off = [w for r in runs if not r.factors for w in r.epoch_s[1:]]
     if on and off:
-        lines += ["", f"Warm epoch, median: {np.median(off):.1f} s without the factors, "
-                  f"{np.median(on):.1f} s with them: **{np.median(off) / np.median(on):.2f}x**."]
+        ratio = np.median(off) / np.median(on)
+        lines += ["", f"Warm epoch, median: {np.median(off):.1f} s without (off), "
+                  f"{np.median(on):.1f} s with them (on): **{ratio:.2f}x**."]
     return "\n".join(lines)
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("factors", help="the Siamese stage with and without the Schur factors "
-                       "kept in the warm-start store, on SHREC'11")
+                       "kept in the warm-start store and the forward's T·U, on SHREC'11")
     p.add_argument("--split", default="10")
     p.add_argument("--root", default=None, help="default: $GWCNN_DATA/shrec_16")
     p.add_argument("--n", type=int, default=1000)
