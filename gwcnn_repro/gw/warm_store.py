@@ -69,13 +69,6 @@ class FactorEntry:
     packed: Tensor | None
 
 
-def _factor_state(f: FactorEntry | None, packed: Tensor | None = None) -> dict | None:
-    if f is None:
-        return None
-    return {"side": f.side, "n": f.n, "scale": f.scale,
-            "packed": f.packed if packed is None else packed}
-
-
 def tensor_fingerprint(*tensors: Tensor) -> str:
     """Hex blake2b digest of the tensors' shapes, dtypes and bytes (moved to the CPU).
 
@@ -221,7 +214,8 @@ class WarmStartStore:
 
     def _factor_dict(self, shape_id: Hashable) -> dict | None:
         f = self._factors.get(shape_id)
-        return None if f is None else _factor_state(f, self._read_factor(shape_id))
+        return None if f is None else {"side": f.side, "n": f.n, "scale": f.scale,
+                                       "packed": self._read_factor(shape_id)}
 
     def _load_factors(self, ids: list, fps: list, factors: list | None) -> None:
         """Put back the factors of a state (a list parallel to ``ids``; None: none)."""
