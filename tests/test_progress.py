@@ -723,3 +723,18 @@ def test_a_learned_run_in_its_first_siamese_epoch_is_not_called_preparing():
     assert _stage(0, 100, 0, 200) == "preparing / cold maps"  # a fixed grid's cold maps
     assert _stage(0, None, 0, None, learned=True) == "preparing / cold maps"  # total unknown
     assert _stage(3, 100, 0, 200, learned=True) == "Siamese epoch 3 of 100"
+
+
+def test_a_narrow_log_axis_labels_every_tick_a_wide_one_only_some():
+    """The seed-0 panel stopped after 3 epochs spanned 2.1-3.6: with only 2·10^k and 5·10^k
+    labelled it showed no number at all."""
+    from gwcnn_repro.report.curves import _tick_label, labelled_mantissas
+
+    assert labelled_mantissas(2.1, 3.6) == (1, 2, 3, 4, 5, 6, 7, 8, 9)  # 3 inside: all ticks
+    assert labelled_mantissas(0.4, 6.0) == (1, 2, 5)  # 0.5, 1, 2, 5 inside
+    assert labelled_mantissas(0.3, 11.0) == (1,)  # 1 and 10 inside
+    assert labelled_mantissas(1.1, 1.9) == (1, 2, 3, 4, 5, 6, 7, 8, 9)  # none has two: densest
+    label = _tick_label(labelled_mantissas(2.1, 3.6))
+    assert [label(v) for v in (2.0, 3.0, 0.3)] == ["2", "3", "0.3"]
+    label = _tick_label((1.0, 2.0, 5.0))
+    assert [label(v) for v in (0.2, 3.0, 50.0, 0.0)] == ["0.2", "", "50", ""]

@@ -163,12 +163,35 @@ def running_mean(v: list[float], width: int = SMOOTH) -> list[float]:
             for i in range(len(v))]
 
 
-def _minor_label(v: float, _pos=None) -> str:
-    """Label the minor ticks 2·10^k and 5·10^k of a log axis, no others."""
-    if v <= 0:
-        return ""
-    mantissa = round(v / 10 ** math.floor(math.log10(v)), 6)
-    return f"{v:g}" if mantissa in (2.0, 5.0) else ""
+#: Mantissas of the labelled ticks of a log axis, sparse first: the sparsest set that puts at
+#: least two labels inside the axis's span is used (a run stopped after 3 epochs spans 2.2-3.6:
+#: neither 1, 2 nor 5 falls inside, so every tick 1..9 gets a label).
+LABELLED_MANTISSAS = ((1.0,), (1.0, 2.0, 5.0), (1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0))
+
+
+def _mantissa(v: float) -> float:
+    return round(v / 10 ** math.floor(math.log10(v)), 6)
+
+
+def labelled_mantissas(lo: float, hi: float) -> tuple[float, ...]:
+    """The sparsest of ``LABELLED_MANTISSAS`` with two ticks within [lo, hi] (a log axis's
+    limits); the densest where none has two."""
+    if not (0 < lo < hi):
+        return LABELLED_MANTISSAS[-1]
+    for ms in LABELLED_MANTISSAS:
+        inside = [m * 10 ** k for k in range(math.floor(math.log10(lo)),
+                                             math.floor(math.log10(hi)) + 1)
+                  for m in ms if lo <= m * 10 ** k <= hi]
+        if len(inside) >= 2:
+            return ms
+    return LABELLED_MANTISSAS[-1]
+
+
+def _tick_label(ms: tuple[float, ...]):
+    """A formatter that labels the ticks whose mantissa is in ``ms``, no others."""
+    def label(v: float, _pos=None) -> str:
+        return f"{v:g}" if v > 0 and _mantissa(v) in ms else ""
+    return label
 
 
 def plot_curves(curves: list[Curve], out: str | Path) -> Path:
@@ -203,8 +226,9 @@ def plot_curves(curves: list[Curve], out: str | Path) -> Path:
         if c.epochs_total:
             ax.set_xlim(0, c.epochs_total)
         ax.set_yscale("log")
+        ms = labelled_mantissas(*ax.get_ylim())
         ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
-        ax.yaxis.set_minor_formatter(ticker.FuncFormatter(_minor_label))
+        ax.yaxis.set_minor_formatter(ticker.FuncFormatter(_tick_label(ms)))
         state = "finished" if c.finished else f"{c.status}, epoch {c.epochs_done}"
         ax.set_title(f"{c.label}: protocol {c.protocol}, {state}; kept epoch {kept}",
                      fontsize=8)
