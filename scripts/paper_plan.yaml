@@ -26,7 +26,7 @@ groups:
     - {name: g2_mn10, cells: [modelnet10_baseline, modelnet10], seeds: [0], folds: [0]}
     - {name: g2_mn10_folds, cells: [modelnet10_baseline, modelnet10], seeds: [0],
        folds: [1, 2, 3, 4]}
-  3:  # Table 3 on SHREC'11 (GC+CF+WKS geodesic is split10_learned, in group 1)
+  3:  # Table 3 on SHREC'11 (GC+CF+WKS geodesic is split10_learned_paper, in group 1)
     - {name: g3_t3, cells: [split10_euclidean, split10_gc_cf, split10_gc], seeds: [0]}
   4:  # Table 4, ModelNet40: the full official split, as many folds as fit (fold 0 first), + no-map;
       # folds 1-4 are optional (issue 18: "as many folds as fit, at least one"; ~26 h a fold on

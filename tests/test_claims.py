@@ -41,9 +41,9 @@ ACC = {  # per seed 0, 1, 2
     "split10_distorted": [0.90, 0.90, 0.90],
     "split10_augmented": [0.84, 0.84, 0.83],
     "split10_learned": [0.85, 0.86, 0.87],
-    "split10_euclidean": [0.90, 0.92, 0.94],
-    "split10_gc_cf": [0.80, 0.80, 0.80],
-    "split10_gc": [0.85, 0.85, 0.86],
+    "split10_euclidean": [0.96, 0.98, 1.00],  # Table 3's cells against split10_learned_paper
+    "split10_gc_cf": [0.86, 0.86, 0.86],
+    "split10_gc": [0.91, 0.91, 0.92],
 }
 GW_INITIAL = [1.5, 1.6, 1.7]  # s per shape, the distorted cell's runs
 MN10_MAP = [0.72, 0.73, 0.74, 0.75, 0.76]  # per fold
@@ -165,7 +165,8 @@ def test_unpaired_runs_get_a_seeded_percentile_bootstrap():
         return [cl.Run(cell, s, -1, {"test_accuracy": a}, {}, {}, 0, 1)
                 for s, a in zip(seeds, accs, strict=True)]
 
-    runs = {"split10_learned": runs_of("split10_learned", [0, 1, 2], [0.90, 0.92, 0.94]),
+    runs = {"split10_learned_paper": runs_of("split10_learned_paper", [0, 1, 2],
+                                             [0.90, 0.92, 0.94]),
             "split10_euclidean": runs_of("split10_euclidean", [3, 4], [0.85, 0.86])}
     link = next(c for c in cl.paper_claims() if c.number == "2").links[0]  # geodesic − Eucl.
     r = cl.evaluate_link(link, runs)

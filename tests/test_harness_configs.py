@@ -78,9 +78,26 @@ def test_paper_runs_every_table_cell_once():
     cells, _ = _sweep("paper")
     union = [c for t in TABLES for c in _sweep(t)[0]]
     assert sorted(cells) == sorted(set(union)) == CELLS
-    # The shared cells are listed by two tables each and swept once.
-    for shared in ("split10_learned", "split10_learned_paper"):
-        assert union.count(shared) == 2 and cells.count(shared) == 1
+    # The shared cell is listed by Tables 1, 2 and 3 and swept once; our protocol's by Table 2.
+    assert union.count("split10_learned_paper") == 3 and cells.count("split10_learned_paper") == 1
+    assert union.count("split10_learned") == 1 and cells.count("split10_learned") == 1
+
+
+@pytest.mark.parametrize("profile", PROFILES)
+def test_the_papers_learned_cells_run_the_papers_protocol(profile, tmp_path):
+    """Every learned cell of Tables 1-4 learns D0 as §4 does (warm chain, the smallest training
+    loss kept); only Table 2's extra row, split10_learned, runs ours."""
+    protocols = {}
+    for cell in CELLS:
+        cc = build_cell_config(_conf([f"cell={cell}", f"profile={profile}"], tmp_path))
+        if cc.grid.kind == "learned":
+            ml = cc.metric_learning
+            protocols[cell] = ml.protocol
+            if ml.protocol == "paper":
+                assert ml.cold_refresh_every == 0, cell  # the paper's chain is never dropped
+    assert protocols == {c: "cold" if c == "split10_learned" else "paper" for c in (
+        "split16_learned", "split10_learned_paper", "split10_learned", "split10_euclidean",
+        "split10_gc_cf", "split10_gc", "modelnet10", "modelnet40")}
 
 
 @pytest.mark.parametrize("cell", CELLS)

@@ -67,8 +67,9 @@ def test_one_seed_has_no_spread_and_smoke_is_flagged():
 
 def test_every_cell_of_the_paper_is_in_a_table():
     assert {r.table for r in ROWS} == set(TITLES)
-    assert tables_of_cell("split10_learned") == [2, 3]  # Table 2 under our protocol, Table 3
-    assert tables_of_cell("split10_learned_paper") == [1, 2]  # the paper's protocol
+    assert tables_of_cell("split10_learned") == [2]  # Table 2's row under our protocol
+    # the paper's protocol: the paper's one run of Tables 1, 2 and 3 (90.3 / 0.87 in each)
+    assert tables_of_cell("split10_learned_paper") == [1, 2, 3]
     assert tables_of_cell("modelnet40") == [4]
 
 

@@ -85,8 +85,8 @@ def test_smoke_sweep_logs_every_cell_and_seed_once(smoke):
     assert len(runs) == N_CELLS * N_SEEDS
     assert {r.info.status for r in runs} == {"FINISHED"}
     assert len({r.data.tags["config_hash"] for r in runs}) == N_CELLS * N_SEEDS
-    shared = [r for r in runs if r.data.tags["cell"] == "split10_learned"]
-    assert len(shared) == N_SEEDS and {r.data.tags["tables"] for r in shared} == {"2,3"}
+    shared = [r for r in runs if r.data.tags["cell"] == "split10_learned_paper"]
+    assert len(shared) == N_SEEDS and {r.data.tags["tables"] for r in shared} == {"1,2,3"}
     parents = _parents(smoke["uri"])
     assert sorted(r.data.tags["table"] for r in parents) == ["1", "2", "3", "4"]
     assert {r.info.status for r in parents} == {"FINISHED"}
@@ -209,9 +209,10 @@ def test_report_has_the_papers_values_and_ours(smoke):
             assert 0 <= acc <= 100
             assert float(r["diff_accuracy"]) == pytest.approx(acc - float(r["paper_accuracy"]),
                                                               abs=1e-3)
-    t2 = (out / "table2.md").read_text()  # the shared cells reported by two tables each
+    t2 = (out / "table2.md").read_text()  # the shared cell reported by three tables
     t3 = (out / "table3.md").read_text()
-    assert "`split10_learned_paper`" in t1 and "`split10_learned`" in t3
+    assert "`split10_learned_paper`" in t1 and "`split10_learned_paper`" in t3
+    assert "`split10_learned`" not in t3  # our protocol's row is Table 2's only
     assert ("| learned metric, the paper's protocol | **GWCNN** (`split10_learned_paper`) | 90.3 "
             "| 0.87 |") in t2
     assert "| learned metric, our protocol | **GWCNN** (`split10_learned`) | 90.3 | 0.87 |" in t2

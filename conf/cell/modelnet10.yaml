@@ -1,6 +1,7 @@
 # @package _global_
 # Table 4, ModelNet10 (the official meshes, decimated to <= 1000 triangles; 4,827 of 4,899),
-# learned D0, the paper's ModelNet settings (§5): the rigid features (distance histogram,
+# learned D0 under the paper's protocol (metric_learning.protocol=paper), the paper's ModelNet
+# settings (§5): the rigid features (distance histogram,
 # local PCA, height: conf/features/rigid.yaml), 10 Siamese epochs (profile.siamese_epochs_modelnet),
 # margin "auto" (the mean between-class image distance at the initial D0: the paper's 120 is
 # "approximately the average distance between pairs from different classes" in its own units),
@@ -20,6 +21,8 @@ cell:
 metric_learning:
   epochs: ${profile.siamese_epochs_modelnet}
   margin: auto
+  protocol: paper         # §4 as the paper ran it: warm chain, the smallest training loss kept
+  cold_refresh_every: 0   # the paper's warm chain (the fast profile refreshes cold-protocol cells)
 trainer:
   l2: 1e-3
   weight_decay: 1e-4

@@ -1,5 +1,7 @@
 # @package _global_
-# SHREC'11 split 10, GC + CF + WKS, Euclidean distances for D, learned D0.
+# SHREC'11 split 10, GC + CF + WKS, Euclidean distances for D, learned D0 under the paper's
+# protocol, as Table 3's GC+CF+WKS/geodesic row (split10_learned_paper, Table 1's split-10 row)
+# learns it: the rows differ only in features and distance.
 #   Table 3 (GC, CF, WKS / Euclidean): 84.6 % / 0.81
 #   gwcnn-run cell=split10_euclidean profile=fast
 defaults:
@@ -12,3 +14,6 @@ cell:
   tables: [3]
 data:
   split: "10"
+metric_learning:
+  protocol: paper
+  cold_refresh_every: 0   # the paper's warm chain (the fast profile refreshes cold-protocol cells)

@@ -1,8 +1,8 @@
 # @package _global_
 # Every table of the paper (1-4): 14 distinct cells (the paper's 9, Table 2's learned row under
 # our protocol too, and our 4 no-map baselines: SHREC'11 splits 16 and 10, ModelNet10, ModelNet40)
-# x profile.n_seeds. A cell shared by two tables
-# (split10_learned_paper: 1 and 2; split10_learned: 2 and 3) appears once and runs once per seed.
+# x profile.n_seeds. A cell shared by several tables
+# (split10_learned_paper: 1, 2 and 3) appears once and runs once per seed.
 #   gwcnn-run -m experiment=paper profile=smoke hydra.sweep.dir=DIR     (CI, ~1 min)
 #   GWCNN_DATA=../shared/data gwcnn-run -m experiment=paper profile=fast  (T4 needs issue 10)
 #   gwcnn-report --tracking-uri sqlite:///mlflow.db --out reports/

@@ -1,7 +1,7 @@
 # @package _global_
 # Tables 1-3 together: the ten SHREC'11 cells, each run once per seed and reported by every
 # table it belongs to (split10_learned_paper is T1 split 10 = T2 learned under the paper's
-# protocol; split10_learned is T2 learned under ours = T3 GC+CF+WKS geodesic).
+# protocol = T3 GC+CF+WKS geodesic; split10_learned is T2 learned under ours).
 # The cells are listed longest first, so the two joblib workers finish close together.
 #   GWCNN_DATA=../shared/data gwcnn-run -m experiment=shrec profile=fast
 #   gwcnn-run -m experiment=shrec profile=smoke

@@ -2,7 +2,7 @@
 # Table 2: SHREC'11 split 10: learned metric vs. the distorted grid vs. the plain grid with D4
 # augmentation (no learning for the last two). The learned row twice: under the paper's protocol
 # (split10_learned_paper: warm starts, the smallest training loss; shared with Table 1) and
-# under ours (split10_learned: cold validation maps select D0; shared with Table 3).
+# under ours (split10_learned: cold validation maps select D0).
 #   gwcnn-run -m experiment=table2 profile=fast
 #   gwcnn-run -m experiment=table2 profile=smoke
 sweep:

@@ -150,9 +150,9 @@ def paper_claims() -> tuple[Claim, ...]:
             ("split10_learned", "learned (our protocol)"), ("split10_distorted", "distorted"),
             ("split10_augmented", "D4-augmented")])),
         Claim("2", "Table 3: geodesic > Euclidean distances (GC+CF+WKS, accuracy)", _order(
-            ACC, 3, [("split10_learned", "geodesic"), ("split10_euclidean", "Euclidean")])),
+            ACC, 3, [("split10_learned_paper", "geodesic"), ("split10_euclidean", "Euclidean")])),
         Claim("3", "Table 3: GC+CF+WKS > GC+CF > GC (geodesic, accuracy)", _order(ACC, 3, [
-            ("split10_learned", "GC+CF+WKS"), ("split10_gc_cf", "GC+CF"),
+            ("split10_learned_paper", "GC+CF+WKS"), ("split10_gc_cf", "GC+CF"),
             ("split10_gc", "GC")])),
         Claim("4", "Table 1: GWCNN ≥ GI on SHREC'11 split 16 (GI: the paper's figures)", (
             Link("GWCNN − GI, accuracy", ACC, ("split16_learned",), None, ours16[0], gi16[0]),

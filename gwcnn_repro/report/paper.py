@@ -62,7 +62,7 @@ ROWS: tuple[PaperRow, ...] = (
     PaperRow(2, "learned metric, our protocol", "split10_learned", (90.3, 0.87)),
     PaperRow(2, "distorted grid, no learning", "split10_distorted", (88.66, 0.85)),
     PaperRow(2, "plain grid + D4 augmentation, no learning", "split10_augmented", (86.66, 0.87)),
-    PaperRow(3, "GC, CF, WKS / geodesic", "split10_learned", (90.3, 0.87)),
+    PaperRow(3, "GC, CF, WKS / geodesic", "split10_learned_paper", (90.3, 0.87)),
     PaperRow(3, "GC, CF, WKS / Euclidean", "split10_euclidean", (84.6, 0.81)),
     PaperRow(3, "GC, CF / geodesic", "split10_gc_cf", (89.3, 0.87)),
     PaperRow(3, "GC / geodesic", "split10_gc", (89.0, 0.84)),
