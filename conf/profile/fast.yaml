@@ -12,9 +12,13 @@
 #   warm starts the warm-chain loss fell (2.53 -> 1.38) while the cold maps that the
 #   classifier sees got worse at every learned D0 (validation 5.96 -> 7.7-9.8), so selection
 #   kept the initial grid (reports/shrec_tables.md). Refreshed epochs train the maps that are
-#   evaluated; an epoch costs ~2.4x a warm one, hence 4 epochs instead of 8.
+#   evaluated; an epoch costs ~2.4x a warm one, hence 4 epochs instead of 8. This applies to the
+#   cells of our protocol (metric_learning.protocol=cold: split10_learned, Table 2's extra row);
+#   every learned cell of the paper's tables runs the paper's protocol and its warm chain
+#   (cold_refresh_every = 0 in the cell), at every profile.
 #
-# Measured (reports/fast/table1-3.md, 2026-12-15; one torch thread per job, two jobs at a time, the
+# Measured (reports/fast/table1-3.md, 2026-12-15, when split10_learned was also Table 3's first row
+# and Table 3's other cells ran our protocol; one torch thread per job, two jobs at a time, the
 # first 45 min shared with other work): the whole of Tables 1-3 took 1 h 46 min of wall time:
 #   split16_learned 98 min (4 epochs of 480 shapes ~17 min each, then 600 cold maps at the
 #   kept D0, 16 min); split10_learned 55 min (4 epochs of 300 ~12 min each; kept the initial
