@@ -338,3 +338,38 @@ def test_earlier_attempts_sum_the_cpu_and_keep_the_largest_peak():
     assert earlier_attempts(tags, 0) == (0.0, 0.0)  # a first attempt adds nothing
     with pytest.raises(ValueError, match="usage.attempt0='12'"):
         earlier_attempts({"usage.attempt0": "12"}, 1)
+
+
+def test_one_run_against_a_replicated_cell_borrows_its_spread():
+    """Table 3's cells have one seed. Hand-computed: geodesic (a, replicated) 90, 92, 94 (mean
+    92, sd 2), Euclidean (b, one run) 99: d = 92 − 99 = −7; half-width t(0.975, 2) · 2 ·
+    √(1 + 1/3) = 4.303 · 2 · 1.1547 = 9.937, interval (−16.94, 2.94): it holds 0,
+    inconclusive. Euclidean at 104: d = −12, interval (−21.94, −2.06): not reproduced."""
+    def runs_of(cell, seeds, accs):
+        return [cl.Run(cell, s, -1, {"test_accuracy": a}, {}, {}, 0, 1)
+                for s, a in zip(seeds, accs, strict=True)]
+
+    link = next(c for c in cl.paper_claims() if c.number == "2").links[0]  # geodesic − Eucl.
+    assert link.a == ("split10_learned_paper",) and link.b == ("split10_euclidean",)
+    half = 4.303 * 2.0 * math.sqrt(1 + 1 / 3)
+    assert half == pytest.approx(9.937, abs=1e-3)
+    # the single run on the b side (Euclidean, seed 0), the replicated cell on the a side
+    runs = {"split10_learned_paper": runs_of("split10_learned_paper", [0, 1, 2],
+                                             [0.90, 0.92, 0.94]),
+            "split10_euclidean": runs_of("split10_euclidean", [0], [0.99])}
+    r = cl.evaluate_link(link, runs)
+    assert r.method == "t, 1 run + the other's spread" and (r.n, r.n_a, r.n_b) == (3, 3, 1)
+    assert r.diff == pytest.approx(92.0 - 99.0)
+    assert (r.lo, r.hi) == pytest.approx((-7.0 - half, -7.0 + half))
+    assert r.verdict == cl.INCONCLUSIVE
+    runs["split10_euclidean"] = runs_of("split10_euclidean", [0], [1.04])
+    r = cl.evaluate_link(link, runs)
+    assert (r.lo, r.hi) == pytest.approx((-12.0 - half, -12.0 + half)) and r.hi < 0
+    assert r.verdict == cl.NOT_REPRODUCED
+    # the single run on the a side: the sign follows a − b
+    d, lo, hi = cl.borrowed_spread_difference(85.0, [90.0, 92.0, 94.0], single_is_a=True)
+    assert (d, lo, hi) == pytest.approx((-7.0, -7.0 - half, -7.0 + half))
+    # one run on each side: no interval
+    runs["split10_learned_paper"] = runs_of("split10_learned_paper", [1], [0.90])
+    r = cl.evaluate_link(link, runs)
+    assert r.method == "–" and r.verdict == cl.INCONCLUSIVE

@@ -14,7 +14,13 @@ above (or below) a threshold: 0 for "a > b", −COMPETITIVE_MAP for "competitive
   seed BOOTSTRAP_SEED, the 2.5 and 97.5 percentiles of the difference of the means. With so few
   runs a t-interval assumes normal differences, the bootstrap assumes nothing but is narrow
   (with 2-3 runs it is about the range of the values); neither is exact, the method is named;
-- none below MIN_RUNS runs (or pairs).
+- t with the other cell's spread (:func:`borrowed_spread_difference`): one cell has a single
+  run (Table 3's cells: one seed, as the issue plans), the other MIN_RUNS or more, and nothing
+  pairs them. One run has no spread of its own, so the replicated cell's sample sd s stands for
+  both (the two cells' seed-to-seed spreads are assumed equal: same data, split draws and
+  training schedule); the interval is d ± t(0.975, n − 1)·s·√(1 + 1/n), n the replicated
+  cell's runs, the prediction interval of a new run's difference from that cell's mean;
+- none below MIN_RUNS runs (or pairs) on both sides.
 
 The verdict of a link: "reproduced" when the interval lies entirely on the claimed side of the
 threshold, "not reproduced" when entirely on the other side, "inconclusive" when it holds the
@@ -36,7 +42,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gwcnn_repro.provenance import portable_uris
-from gwcnn_repro.report.compare import paired_difference
+from gwcnn_repro.report.compare import T975, paired_difference
 from gwcnn_repro.report.paper import ROWS, TITLES
 from gwcnn_repro.report.tables import sweep_commands
 from gwcnn_repro.tracking.context import run_commit
@@ -280,6 +286,18 @@ def bootstrap_difference(a: list[float], b: list[float], resamples: int = BOOTST
     return float(x.mean() - y.mean()), float(lo), float(hi)
 
 
+def borrowed_spread_difference(single: float, many: list[float], single_is_a: bool
+                               ) -> tuple[float, float, float]:
+    """a − b and its 95 % interval where one cell has one run (``single``) and the other
+    ``many`` (2+): the module docstring's "t with the other cell's spread"."""
+    n = len(many)
+    m = sum(many) / n
+    s = math.sqrt(sum((x - m) ** 2 for x in many) / (n - 1))
+    half = T975.get(n - 1, 1.96) * s * math.sqrt(1 + 1 / n)
+    d = single - m if single_is_a else m - single
+    return d, d - half, d + half
+
+
 def verdict(lo: float, hi: float, threshold: float, side: int, n: int) -> str:
     """The rule of the module's docstring for one link."""
     if n < MIN_RUNS or not (math.isfinite(lo) and math.isfinite(hi)):
@@ -359,6 +377,11 @@ def evaluate_link(link: Link, runs: dict[str, list[Run]], profile: str | None = 
     elif len(a) >= MIN_RUNS and len(b) >= MIN_RUNS:
         d, lo, hi = bootstrap_difference(list(a.values()), list(b.values()))
         n, method = min(len(a), len(b)), "bootstrap (unpaired)"
+    elif sorted((len(a), len(b)))[0] == 1 and max(len(a), len(b)) >= MIN_RUNS:
+        one, many = (a, b) if len(a) == 1 else (b, a)
+        d, lo, hi = borrowed_spread_difference(next(iter(one.values())), list(many.values()),
+                                               single_is_a=len(a) == 1)
+        n, method = len(many), "t, 1 run + the other's spread"
     else:
         d = ma - mb if ma is not None and mb is not None else math.nan
         lo = hi = math.nan
@@ -448,12 +471,16 @@ def _rules() -> list[str]:
         "draw; same ModelNet fold), over the per-key differences; **one-sample t** against a "
         "paper figure, over our runs; **percentile bootstrap** (unpaired, "
         f"{BOOTSTRAP_RESAMPLES} resamples, seed {BOOTSTRAP_SEED}) where both cells have "
-        f"{MIN_RUNS}+ runs but too few shared keys to pair them; none below {MIN_RUNS} runs. "
+        f"{MIN_RUNS}+ runs but too few shared keys to pair them; **t, 1 run + the other's "
+        "spread** where one cell has a single run and the other 2+: the replicated cell's "
+        "sample sd s stands for both (equal seed-to-seed spread assumed), interval "
+        "d ± t(0.975, n − 1)·s·√(1 + 1/n) over its n runs; none with fewer runs. "
         "With 2-5 runs every interval leans on its assumptions (t: normal differences; the "
         "bootstrap: about the range of the runs), so the method is named in each row.",
         "- Verdict of a link: **reproduced** when the interval lies entirely on the claimed "
         "side of the threshold; **not reproduced** when entirely on the other side; "
-        f"**inconclusive** when it holds the threshold, or with fewer than {MIN_RUNS} runs. "
+        "**inconclusive** when it holds the threshold, or without an interval (one run on "
+        "each side, or none). "
         "A claim of several links (a > b > c): reproduced when every link is, not reproduced "
         "when any link is not, else inconclusive.",
         "- Accuracy in % points, mAP in [0, 1], times in the units shown. Paper: the paper's "
