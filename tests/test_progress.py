@@ -726,15 +726,16 @@ def test_a_learned_run_in_its_first_siamese_epoch_is_not_called_preparing():
 
 
 def test_a_narrow_log_axis_labels_every_tick_a_wide_one_only_some():
-    """The seed-0 panel stopped after 3 epochs spanned 2.1-3.6: with only 2·10^k and 5·10^k
-    labelled it showed no number at all."""
+    """The seed-0 panel stopped after 3 epochs showed no number at all with only 2·10^k and
+    5·10^k labelled; 6 epochs in (2.0-4.1) it showed only the 3 with every tick labelled."""
     from gwcnn_repro.report.curves import _tick_label, labelled_mantissas
 
-    assert labelled_mantissas(2.1, 3.6) == (1, 2, 3, 4, 5, 6, 7, 8, 9)  # 3 inside: all ticks
+    assert labelled_mantissas(2.1, 4.5) == (1, 2, 3, 4, 5, 6, 7, 8, 9)  # 3 and 4 inside
     assert labelled_mantissas(0.4, 6.0) == (1, 2, 5)  # 0.5, 1, 2, 5 inside
     assert labelled_mantissas(0.3, 11.0) == (1,)  # 1 and 10 inside
-    assert labelled_mantissas(1.1, 1.9) == (1, 2, 3, 4, 5, 6, 7, 8, 9)  # none has two: densest
-    label = _tick_label(labelled_mantissas(2.1, 3.6))
+    assert labelled_mantissas(2.1, 3.6) is None  # only the 3 inside: the axis goes linear
+    assert labelled_mantissas(1.1, 1.9) is None and labelled_mantissas(0.0, 1.0) is None
+    label = _tick_label(labelled_mantissas(2.1, 4.5))
     assert [label(v) for v in (2.0, 3.0, 0.3)] == ["2", "3", "0.3"]
     label = _tick_label((1.0, 2.0, 5.0))
     assert [label(v) for v in (0.2, 3.0, 50.0, 0.0)] == ["0.2", "", "50", ""]

@@ -164,8 +164,9 @@ def running_mean(v: list[float], width: int = SMOOTH) -> list[float]:
 
 
 #: Mantissas of the labelled ticks of a log axis, sparse first: the sparsest set that puts at
-#: least two labels inside the axis's span is used (a run stopped after 3 epochs spans 2.2-3.6:
-#: neither 1, 2 nor 5 falls inside, so every tick 1..9 gets a label).
+#: least two labels inside the axis's span is used (a run 6 epochs in spans 2.0-4.1: only 3 and
+#: 4 of the ticks 1..9 fall inside). Where not even 1..9 puts two inside (a span under a factor
+#: of 4/3 to 2), the axis is drawn linear: over so short a span the two scales look alike.
 LABELLED_MANTISSAS = ((1.0,), (1.0, 2.0, 5.0), (1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0))
 
 
@@ -173,18 +174,18 @@ def _mantissa(v: float) -> float:
     return round(v / 10 ** math.floor(math.log10(v)), 6)
 
 
-def labelled_mantissas(lo: float, hi: float) -> tuple[float, ...]:
+def labelled_mantissas(lo: float, hi: float) -> tuple[float, ...] | None:
     """The sparsest of ``LABELLED_MANTISSAS`` with two ticks within [lo, hi] (a log axis's
-    limits); the densest where none has two."""
+    limits); None where none has two (draw the axis linear)."""
     if not (0 < lo < hi):
-        return LABELLED_MANTISSAS[-1]
+        return None
     for ms in LABELLED_MANTISSAS:
         inside = [m * 10 ** k for k in range(math.floor(math.log10(lo)),
                                              math.floor(math.log10(hi)) + 1)
                   for m in ms if lo <= m * 10 ** k <= hi]
         if len(inside) >= 2:
             return ms
-    return LABELLED_MANTISSAS[-1]
+    return None
 
 
 def _tick_label(ms: tuple[float, ...]):
@@ -227,8 +228,11 @@ def plot_curves(curves: list[Curve], out: str | Path) -> Path:
             ax.set_xlim(0, c.epochs_total)
         ax.set_yscale("log")
         ms = labelled_mantissas(*ax.get_ylim())
-        ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
-        ax.yaxis.set_minor_formatter(ticker.FuncFormatter(_tick_label(ms)))
+        if ms is None:
+            ax.set_yscale("linear")
+        else:
+            ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+            ax.yaxis.set_minor_formatter(ticker.FuncFormatter(_tick_label(ms)))
         state = "finished" if c.finished else f"{c.status}, epoch {c.epochs_done}"
         ax.set_title(f"{c.label}: protocol {c.protocol}, {state}; kept epoch {kept}",
                      fontsize=8)
