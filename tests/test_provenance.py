@@ -49,3 +49,28 @@ def test_a_key_beside_the_checkout_stays_absolute(monkeypatch):
     assert sweep_group(None, str(REPO_ROOT / "multirun" / "x")) == "multirun/x"
     assert source_path(beside, None) == str(beside)
     assert source_path(beside, REPO_ROOT.parent) == "$GWCNN_DATA/pytest-of-x/sweep"
+
+
+def test_the_logged_config_yaml_holds_the_params_portable_paths(tmp_path, monkeypatch):
+    """``config.yaml`` and the params say the same: a path under the data root as
+    ``$GWCNN_DATA/...``, one in the checkout repository-relative, other values as they are."""
+    import yaml
+
+    from gwcnn_repro.tracking.record import config_yaml, flatten
+
+    data = tmp_path / "data"
+    monkeypatch.setenv("GWCNN_DATA", str(data))
+    conf = {"paths": {"data_dir": str(data / "shrec_16"), "cache_dir": str(REPO_ROOT / "cache"),
+                      "store": f"sqlite:///{REPO_ROOT / 'mlflow.db'}"},
+            "data": {"n_points": 1000, "classes": ["/x/alien", "ants"], "device": "cpu"},
+            "seed": None}
+    text = config_yaml(conf)
+    assert str(tmp_path) not in text and str(REPO_ROOT) not in text
+    back = yaml.safe_load(text)
+    assert back["paths"] == {"data_dir": "$GWCNN_DATA/shrec_16", "cache_dir": "cache",
+                             "store": "sqlite:///mlflow.db"}
+    assert back["data"] == {"n_points": 1000, "classes": ["/x/alien", "ants"], "device": "cpu"}
+    assert back["seed"] is None
+    # the params (log_config's portable_arg of each flattened value) read the same
+    params = {k: portable_arg(v) for k, v in flatten(conf).items() if k.startswith("paths.")}
+    assert params == {k: v for k, v in flatten(back).items() if k.startswith("paths.")}

@@ -188,9 +188,9 @@ def _execute(client, run_id: str, conf: dict, cell_cfg, job: Job, claim, hooks) 
     ``config.resume<n>.yaml``; its metrics go on from the steps it has."""
     import time
 
-    from gwcnn_repro.tracking.record import MetricLogger, log_cell_result, log_config
+    from gwcnn_repro.tracking.record import MetricLogger, config_yaml, log_cell_result, log_config
 
-    yaml_text = OmegaConf.to_yaml(conf)
+    yaml_text = config_yaml(conf)
     if claim.state == "resume":
         client.log_text(run_id, yaml_text, f"config.resume{claim.resume_count}.yaml")
         hooks.log_metrics = MetricLogger.of_run(client, run_id)

@@ -47,6 +47,26 @@ def flatten(d: dict, prefix: str = "") -> dict[str, str]:
     return out
 
 
+def portable_tree(obj):
+    """``obj`` (a resolved config: dicts, lists, scalars) with every string made portable by
+    :func:`~gwcnn_repro.provenance.portable_arg` (``$GWCNN_DATA/...``, repository-relative)."""
+    from gwcnn_repro.provenance import portable_arg
+
+    if isinstance(obj, dict):
+        return {k: portable_tree(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [portable_tree(v) for v in obj]
+    return portable_arg(obj) if isinstance(obj, str) else obj
+
+
+def config_yaml(conf: dict) -> str:
+    """The resolved config as YAML, its paths as the params give them: the same text on every
+    machine that runs the job (no ``/home/<user>/...`` in a shared store)."""
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_yaml(portable_tree(conf))
+
+
 def log_config(client, run_id: str, conf: dict, yaml_text: str) -> None:
     """The flattened config as params, the resolved config as ``config.yaml``."""
     from mlflow.entities import Param
