@@ -79,6 +79,9 @@ def test_made_by_says_how_the_siamese_stage_ran():
     md = render_markdown(1, table_rows(1, {"split16_learned": cr}), {"split16_learned": cr})
     assert ("4 Siamese epochs, kept epoch 3 (a learned D0; cold validation loss 6.86 at the "
             "initial D0, 6.50 at the kept one); wall time per seed 98 min") in md
+    cr.wall_s = [24.6]  # under a minute: in seconds, not "0 min"
+    md = render_markdown(1, table_rows(1, {"split16_learned": cr}), {"split16_learned": cr})
+    assert "wall time per seed 25 s" in md and "0 min" not in md
     cr.kept_epoch = [0]
     md = render_markdown(1, table_rows(1, {"split16_learned": cr}), {"split16_learned": cr})
     assert "kept epoch 0 (the initial grid;" in md

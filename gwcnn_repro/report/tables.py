@@ -439,8 +439,14 @@ def _how_it_ran(c: CellRuns) -> str:
                      f"{v0:.2f} at the initial D0, {vk:.2f} at the kept one)")
     if c.wall_s:
         per = "run" if c.folds else "seed"
-        parts.append(f"wall time per {per} " + ", ".join(f"{w / 60:.0f} min" for w in c.wall_s))
+        parts.append(f"wall time per {per} " + ", ".join(duration(w) for w in c.wall_s))
     return "; ".join(parts)
+
+
+def duration(seconds: float) -> str:
+    """``"25 s"`` under a minute (a cached baseline seed), else whole minutes (``"98 min"``):
+    a run of 25 s is not "0 min"."""
+    return f"{seconds:.0f} s" if seconds < 59.5 else f"{seconds / 60:.0f} min"
 
 
 def render_csv(rows: list[dict]) -> str:
