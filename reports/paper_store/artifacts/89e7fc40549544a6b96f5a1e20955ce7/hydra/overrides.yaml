@@ -1,0 +1,3 @@
+- profile=paper
+- cell=split10_learned_paper
+- seed=0
