@@ -14,6 +14,8 @@ profile: paper
 parallel: 2
 groups:
   1:  # Tables 1 and 2 on SHREC'11: 3 seeds for split 10's learned (paper), distorted and baseline
+      # (issue 18), and for the D4-augmented grid too (12 min a seed), so that both links of
+      # claim 1 (learned > distorted > D4) are paired over the same 3 split draws
     - {name: g1_cheap, cells: [split10_baseline, split10_distorted], seeds: [0, 1, 2]}
     - {name: g1_cheap1, cells: [split16_baseline, split10_augmented], seeds: [0]}
     # the learned cells whose runs were under way when the first store was lost (never
@@ -21,6 +23,7 @@ groups:
     - {name: g1_cold, cells: [split10_learned], seeds: [0]}
     - {name: g1_seeds, cells: [split10_learned_paper], seeds: [1, 2]}
     - {name: g1_learned, cells: [split10_learned_paper, split16_learned], seeds: [0]}
+    - {name: g1_d4_seeds, cells: [split10_augmented], seeds: [1, 2]}
   2:  # Table 4, ModelNet10: the full official split that $GWCNN_DATA has, 5 folds, + no-map;
       # fold 0 of both cells first, so the table has a row of each before the other folds
     - {name: g2_mn10, cells: [modelnet10_baseline, modelnet10], seeds: [0], folds: [0]}

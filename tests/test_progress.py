@@ -25,7 +25,9 @@ from gwcnn_repro.report.progress import (
 
 REPO = Path(__file__).resolve().parents[1]
 CELLS = sorted(p.stem for p in (REPO / "conf" / "cell").glob("*.yaml"))
-THREE_SEEDS = {"split10_learned_paper", "split10_distorted", "split10_baseline"}  # issue 18
+# issue 18's three, and the D4-augmented grid so that claim 1's two links pair over seeds
+THREE_SEEDS = {"split10_learned_paper", "split10_distorted", "split10_baseline",
+               "split10_augmented"}
 
 
 def test_the_campaign_runs_every_cell_once_at_the_issues_seeds_and_folds():
