@@ -741,3 +741,15 @@ def test_a_narrow_log_axis_labels_every_tick_a_wide_one_only_some():
     assert [label(v) for v in (2.0, 3.0, 0.3)] == ["2", "3", "0.3"]
     label = _tick_label((1.0, 2.0, 5.0))
     assert [label(v) for v in (0.2, 3.0, 50.0, 0.0)] == ["0.2", "", "50", ""]
+
+
+def test_the_trend_legend_names_each_selection_loss_in_its_own_colour():
+    from gwcnn_repro.report.curves import STYLE, TRAIN, VAL_COLD, Curve, trend_legend
+
+    paper = Curve("a", "paper", True, 3, {TRAIN: {1: 2.0}})
+    cold = Curve("b", "cold", True, 3, {VAL_COLD: {0: 1.0}})
+    assert [k for k, _ in trend_legend([paper, paper])] == [TRAIN]
+    both = trend_legend([cold, paper, cold])
+    assert [k for k, _ in both] == [VAL_COLD, TRAIN]
+    assert "validation loss, cold maps" in both[0][1] and "training loss" in both[1][1]
+    assert STYLE[VAL_COLD]["color"] != STYLE[TRAIN]["color"]

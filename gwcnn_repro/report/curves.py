@@ -195,6 +195,16 @@ def _tick_label(ms: tuple[float, ...]):
     return label
 
 
+def trend_legend(curves: list[Curve]) -> list[tuple[str, str]]:
+    """(metric key, legend label) of each trend line the figure draws: one per loss its panels
+    select on, in the order met, drawn in that loss's colour. The ``paper`` protocol selects
+    on the training loss, ``cold`` on the cold validation loss, so a figure of both protocols
+    has two trend entries."""
+    keys = dict.fromkeys(c.selects_on for c in curves)
+    return [(k, f"running mean of {SMOOTH} epochs of the {STYLE[k]['label']}, which selects "
+                f"the epoch") for k in keys]
+
+
 def plot_curves(curves: list[Curve], out: str | Path) -> Path:
     """A panel per run: its losses by epoch (log axis), the kept epoch marked."""
     if not curves:
@@ -243,13 +253,15 @@ def plot_curves(curves: list[Curve], out: str | Path) -> Path:
     for ax in list(axes.flat)[len(curves):]:
         ax.axis("off")
     handles = [plt.Line2D([], [], lw=1.2, **STYLE[k]) for k in KEYS]
-    handles.append(plt.Line2D([], [], lw=2.2, alpha=0.45, color="#264653",
-                              label=f"the selection loss, running mean of {SMOOTH} epochs"))
+    for k, label in trend_legend(curves):
+        handles.append(plt.Line2D([], [], lw=2.2, alpha=0.45, color=STYLE[k]["color"],
+                                  label=label))
     handles.append(plt.Line2D([], [], color="#2a9d8f", ls=":", marker="o",
                               label="the kept epoch (so far)"))
-    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=7,
-               frameon=False)
-    fig.tight_layout(rect=(0, 0.05 if rows > 1 else 0.09, 1, 1))
+    ncol = min(len(handles), 3)
+    fig.legend(handles=handles, loc="lower center", ncol=ncol, fontsize=7, frameon=False)
+    legend_rows = math.ceil(len(handles) / ncol)
+    fig.tight_layout(rect=(0, min(0.3, 0.045 * legend_rows * (2 if rows == 1 else 1)), 1, 1))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
