@@ -1,0 +1,3 @@
+- profile=paper
+- cell=split10_augmented
+- seed=2
