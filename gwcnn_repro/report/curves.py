@@ -195,6 +195,9 @@ def _tick_label(ms: tuple[float, ...]):
     return label
 
 
+LEGEND_ROW_IN = 0.26  # height of one legend row at fontsize 7, with its spacing, in inches
+
+
 def trend_legend(curves: list[Curve]) -> list[tuple[str, str]]:
     """(metric key, legend label) of each trend line the figure draws: one per loss its panels
     select on, in the order met, drawn in that loss's colour. The ``paper`` protocol selects
@@ -215,7 +218,7 @@ def plot_curves(curves: list[Curve], out: str | Path) -> Path:
     import matplotlib.pyplot as plt
     from matplotlib import ticker
 
-    cols = min(2, len(curves))
+    cols = 2  # always two wide, so the legend has the width of two panels even for one run
     rows = math.ceil(len(curves) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(6.2 * cols, 2.9 * rows), squeeze=False)
     for ax, c in zip(axes.flat, curves, strict=False):
@@ -260,8 +263,9 @@ def plot_curves(curves: list[Curve], out: str | Path) -> Path:
                               label="the kept epoch (so far)"))
     ncol = min(len(handles), 3)
     fig.legend(handles=handles, loc="lower center", ncol=ncol, fontsize=7, frameon=False)
-    legend_rows = math.ceil(len(handles) / ncol)
-    fig.tight_layout(rect=(0, min(0.3, 0.045 * legend_rows * (2 if rows == 1 else 1)), 1, 1))
+    # the legend's rows take LEGEND_ROW_IN inches each at the bottom, whatever the figure's height
+    legend_in = LEGEND_ROW_IN * math.ceil(len(handles) / ncol)
+    fig.tight_layout(rect=(0, min(0.3, legend_in / fig.get_figheight()), 1, 1))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
