@@ -31,7 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from gwcnn_repro.errors import GWCNNError, SettingError
-from gwcnn_repro.evaluation import accuracy, retrieval_map
+from gwcnn_repro.evaluation import accuracy, mean_ap, retrieval_ap
 
 # L-BFGS on ~100-dimensional standardised inputs and 30 classes converges in a few hundred
 # steps; the cap only guards against a silent ConvergenceWarning cut-off.
@@ -226,6 +226,8 @@ class BaselineResult:
         retrieval_map: test-set retrieval mAP on ``test_features`` (NaN when no test class has
             two shapes).
         predictions: (S_test,) predicted labels.
+        query_ap: (S_test,) each test shape's AP as a retrieval query (NaN where its class has
+            no other test shape); ``retrieval_map`` is their mean.
         labels: (S_test,) true labels.
         test_features: (S_test, F) standardised histogram vectors (the stand-in for the CNN's
             penultimate layer).
@@ -238,6 +240,7 @@ class BaselineResult:
     labels: np.ndarray
     test_features: np.ndarray
     model: HistogramBaseline
+    query_ap: np.ndarray | None = None
 
 
 def run_histogram_baseline(
@@ -268,11 +271,13 @@ def run_histogram_baseline(
     feats = model.transform(x_te)
     pred = model.classifier.predict(feats).astype(np.int64)
     _, counts = np.unique(y_te, return_counts=True)
+    ap = retrieval_ap(feats, y_te) if np.any(counts > 1) else np.full(len(y_te), np.nan)
     return BaselineResult(
         accuracy=accuracy(pred, y_te),
-        retrieval_map=retrieval_map(feats, y_te) if np.any(counts > 1) else float("nan"),
+        retrieval_map=mean_ap(ap) if np.any(counts > 1) else float("nan"),
         predictions=pred,
         labels=y_te,
         test_features=feats,
         model=model,
+        query_ap=ap,
     )

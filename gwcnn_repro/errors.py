@@ -34,3 +34,7 @@ class SettingError(GWCNNError):
     The message names the setting and its allowed values, e.g. ``"clip must be one of
     ('quantile', 'rank', 'none'), got 'bogus'"``.
     """
+
+
+class ArtifactError(GWCNNError):
+    """A run's file (e.g. its ``predictions.csv``) is missing or malformed."""

@@ -373,3 +373,156 @@ def test_one_run_against_a_replicated_cell_borrows_its_spread():
     runs["split10_learned_paper"] = runs_of("split10_learned_paper", [1], [0.90])
     r = cl.evaluate_link(link, runs)
     assert r.method == "–" and r.verdict == cl.INCONCLUSIVE
+
+
+# --- one run on a side: the bootstrap over the test shapes --------------------------------------
+
+
+def _table(ids, labels, predicted, ap=None):
+    import numpy as np
+    import pandas as pd
+
+    labels, predicted = np.asarray(labels), np.asarray(predicted)
+    return pd.DataFrame({"shape_id": ids, "label": labels, "class_name": "c",
+                         "predicted": predicted, "predicted_class": "c",
+                         "correct": (labels == predicted).astype(int),
+                         "ap": np.full(len(ids), np.nan) if ap is None else ap})
+
+
+def _one(cell, seed, metrics, table=None, fold=-1):
+    return cl.Run(cell, seed, fold, metrics, {}, {}, 0, 1,
+                  load_predictions=(lambda: table) if table is not None else None)
+
+
+def _claim_link(number, i=0):
+    return next(c for c in cl.paper_claims() if c.number == number).links[i]
+
+
+def test_one_run_against_a_paper_figure_resamples_its_test_shapes():
+    """split16_learned, one seed: 114 of 120 test shapes right (95 %) against GI's 96.6. The
+    bootstrap of a proportion is about binomial: sd √(0.95 · 0.05 / 120) = 1.99 points, so the
+    interval is about −1.6 ± 1.96 · 1.99 = (−5.5, +2.3), asymmetric as the binomial is (the
+    percentiles of resampled means, not a normal band). From the logged accuracy and n_test
+    alone: no predictions file is needed for the accuracy."""
+    link = _claim_link("4", 0)
+    runs = {"split16_learned": [_one("split16_learned", 0,
+                                     {"test_accuracy": 114 / 120, "n_test": 120.0})]}
+    r = cl.evaluate_link(link, runs, "paper")
+    assert r.method == "bootstrap over 120 test shapes (1 run)" and r.n == 120
+    assert r.diff == pytest.approx(95.0 - 96.6)
+    sd = 100 * math.sqrt(0.95 * 0.05 / 120)
+    assert r.lo == pytest.approx(r.diff - 1.96 * sd, abs=0.9)
+    assert r.hi == pytest.approx(r.diff + 1.96 * sd, abs=0.9)
+    assert r.lo < 0 < r.hi and r.verdict == cl.INCONCLUSIVE
+    # the same interval as resampling the 0/1 terms by hand, with the report's seed
+    terms, ids = cl.shape_terms(runs["split16_learned"][0], cl.ACC)
+    assert ids is None and terms.sum() == 114 * 100 and len(terms) == 120
+    assert cl.bootstrap_mean(terms, 96.6) == pytest.approx((r.diff, r.lo, r.hi))
+    # the mAP link has no per-shape terms without predictions.csv: no interval
+    m = cl.evaluate_link(_claim_link("4", 1), {"split16_learned": [_one(
+        "split16_learned", 0, {"test_map": 0.9, "n_test": 120.0})]}, "paper")
+    assert m.method == "–" and m.verdict == cl.INCONCLUSIVE
+
+
+def test_a_one_run_maps_link_resamples_the_query_aps_of_its_predictions():
+    """ModelNet40 fold 0 against GI's 0.51, claimed above −0.05: 100 query APs, half 0.9 and
+    half 0.5 (mean 0.70, sd of the mean 0.2 / √100 = 0.02): d = 0.70 − 0.51 = 0.19, interval
+    about 0.19 ± 0.04, above −0.05: reproduced. A NaN AP (a class of one) is left out."""
+    import numpy as np
+
+    link = _claim_link("5", 1)
+    ap = np.r_[np.full(50, 0.9), np.full(50, 0.5), np.nan]
+    ids = [f"s{i}" for i in range(101)]
+    table = _table(ids, np.zeros(101, int), np.zeros(101, int), ap)
+    runs = {"modelnet40": [_one("modelnet40", 0, {"test_map": 0.7}, table, fold=0)]}
+    r = cl.evaluate_link(link, runs, "paper")
+    assert r.method == "bootstrap over 100 test shapes (1 run)" and r.n == 100
+    assert r.diff == pytest.approx(0.70 - 0.51)
+    assert (r.lo, r.hi) == pytest.approx((0.19 - 1.96 * 0.02, 0.19 + 1.96 * 0.02), abs=0.006)
+    assert r.verdict == cl.REPRODUCED
+
+
+def test_two_single_runs_on_one_test_set_are_paired_shape_by_shape():
+    """GC+CF (a) and GC (b), seed 0, on the same 300 test shapes: a is wrong on shapes 0-29,
+    b on shapes 0-35. The per-shape differences are +100 on 6 shapes and 0 elsewhere: d = 2
+    points, paired sd √(0.02 · 0.98 / 300) · 100 = 0.81, interval about (0.4, 3.6): reproduced.
+    Unpaired (the same runs without their files, or on different seeds), each run's own spread
+    counts, √((0.1 · 0.9 + 0.12 · 0.88) / 300) · 100 = 2.55, about (−3.0, +7.0): inconclusive."""
+    import numpy as np
+
+    link = _claim_link("3", 1)
+    assert link.a == ("split10_gc_cf",) and link.b == ("split10_gc",)
+    ids = [f"T{i}" for i in range(300)]
+    y = np.arange(300) % 30
+    pa, pb = y.copy(), y.copy()
+    pa[:30] = (y[:30] + 1) % 30
+    pb[:36] = (y[:36] + 1) % 30
+    acc_a, acc_b = 270 / 300, 264 / 300
+    ta, tb = _table(ids, y, pa), _table(ids[::-1], y[::-1], pb[::-1])  # order is no matter
+    runs = {"split10_gc_cf": [_one("split10_gc_cf", 0, {"test_accuracy": acc_a,
+                                                        "n_test": 300.0}, ta)],
+            "split10_gc": [_one("split10_gc", 0, {"test_accuracy": acc_b, "n_test": 300.0},
+                                tb)]}
+    r = cl.evaluate_link(link, runs, "paper")
+    assert r.method == "bootstrap over 300 test shapes (paired, 1 + 1 runs)" and r.n == 300
+    assert r.diff == pytest.approx(2.0)
+    sd = 100 * math.sqrt(0.02 * 0.98 / 300)
+    assert (r.lo, r.hi) == pytest.approx((2 - 1.96 * sd, 2 + 1.96 * sd), abs=0.5)
+    assert r.lo > 0 and r.verdict == cl.REPRODUCED
+    # different seeds: different split-10 draws, nothing to pair
+    runs["split10_gc"] = [_one("split10_gc", 1, {"test_accuracy": acc_b, "n_test": 300.0}, tb)]
+    u = cl.evaluate_link(link, runs, "paper")
+    assert u.method == "bootstrap over 300 + 300 test shapes (unpaired, 1 + 1 runs)"
+    sd_u = 100 * math.sqrt((0.1 * 0.9 + 0.12 * 0.88) / 300)
+    assert (u.lo, u.hi) == pytest.approx((2 - 1.96 * sd_u, 2 + 1.96 * sd_u), abs=0.7)
+    assert u.lo < 0 < u.hi and u.verdict == cl.INCONCLUSIVE
+    # without the files (runs made before predictions.csv): the logged counts, unpaired
+    runs = {c: [_one(c, 0, {"test_accuracy": a, "n_test": 300.0})]
+            for c, a in (("split10_gc_cf", acc_a), ("split10_gc", acc_b))}
+    assert cl.evaluate_link(link, runs, "paper").method == u.method
+
+
+def test_the_predictions_artifact_is_read_from_the_store(tmp_path):
+    """read_runs reads a run's predictions.csv from the store when a link needs it, once."""
+    import numpy as np
+    from mlflow import MlflowClient
+
+    from gwcnn_repro.tracking import ensure_store
+    from gwcnn_repro.train.artifacts import PREDICTIONS_FILE
+
+    uri = f"sqlite:///{tmp_path}/m.db"
+    exp = ensure_store(uri, "gwcnn")
+    client = MlflowClient(tracking_uri=uri)
+    _run(client, exp, "modelnet40", 0, 0.7, 0.7, fold=0, metrics={"n_test": 4.0})
+    rid = client.search_runs([exp])[0].info.run_id
+    path = tmp_path / PREDICTIONS_FILE
+    _table(["a", "b", "c", "d"], [0, 0, 1, 1], [0, 1, 1, 1], [0.8, 0.6, 0.7, 0.7]).to_csv(
+        path, index=False)
+    client.log_artifact(rid, str(path))
+    runs = cl.select_runs(cl.read_runs(uri), "paper")
+    run = runs["modelnet40"][0]
+    table = run.predictions()
+    assert list(table["shape_id"]) == ["a", "b", "c", "d"]
+    assert np.allclose(table["ap"], [0.8, 0.6, 0.7, 0.7]) and run.predictions() is table
+    terms, ids = cl.shape_terms(run, cl.MAP)
+    assert ids == ["a", "b", "c", "d"] and terms.mean() == pytest.approx(0.7)
+    terms, ids = cl.shape_terms(run, cl.ACC)  # from the file, so with the ids: pairable
+    assert ids is not None and terms.mean() == pytest.approx(75.0)
+    r = cl.evaluate_link(_claim_link("5", 1), runs, "paper")
+    assert r.method == "bootstrap over 4 test shapes (1 run)"
+    # a run without the file has none
+    _run(client, exp, "split16_learned", 0, 0.9, 0.8)
+    run16 = cl.select_runs(cl.read_runs(uri), "paper")["split16_learned"][0]
+    assert run16.predictions() is None and cl.shape_terms(run16, cl.MAP) is None
+
+
+def test_a_malformed_predictions_file_names_itself(tmp_path):
+    from gwcnn_repro.errors import ArtifactError
+    from gwcnn_repro.train.artifacts import read_predictions
+
+    bad = tmp_path / "predictions.csv"
+    bad.write_text("shape_id,label\nT1,0\n")
+    with pytest.raises(ArtifactError, match=r"predictions.csv: not a predictions file.*correct"):
+        read_predictions(bad)
+    with pytest.raises(ArtifactError, match="missing.csv"):
+        read_predictions(tmp_path / "missing.csv")

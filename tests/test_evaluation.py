@@ -14,6 +14,7 @@ from gwcnn_repro.evaluation import (
     plot_confusion,
     plot_image_grid,
     plot_tsne,
+    retrieval_ap,
     retrieval_map,
     tsne_embedding,
 )
@@ -22,18 +23,23 @@ from gwcnn_repro.evaluation import (
 MAP_ATOL = 1e-12
 
 
-def map_reference(features: np.ndarray, labels: np.ndarray) -> float:
-    """Slow reference: one sklearn ``average_precision_score`` per query, self excluded."""
+def ap_reference(features: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Slow reference: one sklearn ``average_precision_score`` per query, self excluded; NaN
+    for a query without another shape of its class."""
     x = np.asarray(features, dtype=np.float64)
-    aps = []
+    aps = np.full(x.shape[0], np.nan)
     for q in range(x.shape[0]):
         others = np.delete(np.arange(x.shape[0]), q)
         rel = labels[others] == labels[q]
         if not rel.any():
             continue
         d = np.sqrt(((x[others] - x[q]) ** 2).sum(axis=1))
-        aps.append(average_precision_score(rel, -d))
-    return float(np.mean(aps))
+        aps[q] = average_precision_score(rel, -d)
+    return aps
+
+
+def map_reference(features: np.ndarray, labels: np.ndarray) -> float:
+    return float(np.nanmean(ap_reference(features, labels)))
 
 
 def test_accuracy_and_confusion_match_sklearn():
@@ -80,6 +86,19 @@ def test_map_matches_sklearn_on_random_data(seed):
     y = rng.integers(0, 6, 80)
     x = rng.normal(size=(80, 7)) + y[:, None] * 0.4
     assert retrieval_map(x, y) == pytest.approx(map_reference(x, y), abs=MAP_ATOL)
+
+
+@pytest.mark.parametrize("ties", [False, True])
+def test_per_query_ap_matches_sklearn_query_by_query(ties):
+    rng = np.random.default_rng(7)
+    y = rng.integers(0, 5, 50)
+    y[0] = 9  # a class of one: its query has no AP
+    x = (rng.integers(0, 3, size=(50, 2)).astype(float) if ties
+         else rng.normal(size=(50, 4)) + y[:, None] * 0.3)
+    ap, ref = retrieval_ap(x, y), ap_reference(x, y)
+    assert ap.shape == (50,) and np.isnan(ap[0]) and np.isnan(ref[0])
+    np.testing.assert_allclose(ap[1:], ref[1:], rtol=0, atol=MAP_ATOL)
+    assert retrieval_map(x, y) == pytest.approx(float(np.nanmean(ap)), abs=MAP_ATOL)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])

@@ -176,8 +176,9 @@ def test_a_learned_cell_logs_params_metrics_curves_and_artifacts(smoke):
     last = client.get_metric_history(run.info.run_id, "train/classifier_loss")
     assert min(m.timestamp for m in first) < max(m.timestamp for m in last)
     root = Path(client.download_artifacts(run.info.run_id, "", str(smoke["work"] / "dl")))
-    for rel in ("config.yaml", "confusion.json", "metrics.json", "plots/tsne_learned.png",
-                "plots/tsne_grid.png", "plots/mapped_images.png", "plots/confusion.png",
+    for rel in ("config.yaml", "confusion.json", "metrics.json", "predictions.csv",
+                "plots/tsne_learned.png", "plots/tsne_grid.png", "plots/mapped_images.png",
+                "plots/confusion.png",
                 "model/learned_D0.pt", "hydra/overrides.yaml", "logs/gwcnn-run.log"):
         assert (root / rel).stat().st_size > 50, rel
     assert "n_points: 50" in (root / "config.yaml").read_text()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from gwcnn_repro.errors import SettingError
@@ -72,6 +73,24 @@ def test_learned_cell_runs_and_beats_chance(cache):
     for name in ("d0", "confusion", "tsne", "tsne_grid", "images", "metrics"):
         assert Path(res.artifacts[name]).stat().st_size > 100, name
     assert res.confusion.sum() == 6
+    _check_predictions(res)
+
+
+def _check_predictions(res) -> None:
+    """predictions.csv: one row per test shape, in the test split's order, whose means are the
+    run's accuracy and mAP and whose counts are its confusion matrix."""
+    from gwcnn_repro.train.artifacts import read_predictions
+
+    table = read_predictions(res.artifacts["predictions"])
+    test = [r for r in res.data.data.records if r.split == "test"]
+    assert list(table["shape_id"]) == [r.shape_id for r in test]
+    assert list(table["label"]) == [r.label for r in test]
+    assert list(table["class_name"]) == [r.class_name for r in test]
+    assert table["correct"].mean() == pytest.approx(res.metrics["test_accuracy"], abs=1e-12)
+    assert table["ap"].mean() == pytest.approx(res.metrics["test_map"], abs=1e-12)
+    cm = np.zeros_like(res.confusion)
+    np.add.at(cm, (table["label"].to_numpy(), table["predicted"].to_numpy()), 1)
+    assert (cm == res.confusion).all()
 
 
 def test_fixed_grid_cells_share_the_gamma_cache(cache):
@@ -94,6 +113,7 @@ def test_the_no_map_baseline_cell_classifies_without_any_gw_solve(cache):
     assert not (Path(cache) / "cache" / "gamma").exists()
     assert res.confusion.sum() == 6
     assert Path(res.artifacts["confusion"]).stat().st_size > 100
+    _check_predictions(res)
     with pytest.raises(SettingError, match="model.kind"):
         run_cell(smoke(cache, model__kind="svm"))
 

@@ -87,7 +87,28 @@ def confusion_matrix(pred: object, labels: object, n_classes: int) -> np.ndarray
 
 
 def retrieval_map(features: object, labels: object) -> float:
-    """Mean average precision of shape retrieval by Euclidean distance (paper §5, Tables 1-4).
+    """Mean average precision of shape retrieval by Euclidean distance (paper §5, Tables 1-4):
+    the mean of :func:`retrieval_ap` over the queries that have one.
+
+    Raises:
+        GWCNNError: as :func:`retrieval_ap`.
+    """
+    return mean_ap(retrieval_ap(features, labels))
+
+
+def mean_ap(ap: np.ndarray) -> float:
+    """The mAP of :func:`retrieval_ap`'s per-query terms: their mean over the queries with an
+    AP (not NaN)."""
+    ap = np.asarray(ap, dtype=np.float64)
+    keep = ~np.isnan(ap)
+    if not keep.any():
+        raise GWCNNError("no query has an AP: the mAP is undefined")
+    return float(ap[keep].sum() / int(np.count_nonzero(keep)))
+
+
+def retrieval_ap(features: object, labels: object) -> np.ndarray:
+    """Average precision of each shape as a retrieval query by Euclidean distance (the terms of
+    :func:`retrieval_map`; a report resamples them for an interval over the test shapes).
 
     Each shape queries all the *other* shapes, ranked by the Euclidean distance between their
     descriptors (the penultimate layer in the paper); a retrieved shape is relevant when it has
@@ -102,15 +123,15 @@ def retrieval_map(features: object, labels: object) -> float:
     distinct score), so the value matches it query by query and does not depend on the order in
     which tied shapes are stored.
 
-    A query whose class has no other member (P = 0) has no defined AP: it is skipped, and the
-    mean runs over the remaining queries.
+    A query whose class has no other member (P = 0) has no defined AP: its entry is NaN, and
+    :func:`retrieval_map`'s mean runs over the remaining queries.
 
     Args:
         features: (N, d) finite descriptors, N >= 2.
         labels: (N,) class indices (any integers).
 
     Returns:
-        The mean AP over the queries with P > 0, in [0, 1].
+        (N,) float64: each query's AP in [0, 1], NaN where P = 0.
 
     Raises:
         GWCNNError: bad shapes or non-finite features, or no class with two members (every
@@ -132,7 +153,7 @@ def retrieval_map(features: object, labels: object) -> float:
 
     block = max(1, MAP_BLOCK_ENTRIES // n)
     ranks = np.arange(1, n, dtype=np.float64)  # (N-1,) number retrieved through each position
-    ap_sum = 0.0
+    out = np.full(n, np.nan)
     for start in range(0, n, block):
         q = np.arange(start, min(n, start + block))  # (Q,)
         # cdist sums (u - v)^2 per pair, so equal distances are bitwise equal, as the ties need.
@@ -150,6 +171,5 @@ def retrieval_map(features: object, labels: object) -> float:
         precision = np.take_along_axis(cum_tp, end, axis=1) / ranks[end]
         p = n_pos[q]
         keep = p > 0
-        ap = (rel * precision).sum(axis=1)[keep] / p[keep]
-        ap_sum += float(ap.sum())
-    return ap_sum / int(np.count_nonzero(n_pos > 0))
+        out[q[keep]] = (rel * precision).sum(axis=1)[keep] / p[keep]
+    return out

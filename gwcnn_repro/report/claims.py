@@ -20,7 +20,19 @@ above (or below) a threshold: 0 for "a > b", −COMPETITIVE_MAP for "competitive
   both (the two cells' seed-to-seed spreads are assumed equal: same data, split draws and
   training schedule); the interval is d ± t(0.975, n − 1)·s·√(1 + 1/n), n the replicated
   cell's runs, the prediction interval of a new run's difference from that cell's mean;
-- none below MIN_RUNS runs (or pairs) on both sides.
+- bootstrap over the test shapes (:func:`shape_terms`), where a side has a single run and none
+  of the above applies (a cell of one seed against the paper's GI figure; two cells of one seed
+  each): each shape's term of the measure (1 or 0 for a correct or wrong prediction, times
+  100; its AP as a retrieval query) is resampled, BOOTSTRAP_RESAMPLES times, seed
+  BOOTSTRAP_SEED, the 2.5 and 97.5 percentiles of the difference of the means. Two runs on the
+  same test set (the same seed's split-10 draw, the same fold), each with its
+  ``predictions.csv``, are resampled together, shape by shape (paired); otherwise each on its
+  own. The accuracy's terms follow from the logged ``test_accuracy`` and ``n_test`` alone (k
+  ones and n − k zeros), so runs made before ``predictions.csv`` existed have them for the
+  unpaired and the one-run cases; the mAP's need the file. This interval holds the test set's
+  sampling spread only, not the seed-to-seed spread (split draws, initialisations), so it is
+  narrower than an interval over seeds would be; the method is named in each row;
+- none below MIN_RUNS runs (or pairs) on both sides, and no test shapes to resample.
 
 The verdict of a link: "reproduced" when the interval lies entirely on the claimed side of the
 threshold, "not reproduced" when entirely on the other side, "inconclusive" when it holds the
@@ -36,8 +48,9 @@ cell the settings whose latest run ended last, one run per (seed, fold), as the 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -47,6 +60,9 @@ from gwcnn_repro.report.paper import ROWS, TITLES
 from gwcnn_repro.report.tables import sweep_commands
 from gwcnn_repro.tracking.context import run_commit
 from gwcnn_repro.tracking.usage import ATTEMPT_TAG, run_wall_s
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE = "reproduced", "not reproduced", "inconclusive"
 #: Shared (seed, fold) keys needed to pair two cells' runs (a t-interval needs 2 differences).
@@ -72,6 +88,9 @@ class Measure:
     scale: float = 1.0
     unit: str = ""
     fmt: str = ".2f"
+    #: the column of a run's ``predictions.csv`` holding each test shape's term of the metric
+    #: (None: a figure of the whole run, e.g. a time)
+    per_shape: str | None = None
 
     def show(self, v: float | None, sign: bool = False) -> str:
         if v is None or not math.isfinite(v):
@@ -79,8 +98,8 @@ class Measure:
         return format(v, ("+" if sign else "") + self.fmt)
 
 
-ACC = Measure("accuracy, %", "test_accuracy", 100.0, "%", ".1f")
-MAP = Measure("mAP", "test_map", 1.0, "", ".3f")
+ACC = Measure("accuracy, %", "test_accuracy", 100.0, "%", ".1f", per_shape="correct")
+MAP = Measure("mAP", "test_map", 1.0, "", ".3f", per_shape="ap")
 
 
 @dataclass(frozen=True)
@@ -200,6 +219,17 @@ class Run:
     tags: dict[str, str]
     start_ms: int
     end_ms: int
+    #: reads the run's ``predictions.csv`` (None: it has none); :meth:`predictions` calls it once
+    load_predictions: Callable[[], pd.DataFrame | None] | None = field(default=None, repr=False)
+    _predictions: object = field(default=None, repr=False)
+
+    def predictions(self) -> pd.DataFrame | None:
+        """The run's per-test-shape table (``shape_id``, ``label``, ``predicted``,
+        ``correct``, ``ap``; :data:`~gwcnn_repro.train.artifacts.PREDICTIONS_FILE`), or None."""
+        if self._predictions is None:  # not read yet; False: read, and there is none
+            table = self.load_predictions() if self.load_predictions else None
+            self._predictions = False if table is None else table
+        return None if self._predictions is False else self._predictions
 
     @property
     def wall_s(self) -> float:
@@ -262,8 +292,24 @@ def read_runs(uri: str, experiment: str = "gwcnn") -> list[Run]:
     return [Run(cell=r.data.tags.get("cell", "?"), seed=int(r.data.tags.get("seed", -1)),
                 fold=int(r.data.tags.get("fold", -1)), metrics=dict(r.data.metrics),
                 params=dict(r.data.params), tags=dict(r.data.tags),
-                start_ms=r.info.start_time or 0, end_ms=r.info.end_time or 0)
+                start_ms=r.info.start_time or 0, end_ms=r.info.end_time or 0,
+                load_predictions=_predictions_loader(client, r.info.run_id))
             for r in search_all(client, exp.experiment_id, flt)]
+
+
+def _predictions_loader(client, run_id: str) -> Callable[[], pd.DataFrame | None]:
+    """Reads the run's ``predictions.csv`` artifact when asked; None where it has none."""
+    from gwcnn_repro.train.artifacts import PREDICTIONS_FILE, read_predictions
+
+    def load() -> pd.DataFrame | None:
+        if not any(f.path == PREDICTIONS_FILE for f in client.list_artifacts(run_id)):
+            return None
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            return read_predictions(client.download_artifacts(run_id, PREDICTIONS_FILE, tmp))
+
+    return load
 
 
 def latest_profile(runs: list[Run]) -> str | None:
@@ -296,6 +342,82 @@ def borrowed_spread_difference(single: float, many: list[float], single_is_a: bo
     half = T975.get(n - 1, 1.96) * s * math.sqrt(1 + 1 / n)
     d = single - m if single_is_a else m - single
     return d, d - half, d + half
+
+
+def shape_terms(run: Run, m: Measure) -> tuple[np.ndarray, list[str] | None] | None:
+    """Each test shape's term of ``m`` (scaled; its mean is the run's figure) and the shapes'
+    ids, from the run's ``predictions.csv``; for the accuracy without the file, the terms the
+    logged ``test_accuracy`` and ``n_test`` give (k ones, n − k zeros; ids None: they cannot
+    be paired). None: the measure has no per-shape terms, or the run gives none."""
+    if m.per_shape is None:
+        return None
+    table = run.predictions()
+    if table is not None and m.per_shape in table:
+        col = table[m.per_shape].to_numpy(dtype=float)
+        keep = np.isfinite(col)  # a query with no other shape of its class has no AP
+        if keep.sum() >= MIN_RUNS:
+            return m.scale * col[keep], [str(x) for x in table["shape_id"][keep]]
+    if m.per_shape == "correct":
+        n, acc = run.metrics.get("n_test"), run.metrics.get(m.metric)
+        if n is not None and acc is not None and math.isfinite(acc) and n >= MIN_RUNS:
+            n = int(round(n))
+            k = int(round(acc * n))
+            return m.scale * np.r_[np.ones(k), np.zeros(n - k)], None
+    return None
+
+
+def bootstrap_mean(terms: np.ndarray, reference: float, resamples: int = BOOTSTRAP_RESAMPLES,
+                   seed: int = BOOTSTRAP_SEED) -> tuple[float, float, float]:
+    """mean(terms) − reference and its 95 % percentile-bootstrap interval over the terms."""
+    rng = np.random.default_rng(seed)
+    x = np.asarray(terms, dtype=float)
+    means = x[rng.integers(len(x), size=(resamples, len(x)))].mean(1)
+    lo, hi = np.percentile(means - reference, [2.5, 97.5])
+    return float(x.mean() - reference), float(lo), float(hi)
+
+
+def paired_shape_bootstrap(a: dict[str, float], b: dict[str, float],
+                           resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED
+                           ) -> tuple[float, float, float, int]:
+    """mean(a) − mean(b) over the shapes both have, and its 95 % percentile-bootstrap interval,
+    the shapes resampled together (paired); also the number of shared shapes."""
+    ids = sorted(set(a) & set(b))
+    d = np.array([a[i] - b[i] for i in ids], dtype=float)
+    diff, lo, hi = bootstrap_mean(d, 0.0, resamples, seed)
+    return diff, lo, hi, len(ids)
+
+
+def _single_run(runs: dict[str, list[Run]], cells: tuple[str, ...], m: Measure) -> Run | None:
+    """The one run of ``cells`` with the metric (None unless exactly one)."""
+    have = [r for c in cells for r in runs.get(c, [])
+            if r.metrics.get(m.metric) is not None and math.isfinite(r.metrics[m.metric])]
+    return have[0] if len(have) == 1 else None
+
+
+def _shape_interval(link: Link, runs: dict[str, list[Run]]):
+    """The test-shape bootstrap of a link with a single run on a side (module docstring):
+    (diff, lo, hi, shapes, method), or None when the runs give no terms."""
+    m = link.measure
+    ra = _single_run(runs, link.a, m)
+    ta = shape_terms(ra, m) if ra is not None else None
+    if ta is None:
+        return None
+    if link.b is None:
+        d, lo, hi = bootstrap_mean(ta[0], link.paper_b)
+        return d, lo, hi, len(ta[0]), f"bootstrap over {len(ta[0])} test shapes (1 run)"
+    rb = _single_run(runs, link.b, m)
+    tb = shape_terms(rb, m) if rb is not None else None
+    if tb is None:
+        return None
+    same_set = (ra.seed, ra.fold) == (rb.seed, rb.fold)
+    if same_set and ta[1] is not None and tb[1] is not None:
+        d, lo, hi, n = paired_shape_bootstrap(dict(zip(ta[1], ta[0], strict=True)),
+                                              dict(zip(tb[1], tb[0], strict=True)))
+        if n >= MIN_RUNS:
+            return d, lo, hi, n, f"bootstrap over {n} test shapes (paired, 1 + 1 runs)"
+    d, lo, hi = bootstrap_difference(list(ta[0]), list(tb[0]))
+    return (d, lo, hi, min(len(ta[0]), len(tb[0])),
+            f"bootstrap over {len(ta[0])} + {len(tb[0])} test shapes (unpaired, 1 + 1 runs)")
 
 
 def verdict(lo: float, hi: float, threshold: float, side: int, n: int) -> str:
@@ -366,6 +488,10 @@ def evaluate_link(link: Link, runs: dict[str, list[Run]], profile: str | None = 
                           f"– (profile {link.profile} only)", used)
     if link.b is None:
         d, half, n = paired_difference({k: link.paper_b for k in a}, a)
+        if n < MIN_RUNS and (shapes := _shape_interval(link, runs)) is not None:
+            d, lo, hi, n, method = shapes
+            return LinkResult(link, _mean(a), link.paper_b, d, lo, hi, n, len(a), 0, method,
+                              used)
         method = "one-sample t" if n >= MIN_RUNS else "–"
         return LinkResult(link, _mean(a), link.paper_b, d, d - half, d + half, n, len(a), 0,
                           method, used)
@@ -382,6 +508,8 @@ def evaluate_link(link: Link, runs: dict[str, list[Run]], profile: str | None = 
         d, lo, hi = borrowed_spread_difference(next(iter(one.values())), list(many.values()),
                                                single_is_a=len(a) == 1)
         n, method = len(many), "t, 1 run + the other's spread"
+    elif len(a) == 1 and len(b) == 1 and (shapes := _shape_interval(link, runs)) is not None:
+        d, lo, hi, n, method = shapes
     else:
         d = ma - mb if ma is not None and mb is not None else math.nan
         lo = hi = math.nan
@@ -474,13 +602,20 @@ def _rules() -> list[str]:
         f"{MIN_RUNS}+ runs but too few shared keys to pair them; **t, 1 run + the other's "
         "spread** where one cell has a single run and the other 2+: the replicated cell's "
         "sample sd s stands for both (equal seed-to-seed spread assumed), interval "
-        "d ± t(0.975, n − 1)·s·√(1 + 1/n) over its n runs; none with fewer runs. "
+        "d ± t(0.975, n − 1)·s·√(1 + 1/n) over its n runs; **bootstrap over the test "
+        "shapes** where a side has a single run and nothing above applies (one run against "
+        "a paper figure, or one on each side): each test shape's term (1 or 0 for a right or "
+        "wrong prediction; its AP as a query), resampled with the same seed, paired shape by "
+        "shape when both runs share a test set and have their `predictions.csv`; the "
+        "accuracy's terms follow from the logged accuracy and test count, the mAP's need the "
+        "file. It holds the test set's sampling spread only, not the seed-to-seed spread, so "
+        "it is narrower than an interval over seeds; none without test shapes to resample. "
         "With 2-5 runs every interval leans on its assumptions (t: normal differences; the "
         "bootstrap: about the range of the runs), so the method is named in each row.",
         "- Verdict of a link: **reproduced** when the interval lies entirely on the claimed "
         "side of the threshold; **not reproduced** when entirely on the other side; "
         "**inconclusive** when it holds the threshold, or without an interval (one run on "
-        "each side, or none). "
+        "each side and no test shapes to resample, or none). "
         "A claim of several links (a > b > c): reproduced when every link is, not reproduced "
         "when any link is not, else inconclusive.",
         "- Accuracy in % points, mAP in [0, 1], times in the units shown. Paper: the paper's "

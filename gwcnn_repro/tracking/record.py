@@ -31,7 +31,7 @@ from pathlib import Path
 #: Artifact folders by CellResult artifact name.
 ARTIFACT_DIRS = {
     "tsne": "plots", "tsne_grid": "plots", "images": "plots", "confusion": "plots",
-    "d0": "model", "metrics": "",
+    "d0": "model", "metrics": "", "predictions": "",
 }
 
 

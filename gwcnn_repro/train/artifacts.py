@@ -24,19 +24,69 @@ MODEL_SPEC_FORMAT = 1
 PREPARE_SEED = 0
 
 
+#: Each evaluation shape's outcome, beside a cell's metrics (:func:`write_predictions`).
+PREDICTIONS_FILE = "predictions.csv"
+#: Its columns: the shape, its true and predicted class (index and name), 1/0 for a correct or
+#: wrong prediction, and its average precision as a retrieval query (empty where its class has
+#: no other test shape). The means of ``correct`` and of ``ap`` are the run's ``test_accuracy``
+#: and ``test_map``.
+PREDICTION_COLUMNS = ("shape_id", "label", "class_name", "predicted", "predicted_class",
+                      "correct", "ap")
+
+
+def write_predictions(path: Path, per_shape, class_names: list[str]) -> Path:
+    """``predictions.csv`` of a :class:`~gwcnn_repro.train.experiment.PerShape`."""
+    import csv
+
+    path = Path(path)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(PREDICTION_COLUMNS)
+        for sid, y, p, ap in zip(per_shape.shape_ids, per_shape.labels, per_shape.predictions,
+                                 per_shape.ap, strict=True):
+            w.writerow([sid, int(y), class_names[int(y)], int(p), class_names[int(p)],
+                        int(y == p), "" if not np.isfinite(ap) else repr(float(ap))])
+    return path
+
+
+def read_predictions(path: str | Path):
+    """A ``predictions.csv`` as a pandas DataFrame (``ap`` NaN where empty).
+
+    Raises:
+        ArtifactError: the file is missing, not CSV, or lacks one of PREDICTION_COLUMNS.
+    """
+    import pandas as pd
+
+    from gwcnn_repro.errors import ArtifactError
+
+    path = Path(path)
+    try:
+        table = pd.read_csv(path, dtype={"shape_id": str})
+    except (OSError, ValueError) as e:
+        raise ArtifactError(f"{path}: cannot read the per-shape predictions: {e}") from e
+    missing = [c for c in PREDICTION_COLUMNS if c not in table.columns]
+    if missing:
+        raise ArtifactError(f"{path}: not a predictions file, no column {', '.join(missing)}")
+    return table
+
+
 def write_artifacts(out: Path, cfg: CellConfig, res) -> dict[str, str]:
-    """PNGs of a finished :class:`~gwcnn_repro.train.experiment.CellResult` under ``out``;
-    returns name -> path."""
+    """PNGs of a finished :class:`~gwcnn_repro.train.experiment.CellResult` under ``out``, and
+    its ``predictions.csv``; returns name -> path."""
     from gwcnn_repro.evaluation import plot_confusion
 
     names = res.class_names
     acc = res.evaluation.test_accuracy
+    arts = {}
+    if res.evaluation.per_shape is not None:
+        arts["predictions"] = str(write_predictions(out / PREDICTIONS_FILE,
+                                                    res.evaluation.per_shape, names))
     if res.classification is None:  # the no-map baseline
         split = cfg.data.split
         p = plot_confusion(res.confusion, names, out / "confusion.png",
                            title=f"no-map baseline, split {split}: accuracy {100 * acc:.1f} %")
-        return {"confusion": str(p)}
-    arts = {"model_spec": str(write_model_spec(out, cfg, res))}
+        return {**arts, "confusion": str(p)}
+    arts["model_spec"] = str(write_model_spec(out, cfg, res))
     if res.d0 is not None and res.d0.learned is not None:
         arts["d0"] = str(res.d0.learned.save(out / "learned_D0.pt"))
     p = out / "confusion.png"

@@ -165,6 +165,30 @@ class Classification:
 
 
 @dataclass
+class PerShape:
+    """Each evaluation shape's outcome (the rows of ``predictions.csv``; S shapes).
+
+    Attributes:
+        shape_ids: (S,) the shapes' dataset ids, in the evaluation split's order.
+        labels, predictions: (S,) true and predicted class indices.
+        ap: (S,) each shape's average precision as a retrieval query (NaN where its class has
+            no other evaluation shape); their mean is the mAP.
+    """
+
+    shape_ids: list[str]
+    labels: np.ndarray
+    predictions: np.ndarray
+    ap: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.shape_ids)
+        if not (len(self.labels) == len(self.predictions) == len(self.ap) == n):
+            raise ValueError(f"per-shape arrays of different lengths: {n} ids, "
+                             f"{len(self.labels)} labels, {len(self.predictions)} predictions, "
+                             f"{len(self.ap)} APs")
+
+
+@dataclass
 class Evaluation:
     """Test figures (stage 5).
 
@@ -174,6 +198,7 @@ class Evaluation:
         confusion: (C,C) test confusion matrix (rows true).
         n_train, n_test: shape counts.
         extra: further scalars of the method (the baseline's feature count).
+        per_shape: each evaluation shape's prediction and query AP (None: not recorded).
     """
 
     test_accuracy: float
@@ -183,6 +208,7 @@ class Evaluation:
     n_train: int
     n_test: int
     extra: dict = field(default_factory=dict)
+    per_shape: PerShape | None = None
 
 
 @dataclass
@@ -586,19 +612,22 @@ def classify(data: CellData, maps: MappedShapes, cfg: CellConfig,
 def evaluate(data: CellData, clf: Classification, cfg: CellConfig) -> Evaluation:
     """Stage 5: accuracy and confusion on the evaluation split, retrieval mAP on the CNN's
     penultimate descriptors, and the training accuracy (eval mode)."""
-    from gwcnn_repro.evaluation import confusion_matrix, retrieval_map
+    from gwcnn_repro.evaluation import confusion_matrix, mean_ap, retrieval_ap
 
     images, labels = clf.maps.images, data.labels
     tr, te = data.mask("train"), data.mask(cfg.eval_split)
     pred, desc = predict(clf.result.model, images[te])
     pred, y_te = pred.numpy(), labels[te]
+    ap = retrieval_ap(desc.numpy(), y_te)
     return Evaluation(
         test_accuracy=float((pred == y_te).mean()),
-        test_map=float(retrieval_map(desc.numpy(), y_te)),
+        test_map=mean_ap(ap),
         train_accuracy=float((predict(clf.result.model, images[tr])[0].numpy()
                               == labels[tr]).mean()),
         confusion=confusion_matrix(pred, y_te, len(data.class_names)),
         n_train=int(tr.sum()), n_test=int(te.sum()),
+        per_shape=PerShape([r.shape_id for r, t in zip(data.data.records, te, strict=True)
+                            if t], y_te, pred, ap),
     )
 
 
@@ -612,13 +641,16 @@ def classify_histogram(data: CellData, cfg: CellConfig) -> tuple[Evaluation, flo
 
     t0 = time.perf_counter()
     train = data.train
-    b = run_histogram_baseline(train, data.data.split(cfg.eval_split), bins=cfg.model.bins,
+    test = data.data.split(cfg.eval_split)
+    b = run_histogram_baseline(train, test, bins=cfg.model.bins,
                                C=cfg.model.C, seed=cfg.seed, progress=cfg.resources.progress)
     ev = Evaluation(
         test_accuracy=float(b.accuracy), test_map=float(b.retrieval_map), train_accuracy=None,
         confusion=confusion_matrix(b.predictions, b.labels, len(data.class_names)),
         n_train=int(len(train.labels)), n_test=int(len(b.labels)),
         extra={"histogram_features": int(b.model.n_features)},
+        per_shape=PerShape([r.shape_id for r in test.records], b.labels, b.predictions,
+                           b.query_ap),
     )
     return ev, time.perf_counter() - t0
 
