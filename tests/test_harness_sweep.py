@@ -245,6 +245,78 @@ def test_single_configuration_without_multirun(smoke, cache):
     assert "split10_gc seed 1" in p.stdout and "done as run" in p.stdout
 
 
+def test_backfill_recomputes_a_runs_predictions_from_its_model_and_checks_them(smoke, cache,
+                                                                              monkeypatch):
+    """gwcnn-store backfill on runs whose predictions.csv is gone (as runs made before it
+    existed): a learned and a fixed-grid cell get back the same file, recomputed from their
+    logged models and checked against their metrics; the no-map baseline has no model."""
+    from urllib.parse import urlparse
+
+    from mlflow import MlflowClient
+
+    from gwcnn_repro.tracking.archive import main as store_main
+    from gwcnn_repro.tracking.backfill import backfill
+    from gwcnn_repro.train.artifacts import PREDICTIONS_FILE, read_predictions
+
+    uri, client = smoke["uri"], MlflowClient(smoke["uri"])
+    runs = {(r.data.tags["cell"], r.data.tags["seed"]): r for r in _children(uri)}
+    chosen = [runs[("split10_learned_paper", "0")], runs[("split10_distorted", "1")]]
+    saved = {}
+    for r in chosen:
+        path = Path(urlparse(r.info.artifact_uri).path) / PREDICTIONS_FILE
+        saved[r.info.run_id] = read_predictions(path)
+        path.unlink()  # a run made before cells logged the file
+    monkeypatch.chdir(smoke["work"])  # the runs' repository-relative paths
+    monkeypatch.setenv("GWCNN_CACHE", str(cache))
+    dry = backfill(uri, cache, run_ids=[chosen[1].info.run_id], dry_run=True)
+    assert len(dry.logged) == 1 and "dry run" in dry.logged[0]
+    assert not any(f.path == PREDICTIONS_FILE for f in client.list_artifacts(
+        chosen[1].info.run_id))  # a dry run logs nothing
+    assert store_main(["backfill", "--tracking-uri", uri, "--cache-dir", str(cache)]) == 0
+    for r in chosen:
+        rid = r.info.run_id
+        local = client.download_artifacts(rid, PREDICTIONS_FILE, str(smoke["work"] / rid))
+        new, old = read_predictions(local), saved[rid]
+        assert list(new["shape_id"]) == list(old["shape_id"])
+        assert (new["predicted"] == old["predicted"]).all()
+        assert new["ap"].to_numpy() == pytest.approx(old["ap"].to_numpy(), abs=1e-9,
+                                                     nan_ok=True)
+        assert client.get_run(rid).data.tags["gwcnn.predictions"] == "backfilled"
+    again = backfill(uri, cache)  # every run has it now, or has no model
+    assert not again.logged and not again.failed
+    assert len(again.had) == N_CELLS * N_SEEDS - len(again.skipped)
+    assert all("baseline" in s for s in again.skipped)
+
+
+def test_backfill_refuses_figures_that_do_not_come_back():
+    """Step 4: a recomputed accuracy or mAP that is not the run's is an error naming the run;
+    nothing would be logged."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from gwcnn_repro.evaluation import confusion_matrix
+    from gwcnn_repro.tracking.backfill import MAP_ATOL, BackfillError, _check
+
+    class NoFiles:
+        def download_artifacts(self, *a):
+            raise OSError("no such artifact")
+
+    def run(acc, mp, n=4):
+        return SimpleNamespace(info=SimpleNamespace(run_id="r1"), data=SimpleNamespace(
+            metrics={"test_accuracy": acc, "test_map": mp, "n_test": float(n)}))
+
+    labels, pred = np.array([0, 0, 1, 1]), np.array([0, 1, 1, 1])
+    args = (["a", "b"], labels, pred)
+    _check(NoFiles(), run(0.75, 0.8), *args, 0.8 + MAP_ATOL / 2, confusion_matrix)  # passes
+    with pytest.raises(BackfillError, match="run r1: accuracy 0.750000 recomputed, 0.500000"):
+        _check(NoFiles(), run(0.5, 0.8), *args, 0.8, confusion_matrix)
+    with pytest.raises(BackfillError, match="run r1: mAP 0.81000000 recomputed, 0.80000000"):
+        _check(NoFiles(), run(0.75, 0.8), *args, 0.81, confusion_matrix)
+    with pytest.raises(BackfillError, match="run r1: 4 test shapes now, 5.0 when it ran"):
+        _check(NoFiles(), run(0.75, 0.8, n=5), *args, 0.8, confusion_matrix)
+
+
 def test_resume_after_sigkill_redoes_only_the_killed_job(tmp_path, cache):
     """Kill a sequential sweep while its second job runs; the rerun keeps the finished run,
     resumes the killed one where it has a checkpoint (the same run, FINISHED) or else marks it

@@ -695,7 +695,8 @@ def import_archive(folder: str | os.PathLike, uri: str,
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``gwcnn-store export|import``: see the module docstring."""
+    """``gwcnn-store export|import|backfill``: see the module docstring (and
+    :mod:`gwcnn_repro.tracking.backfill`)."""
     import argparse
 
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
@@ -712,7 +713,20 @@ def main(argv: list[str] | None = None) -> int:
         q.add_argument("--checkpoints", default=None,
                        help="the cells' checkpoint folder (<paths.cache_dir>/checkpoints)")
     e.add_argument("--max-artifact-bytes", type=int, default=MAX_ARTIFACT_BYTES)
+    b = sub.add_parser("backfill", help="log predictions.csv on the FINISHED GWCNN runs made "
+                       "before cells logged it, recomputed from each run's model and checked "
+                       "against its metrics (gwcnn_repro/tracking/backfill.py)")
+    b.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI",
+                                                            "sqlite:///mlflow.db"))
+    b.add_argument("--cache-dir", default=os.environ.get("GWCNN_CACHE", ".cache/gwcnn"),
+                   help="the caches the runs used (paths.cache_dir; default $GWCNN_CACHE)")
+    b.add_argument("--cell", action="append", default=None, help="only this cell (repeatable)")
+    b.add_argument("--run", action="append", default=None, help="only this run id (repeatable)")
+    b.add_argument("--dry-run", action="store_true",
+                   help="recompute and check, log nothing")
     args = p.parse_args(argv)
+    if args.cmd == "backfill":
+        return _backfill_main(args)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:
         if args.cmd == "export":
@@ -734,6 +748,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"gwcnn-store: {err}")
         return 2
     return 0
+
+
+def _backfill_main(args) -> int:
+    from gwcnn_repro.tracking.backfill import backfill
+
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    s = backfill(args.tracking_uri, args.cache_dir, cells=args.cell, run_ids=args.run,
+                 dry_run=args.dry_run)
+    print(f"predictions.csv logged on {len(s.logged)} runs, {len(s.had)} had it, "
+          f"{len(s.skipped)} skipped, {len(s.failed)} failed")
+    for what, rows in (("logged", s.logged), ("skipped", s.skipped), ("failed", s.failed)):
+        for r in rows:
+            print(f"  {what}: {r}")
+    return 1 if s.failed else 0
 
 
 if __name__ == "__main__":
