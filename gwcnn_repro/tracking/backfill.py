@@ -19,7 +19,8 @@ run this:
    then is ``predictions.csv`` logged to the run; a run whose figures do not come back is
    reported and left as it is (:class:`BackfillError`).
 
-Runs without a logged model (the no-map baseline) are skipped and named.
+Runs without a logged model are skipped and named: the no-map baseline (no CNN), and runs
+imported from an archive (:mod:`gwcnn_repro.tracking.archive` carries no LoggedModel).
 """
 
 from __future__ import annotations
@@ -201,9 +202,15 @@ def backfill(tracking_uri: str, cache_dir: str | Path, experiment: str = "gwcnn"
         if any(f.path == PREDICTIONS_FILE for f in client.list_artifacts(rid)):
             summary.had.append(what)
             continue
+        if run.data.params.get("model.kind") == "histogram":
+            summary.skipped.append(f"{what} (the no-map baseline: no model to recompute from)")
+            continue
         if "test_accuracy" not in run.data.metrics or not _has_model(client, rid):
-            summary.skipped.append(f"{what} (no logged model: the no-map baseline, or a run "
-                                   "that did not finish its classifier)")
+            from gwcnn_repro.tracking.archive import ARCHIVE_TAG
+
+            why = ("imported from an archive, which carries no LoggedModel"
+                   if ARCHIVE_TAG in run.data.tags else "none was logged")
+            summary.skipped.append(f"{what} (no logged model: {why})")
             continue
         log.info("backfill: %s: recomputing its test predictions", what)
         try:
