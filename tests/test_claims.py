@@ -306,6 +306,7 @@ def test_the_claims_figure_draws_each_link_in_its_panel_s_units(results):
     assert (initial["paper"], initial["threshold"]) == (1.0, pytest.approx(cl.ABOUT_FACTOR))
     mn10 = cf.row_values(res["5"][0])  # claimed above -0.05
     assert mn10["threshold"] == pytest.approx(-cl.COMPETITIVE_MAP)
+    assert not cf.is_shape_interval(res["1"][0]) and not cf.is_shape_interval(res["6"][0])
     mn40 = cf.row_values(res["5"][1])  # not run
     assert all(math.isnan(mn40[k]) for k in ("ours", "lo", "hi"))
     with pytest.raises(ValueError, match="no links"):
@@ -469,6 +470,9 @@ def test_two_single_runs_on_one_test_set_are_paired_shape_by_shape():
     sd = 100 * math.sqrt(0.02 * 0.98 / 300)
     assert (r.lo, r.hi) == pytest.approx((2 - 1.96 * sd, 2 + 1.96 * sd), abs=0.5)
     assert r.lo > 0 and r.verdict == cl.REPRODUCED
+    from gwcnn_repro.report.claims_figure import is_shape_interval
+
+    assert is_shape_interval(r)  # drawn dashed: not an interval over seeds
     # different seeds: different split-10 draws, nothing to pair
     runs["split10_gc"] = [_one("split10_gc", 1, {"test_accuracy": acc_b, "n_test": 300.0}, tb)]
     u = cl.evaluate_link(link, runs, "paper")

@@ -304,10 +304,22 @@ def _predictions_loader(client, run_id: str) -> Callable[[], pd.DataFrame | None
     def load() -> pd.DataFrame | None:
         if not any(f.path == PREDICTIONS_FILE for f in client.list_artifacts(run_id)):
             return None
+        import os
         import tempfile
 
-        with tempfile.TemporaryDirectory() as tmp:
-            return read_predictions(client.download_artifacts(run_id, PREDICTIONS_FILE, tmp))
+        # one small file per run: no progress bar each time in the report's output
+        key, before = "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", os.environ.get(
+            "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR")
+        os.environ[key] = "false"
+        try:
+            with tempfile.TemporaryDirectory() as tmp:
+                return read_predictions(client.download_artifacts(run_id, PREDICTIONS_FILE,
+                                                                  tmp))
+        finally:
+            if before is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = before
 
     return load
 

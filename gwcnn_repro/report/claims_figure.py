@@ -86,20 +86,28 @@ def plot_claims(results: list[tuple[Claim, list[LinkResult]]], out: str | Path,
         ax.set_title(label, fontsize=9, loc="left")
     handles = [plt.Line2D([], [], marker="o", ls="", color=c, label=f"ours: {v}")
                for v, c in COLOURS.items()]
-    handles += [plt.Line2D([], [], marker="D", ls="", mfc="none", color="black",
+    handles += [plt.Line2D([], [], color="grey", lw=2, label="95 % interval over seeds or folds"),
+                plt.Line2D([], [], color="grey", lw=2, ls=(0, (3, 1.5)),
+                           label="over one run's test shapes"),
+                plt.Line2D([], [], marker="D", ls="", mfc="none", color="black",
                            label="the paper"),
                 plt.Rectangle((0, 0), 1, 1, color="#2a9d8f", alpha=0.12,
                               label="the claimed side")]
-    fig.legend(handles=handles, fontsize=7, loc="lower center", ncol=len(handles),
+    fig.legend(handles=handles, fontsize=7, loc="lower center", ncol=4,
                frameon=False)
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    fig.tight_layout(rect=(0, 0.06, 1, 1))  # two legend rows below
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+def is_shape_interval(r: LinkResult) -> bool:
+    """The link's interval is the bootstrap over single runs' test shapes (not over seeds)."""
+    return r.method.startswith("bootstrap over") and "test shapes" in r.method
 
 
 def _panel(ax, kind: str, rows: list[tuple[Claim, LinkResult]]) -> None:
@@ -119,15 +127,18 @@ def _panel(ax, kind: str, rows: list[tuple[Claim, LinkResult]]) -> None:
                          alpha=0.12, lw=0)
         ax.plot([thr, thr], [y - 0.42, y + 0.42], color="#2a9d8f", lw=1)
         colour = COLOURS[r.verdict]
+        shapes = is_shape_interval(r)
         if _finite(v["lo"], v["hi"]):
-            ax.plot([v["lo"], v["hi"]], [y, y], color=colour, lw=2, solid_capstyle="butt")
+            # dashed: an interval over the test shapes of single runs (not over seeds)
+            ax.plot([v["lo"], v["hi"]], [y, y], color=colour, lw=2, solid_capstyle="butt",
+                    ls=(0, (3, 1.5)) if shapes else "-")
             for end in (v["lo"], v["hi"]):
                 ax.plot([end, end], [y - 0.15, y + 0.15], color=colour, lw=1.5)
         if v["paper"] is not None:
             ax.plot(v["paper"], y, marker="D", mfc="none", color="black", ms=6)
         if math.isfinite(v["ours"]):
             ax.plot(v["ours"], y, marker="o", color=colour, ms=6)
-            note = f" {runs_col(r)}"
+            note = f" {runs_col(r)}" + (", test-shape spread" if shapes else "")
         else:
             note = "  no runs yet" if r.n_a == 0 else f"  {runs_col(r)}: no difference"
         ax.annotate(note + f" · {r.verdict}", (1.0, y), xycoords=("axes fraction", "data"),
