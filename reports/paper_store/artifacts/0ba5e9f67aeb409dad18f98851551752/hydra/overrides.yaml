@@ -1,0 +1,3 @@
+- profile=paper
+- cell=split16_learned
+- seed=0
