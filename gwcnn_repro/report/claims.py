@@ -23,7 +23,8 @@ above (or below) a threshold: 0 for "a > b", −COMPETITIVE_MAP for "competitive
 - bootstrap over the test shapes (:func:`shape_terms`), where a side has a single run and none
   of the above applies (a cell of one seed against the paper's GI figure; two cells of one seed
   each): each shape's term of the measure (1 or 0 for a correct or wrong prediction, times
-  100; its AP as a retrieval query) is resampled, BOOTSTRAP_RESAMPLES times, seed
+  100; its AP as a retrieval query, as the whole test set ranked it: the queries are
+  resampled, not the database each ranks) is resampled, BOOTSTRAP_RESAMPLES times, seed
   BOOTSTRAP_SEED, the 2.5 and 97.5 percentiles of the difference of the means. Two runs on the
   same test set (the same seed's split-10 draw, the same fold), each with its
   ``predictions.csv``, are resampled together, shape by shape (paired); otherwise each on its
@@ -616,8 +617,9 @@ def _rules() -> list[str]:
         "sample sd s stands for both (equal seed-to-seed spread assumed), interval "
         "d ± t(0.975, n − 1)·s·√(1 + 1/n) over its n runs; **bootstrap over the test "
         "shapes** where a side has a single run and nothing above applies (one run against "
-        "a paper figure, or one on each side): each test shape's term (1 or 0 for a right or "
-        "wrong prediction; its AP as a query), resampled with the same seed, paired shape by "
+        "a paper figure, or one on each side): each test shape's term (100 or 0 points for a "
+        "right or wrong prediction; its AP as a query, the APs kept as the full test set gave "
+        "them), resampled with the same seed, paired shape by "
         "shape when both runs share a test set and have their `predictions.csv`; the "
         "accuracy's terms follow from the logged accuracy and test count, the mAP's need the "
         "file. It holds the test set's sampling spread only, not the seed-to-seed spread, so "
