@@ -1,0 +1,4 @@
+- profile=paper
+- cell=modelnet10_baseline
+- seed=0
+- data.fold=4
