@@ -295,7 +295,6 @@ def test_backfill_refuses_figures_that_do_not_come_back():
 
     import numpy as np
 
-    from gwcnn_repro.evaluation import confusion_matrix
     from gwcnn_repro.tracking.backfill import MAP_ATOL, BackfillError, _check
 
     class NoFiles:
@@ -308,13 +307,13 @@ def test_backfill_refuses_figures_that_do_not_come_back():
 
     labels, pred = np.array([0, 0, 1, 1]), np.array([0, 1, 1, 1])
     args = (["a", "b"], labels, pred)
-    _check(NoFiles(), run(0.75, 0.8), *args, 0.8 + MAP_ATOL / 2, confusion_matrix)  # passes
+    _check(NoFiles(), run(0.75, 0.8), *args, 0.8 + MAP_ATOL / 2)  # passes
     with pytest.raises(BackfillError, match="run r1: accuracy 0.750000 recomputed, 0.500000"):
-        _check(NoFiles(), run(0.5, 0.8), *args, 0.8, confusion_matrix)
+        _check(NoFiles(), run(0.5, 0.8), *args, 0.8)
     with pytest.raises(BackfillError, match="run r1: mAP 0.81000000 recomputed, 0.80000000"):
-        _check(NoFiles(), run(0.75, 0.8), *args, 0.81, confusion_matrix)
+        _check(NoFiles(), run(0.75, 0.8), *args, 0.81)
     with pytest.raises(BackfillError, match="run r1: 4 test shapes now, 5.0 when it ran"):
-        _check(NoFiles(), run(0.75, 0.8, n=5), *args, 0.8, confusion_matrix)
+        _check(NoFiles(), run(0.75, 0.8, n=5), *args, 0.8)
 
 
 def test_resume_after_sigkill_redoes_only_the_killed_job(tmp_path, cache):

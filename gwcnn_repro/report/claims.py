@@ -300,10 +300,10 @@ def read_runs(uri: str, experiment: str = "gwcnn") -> list[Run]:
 
 def _predictions_loader(client, run_id: str) -> Callable[[], pd.DataFrame | None]:
     """Reads the run's ``predictions.csv`` artifact when asked; None where it has none."""
-    from gwcnn_repro.train.artifacts import PREDICTIONS_FILE, read_predictions
+    from gwcnn_repro.train.artifacts import PREDICTIONS_FILE, has_predictions, read_predictions
 
     def load() -> pd.DataFrame | None:
-        if not any(f.path == PREDICTIONS_FILE for f in client.list_artifacts(run_id)):
+        if not has_predictions(client, run_id):
             return None
         import os
         import tempfile

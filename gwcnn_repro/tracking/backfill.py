@@ -108,7 +108,7 @@ def recompute(client, run, cache_dir: str | Path, tracking_uri: str):
     """
     import torch
 
-    from gwcnn_repro.evaluation import confusion_matrix, mean_ap, retrieval_ap
+    from gwcnn_repro.evaluation import mean_ap, retrieval_ap
     from gwcnn_repro.predict import load_model
     from gwcnn_repro.train.classifier import predict
     from gwcnn_repro.train.experiment import PerShape, prepare_cell_data
@@ -134,12 +134,14 @@ def recompute(client, run, cache_dir: str | Path, tracking_uri: str):
     labels = np.array([r.label for r in test.records], dtype=np.int64)
     pred = pred.numpy()
     ap = retrieval_ap(desc.numpy(), labels)
-    _check(client, run, data.class_names, labels, pred, mean_ap(ap), confusion_matrix)
+    _check(client, run, data.class_names, labels, pred, mean_ap(ap))
     return PerShape([r.shape_id for r in test.records], labels, pred, ap), data.class_names
 
 
-def _check(client, run, class_names, labels, pred, map_value, confusion_matrix) -> None:
+def _check(client, run, class_names, labels, pred, map_value) -> None:
     """Step 4: the recomputed test set, confusion matrix and mAP are the run's."""
+    from gwcnn_repro.evaluation import confusion_matrix
+
     rid, m = run.info.run_id, run.data.metrics
     if int(round(m.get("n_test", -1))) != len(labels):
         raise BackfillError(f"run {rid}: {len(labels)} test shapes now, "
@@ -185,7 +187,7 @@ def backfill(tracking_uri: str, cache_dir: str | Path, experiment: str = "gwcnn"
     from mlflow import MlflowClient
 
     from gwcnn_repro.tracking.runs import KIND_CELL, search_all
-    from gwcnn_repro.train.artifacts import PREDICTIONS_FILE, write_predictions
+    from gwcnn_repro.train.artifacts import PREDICTIONS_FILE, has_predictions, write_predictions
 
     client = MlflowClient(tracking_uri=tracking_uri)
     exp = client.get_experiment_by_name(experiment)
@@ -199,7 +201,7 @@ def backfill(tracking_uri: str, cache_dir: str | Path, experiment: str = "gwcnn"
             continue
         if cells and run.data.tags.get("cell") not in cells:
             continue
-        if any(f.path == PREDICTIONS_FILE for f in client.list_artifacts(rid)):
+        if has_predictions(client, rid):
             summary.had.append(what)
             continue
         if run.data.params.get("model.kind") == "histogram":

@@ -49,6 +49,11 @@ def write_predictions(path: Path, per_shape, class_names: list[str]) -> Path:
     return path
 
 
+def has_predictions(client, run_id: str) -> bool:
+    """The MLflow run has its ``predictions.csv`` artifact."""
+    return any(f.path == PREDICTIONS_FILE for f in client.list_artifacts(run_id))
+
+
 def read_predictions(path: str | Path):
     """A ``predictions.csv`` as a pandas DataFrame (``ap`` NaN where empty).
 
