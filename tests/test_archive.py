@@ -100,8 +100,9 @@ def test_a_stopped_cell_resumes_on_a_fresh_machine_from_the_archive(tmp_path, ce
     assert info["files"]["siamese.pt"]["encoding"] == "shuffle4+gzip"
     page = (archive / "README.md").read_text()
     assert "- runs: 2 (1 cell runs: 1 KILLED; the rest are sweep parents)" in page
-    assert f"| `{cell}` | 8 | – | KILLED | – | – | `siamese:2:step1` | " \
+    assert f"| `{cell}` | 8 | – | KILLED | – | – | `siamese:2:step1` | – | " \
            f"`{run_a.info.run_id}` |" in page
+    assert "- models: 0 (" in page  # a stopped cell has no model yet
     # exporting again changes nothing: the same files, byte for byte
     before = {q: q.read_bytes() for q in archive.rglob("*") if q.is_file()}
     s2 = export_store(uri_a, archive, a / "cache" / "checkpoints")

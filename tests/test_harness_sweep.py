@@ -287,6 +287,20 @@ def test_backfill_recomputes_a_runs_predictions_from_its_model_and_checks_them(s
     assert len(again.had) == N_CELLS * N_SEEDS - len(again.skipped)
     assert all("baseline" in s for s in again.skipped)
 
+    # a store rebuilt from the run archive has the models too: the learned run, imported and
+    # without its file, is recomputed from its imported model and checked as well
+    from gwcnn_repro.tracking.archive import export_store, import_archive
+
+    work = Path(smoke["work"])
+    export_store(uri, work / "archive")
+    uri_b = f"sqlite:///{work / 'rebuilt.db'}"
+    got = import_archive(work / "archive", uri_b)
+    rid = got.created[chosen[0].info.run_id]
+    run_b = MlflowClient(uri_b).get_run(rid)
+    (Path(urlparse(run_b.info.artifact_uri).path) / PREDICTIONS_FILE).unlink()
+    rebuilt = backfill(uri_b, cache, run_ids=[rid], dry_run=True)
+    assert len(rebuilt.logged) == 1 and not rebuilt.failed, rebuilt
+
 
 def test_backfill_refuses_figures_that_do_not_come_back():
     """Step 4: a recomputed accuracy or mAP that is not the run's is an error naming the run;

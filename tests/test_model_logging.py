@@ -241,3 +241,105 @@ def test_fig9_draws_the_logged_classifier_without_retraining(cell, monkeypatch):
     assert cell["runs"][0] in tags["fig.d0_source"]
     caption = client.download_artifacts(run_id, "caption.md", str(root / "dl"))
     assert "the table cell's logged classifier" in Path(caption).read_text()
+
+
+def test_the_run_archive_carries_the_models_to_a_new_store(cell, tmp_path):
+    """``gwcnn-store export`` writes each cell's LoggedModel, ``import`` logs it again on the
+    imported run: it loads there with the same CNN weights and D0, with its tags, params,
+    output step and linked metrics. A learned D0 that the run's ``model/learned_D0.pt`` holds is
+    archived once; a damaged model file is an ArchiveError naming it; a run imported from an
+    archive without models gets its model from a later one."""
+    import gzip
+    import json
+    import shutil
+
+    from mlflow import MlflowClient
+
+    from gwcnn_repro.predict import load_model
+    from gwcnn_repro.tracking import ensure_store
+    from gwcnn_repro.tracking.archive import (
+        MODEL_ARCHIVE_TAG,
+        MODELS_DIR,
+        ArchiveError,
+        export_store,
+        import_archive,
+    )
+    from gwcnn_repro.tracking.model import run_model
+
+    client, res = cell["client"], cell["res"]
+    # a run that also holds its D0 as a learned cell does (own experiment: the other tests
+    # count the runs of "gwcnn")
+    exp = ensure_store(cell["uri"], "archive-models")
+    learned = _log_run(client, exp, cell["cfg"], res, 3)
+    pt = tmp_path / "learned_D0.pt"
+    torch.save({"D0": res.classification.maps.D0.detach().clone()}, pt)
+    client.log_artifact(learned, str(pt), "model")
+    with_model = [*cell["runs"], learned]
+
+    archive = tmp_path / "archive"
+    s = export_store(cell["uri"], archive)
+    assert s.models == 3
+    models = archive / MODELS_DIR
+    assert sorted(p.name for p in models.iterdir()) == sorted(with_model)  # not the bare run
+    page = (archive / "README.md").read_text()
+    assert "- models: 3 (" in page and page.count(" | yes | `") == 3
+    assert f"| – | `{cell['bare']}` |" in page
+    grid = json.loads((models / cell["runs"][0] / "model.json").read_text())
+    assert "same_as" not in grid["files"]["extra_files/D0.npy"]
+    assert (models / cell["runs"][0] / "extra_files" / "D0.npy.gz").is_file()
+    rec = json.loads((models / learned / "model.json").read_text())
+    assert rec["files"]["extra_files/D0.npy"]["same_as"] == "model/learned_D0.pt"
+    assert not (models / learned / "extra_files" / "D0.npy.gz").exists()
+    before = {q: q.read_bytes() for q in models.rglob("*") if q.is_file()}
+    assert export_store(cell["uri"], archive).models == 0  # the same models: nothing rewritten
+    assert before == {q: q.read_bytes() for q in models.rglob("*") if q.is_file()}
+
+    uri_b = f"sqlite:///{tmp_path / 'b.db'}"
+    got = import_archive(archive, uri_b)
+    assert sorted(got.models) == sorted(with_model)
+    client_b = MlflowClient(uri_b)
+    images = res.classification.maps.images
+    for aid in with_model:
+        rid = got.created[aid]
+        old, new = run_model(client, aid), run_model(client_b, rid)
+        assert new.status == "READY" and new.source_run_id == rid
+        assert new.tags[MODEL_ARCHIVE_TAG] == old.model_id
+        assert {k: v for k, v in new.tags.items() if k != MODEL_ARCHIVE_TAG} == old.tags
+        assert (new.name, new.model_type, new.params) == (old.name, old.model_type, old.params)
+        key = lambda m: (m.key, m.step, m.timestamp, m.value, m.dataset_digest)  # noqa: E731
+        assert sorted(map(key, new.metrics)) == sorted(map(key, old.metrics))
+        assert [(o.step) for o in client_b.get_run(rid).outputs.model_outputs] == [
+            o.step for o in client.get_run(aid).outputs.model_outputs]
+        # the run's history holds each value once (the linked metrics are the same points)
+        assert len(client_b.get_metric_history(rid, "test_accuracy")) == len(
+            client.get_metric_history(aid, "test_accuracy"))
+        a = load_model(f"runs:/{aid}/gwcnn", tracking_uri=cell["uri"])
+        b = load_model(f"runs:/{rid}/gwcnn", tracking_uri=uri_b)
+        assert torch.equal(b.D0, a.D0) and torch.equal(b.D0, res.classification.maps.D0)
+        with torch.no_grad():
+            assert torch.equal(b.cnn(images), a.cnn(images))  # the same weights, bit for bit
+        assert b.spec == a.spec
+        mlmodel = Path(new.artifact_location.removeprefix("file://"), "MLmodel").read_text()
+        assert f"\nrun_id: {rid}\n" in mlmodel and f"\nmodel_id: {new.model_id}\n" in mlmodel
+        assert new.artifact_location in mlmodel and aid not in mlmodel
+    again = import_archive(archive, uri_b)
+    assert not again.created and not again.models
+
+    # a model file whose bytes changed is named, before any model of that run is made
+    damaged = tmp_path / "damaged"
+    shutil.copytree(archive, damaged)
+    pth = damaged / MODELS_DIR / cell["runs"][0] / "data" / "model.pth.gz"
+    pth.write_bytes(gzip.compress(b"not the CNN", mtime=0))
+    with pytest.raises(ArchiveError, match=r"model\.pth\.gz: its content is not the archived"):
+        import_archive(damaged, f"sqlite:///{tmp_path / 'c.db'}")
+
+    # an archive without models (as written before they were archived), then this one
+    uri_d = f"sqlite:///{tmp_path / 'd.db'}"
+    bare = tmp_path / "no-models"
+    shutil.copytree(archive, bare, ignore=shutil.ignore_patterns(MODELS_DIR))
+    first = import_archive(bare, uri_d)
+    assert first.created and not first.models
+    later = import_archive(archive, uri_d)
+    assert not later.created and sorted(later.models) == sorted(with_model)
+    client_d = MlflowClient(uri_d)
+    assert all(run_model(client_d, first.created[aid]) is not None for aid in with_model)

@@ -305,22 +305,13 @@ def _predictions_loader(client, run_id: str) -> Callable[[], pd.DataFrame | None
     def load() -> pd.DataFrame | None:
         if not has_predictions(client, run_id):
             return None
-        import os
         import tempfile
 
+        from gwcnn_repro.tracking.store import quiet_downloads
+
         # one small file per run: no progress bar each time in the report's output
-        key, before = "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", os.environ.get(
-            "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR")
-        os.environ[key] = "false"
-        try:
-            with tempfile.TemporaryDirectory() as tmp:
-                return read_predictions(client.download_artifacts(run_id, PREDICTIONS_FILE,
-                                                                  tmp))
-        finally:
-            if before is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = before
+        with quiet_downloads(), tempfile.TemporaryDirectory() as tmp:
+            return read_predictions(client.download_artifacts(run_id, PREDICTIONS_FILE, tmp))
 
     return load
 

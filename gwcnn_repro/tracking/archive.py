@@ -27,6 +27,13 @@ agree on how far the run got):
     DIR/checkpoints/<run hash>/   for a run that has not finished, its cell's checkpoint
                                   (manifest.json and the stages' .pt, gzipped, each large
                                   square matrix as its upper triangle and a mirror XOR)
+    DIR/models/<archive id>/      a FINISHED cell's LoggedModel (``runs:/<id>/gwcnn``: the CNN,
+                                  its D0 and spec, MLmodel): model.json (name, type, tags,
+                                  params, the run's output step, the linked metrics, each
+                                  file's size and sha256) and the files gzipped. A learned D0
+                                  is not stored twice: model.json names the run's archived
+                                  ``model/learned_D0.pt`` with the sha256 of the array (about
+                                  0.6 MB a learned run; 0.9 MB with a fixed grid's D0)
                                   when ``CACHE/checkpoints/<run hash>`` belongs to it
 
 The archive id is the run id the run had in the store where it was first made (kept in the tag
@@ -36,11 +43,15 @@ a run's file changes only when the run did. Runs are never removed from an archi
 
 ``import`` makes each archived run in the store (skipping those already there, by archive id),
 with its start and end times, params, tags, metric histories, inputs and archived artifacts,
-the parent links mapped to the new run ids. A run that was RUNNING when exported is imported as
-KILLED (no process runs it any more). Each archived checkpoint is written back under
-``CACHE/checkpoints/<run hash>`` with its manifest pointing at the new run id, so the next
-``gwcnn-run`` of that cell finds a KILLED run with a checkpoint and resumes it
-(:mod:`~gwcnn_repro.tracking.claim`).
+the parent links mapped to the new run ids, and its LoggedModel where the archive has one
+(every file checked against its sha256 first; MLmodel's ids and path rewritten to the new
+store's; tagged ``gwcnn.archive_model_id``), so :func:`gwcnn_repro.predict.load_model` and
+``gwcnn-store backfill`` work on the imported run. A run already in the store that lacks its
+model (imported from an archive written before archives carried models) gets it. A run that
+was RUNNING when exported is imported as KILLED (no process runs it any more). Each archived
+checkpoint is written back under ``CACHE/checkpoints/<run hash>`` with its manifest pointing at
+the new run id, so the next ``gwcnn-run`` of that cell finds a KILLED run with a checkpoint and
+resumes it (:mod:`~gwcnn_repro.tracking.claim`).
 
 What is not archived, and what that costs:
 
@@ -49,9 +60,8 @@ What is not archived, and what that costs:
   training shape cold (50 iterations instead of I = 5), as epoch 1 did; the epoch's record
   shows it (``n_cold``), and the run is tagged ``gwcnn.warm_store_dropped`` with the epoch;
 - the Γ and shape caches (recomputed: about 100 s for SHREC'11's shapes);
-- the LoggedModel of a finished cell (``runs:/<id>/gwcnn``, 4.6 MB, MLflow 3's model entity,
-  not a run artifact): :func:`gwcnn_repro.predict.load_model` needs the original store. The
-  learned D0 (the run's ``model/`` artifacts) is archived.
+- a model's registry versions (``gwcnn-report --register`` adds them again from the imported
+  models).
 """
 
 from __future__ import annotations
@@ -100,6 +110,7 @@ class ExportSummary:
     artifacts_skipped: list[str] = field(default_factory=list)   # "<archive id>/<path> (bytes)"
     checkpoints: list[str] = field(default_factory=list)         # run hashes
     checkpoints_removed: list[str] = field(default_factory=list)
+    models: int = 0            # LoggedModels new or changed in the archive
     bytes: int = 0             # the archive's size on disk after the export
 
 
@@ -109,6 +120,7 @@ class ImportSummary:
     skipped: list[str] = field(default_factory=list)        # archive ids already in the store
     checkpoints: list[str] = field(default_factory=list)    # run hashes written
     checkpoints_skipped: list[str] = field(default_factory=list)  # "<hash>: why"
+    models: list[str] = field(default_factory=list)         # archive ids given their model
 
 
 # --- writing ------------------------------------------------------------------------------------
@@ -383,6 +395,106 @@ def _export_checkpoint(src: Path, dst: Path, run_id: str) -> dict | None:
     return info
 
 
+# --- logged models ------------------------------------------------------------------------------
+
+#: Where an archive keeps a run's LoggedModel, and the model's record in it.
+MODELS_DIR = "models"
+MODEL_RECORD = "model.json"
+#: A model's D0 file, and the run artifact that holds the same matrix for a learned D0.
+MODEL_D0 = "extra_files/D0.npy"
+LEARNED_D0_ARTIFACT = "model/learned_D0.pt"
+#: The tag an import sets on a model: its id in the store where it was first made.
+MODEL_ARCHIVE_TAG = "gwcnn.archive_model_id"
+#: MLmodel's top-level keys that name the store it was logged in (rewritten by an import).
+_MLMODEL_IDS = ("artifact_path", "model_id", "model_uuid", "run_id")
+
+
+def _array_sha(a) -> str:
+    import numpy as np
+
+    a = np.ascontiguousarray(a)
+    h = hashlib.sha256(f"{a.dtype.str}{a.shape}".encode())
+    h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _learned_d0(path: Path):
+    """The D0 of an archived ``learned_D0.pt`` as a numpy array, or None if unreadable."""
+    import torch
+
+    try:
+        state = torch.load(path, weights_only=True, map_location="cpu")
+        return state["D0"].detach().cpu().numpy()
+    except Exception:  # noqa: BLE001 - any unreadable file means: store the model's own copy
+        return None
+
+
+def _model_record(client, run, model) -> dict:
+    outputs = run.outputs.model_outputs if run.outputs else []
+    step = next((o.step for o in outputs or [] if o.model_id == model.model_id), None)
+    return {"format": FORMAT, "model_id": model.model_id, "name": model.name,
+            "model_type": model.model_type, "creation_timestamp": model.creation_timestamp,
+            "step": step, "tags": dict(model.tags or {}), "params": dict(model.params or {}),
+            "metrics": [{"key": m.key, "value": m.value, "timestamp": m.timestamp,
+                         "step": m.step, "dataset_name": m.dataset_name,
+                         "dataset_digest": m.dataset_digest}
+                        for m in sorted(model.metrics or [],
+                                        key=lambda m: (m.key, m.step, m.timestamp))]}
+
+
+def _export_model(client, run, aid: str, out: Path) -> bool:
+    """Archive the run's READY LoggedModel under ``out/models/<aid>/`` (its files gzipped; a
+    learned D0 that the run's archived ``model/learned_D0.pt`` holds is not stored twice).
+    Returns whether a file was written. A model's files do not change once it is READY, so an
+    archive that holds the same model id keeps its files."""
+    import numpy as np
+
+    from gwcnn_repro.tracking.model import run_model
+
+    model = run_model(client, run.info.run_id)
+    if model is None:
+        return False
+    dst = out / MODELS_DIR / aid
+    rec = _model_record(client, run, model)
+    try:
+        old = json.loads((dst / MODEL_RECORD).read_text())
+    except (OSError, ValueError):
+        old = {}
+    kept = old.get("files") if old.get("model_id") == model.model_id else None
+    if kept is not None and all(v.get("same_as") or (dst / f"{p}.gz").is_file()
+                                for p, v in kept.items()):
+        rec["files"] = kept
+        return _write_if_changed(dst / MODEL_RECORD, _dumps(rec).encode())
+    from mlflow.artifacts import download_artifacts
+
+    from gwcnn_repro.tracking.store import quiet_downloads
+
+    files = {}
+    with quiet_downloads(), tempfile.TemporaryDirectory() as tmp:
+        local = Path(download_artifacts(artifact_uri=model.artifact_location, dst_path=tmp))
+        learned = out / "artifacts" / aid / LEARNED_D0_ARTIFACT
+        for p in sorted(q for q in local.rglob("*") if q.is_file()):
+            rel = p.relative_to(local).as_posix()
+            raw = p.read_bytes()
+            entry = {"bytes": len(raw), "sha256": hashlib.sha256(raw).hexdigest()}
+            if rel == MODEL_D0 and learned.is_file():
+                d0 = np.load(p, allow_pickle=False)
+                same = _learned_d0(learned)
+                if same is not None and same.shape == d0.shape and np.array_equal(
+                        same.astype(d0.dtype), d0):
+                    files[rel] = {**entry, "same_as": LEARNED_D0_ARTIFACT,
+                                  "dtype": d0.dtype.str, "array_sha256": _array_sha(d0)}
+                    continue
+            _write_if_changed(dst / f"{rel}.gz", gzip.compress(raw, compresslevel=6, mtime=0))
+            files[rel] = entry
+    for stale in dst.rglob("*.gz"):
+        if stale.relative_to(dst).as_posix()[:-3] not in files:
+            stale.unlink()
+    rec["files"] = files
+    _write_if_changed(dst / MODEL_RECORD, _dumps(rec).encode())
+    return True
+
+
 #: How often a run's record and checkpoint are read again when the checkpoint changed while
 #: they were read (an epoch ends every few minutes at paper size: a retry is rare, two rarer).
 RECORD_TRIES = 3
@@ -451,6 +563,8 @@ def export_store(uri: str, out: str | os.PathLike, checkpoints: str | os.PathLik
                 summary.artifacts_skipped.append(f"{aid}/{f.path} ({size} bytes)")
             listed.append(entry)
         rec["artifacts"] = listed
+        if run.data.tags.get("kind") == "cell" and _export_model(client, run, aid, out):
+            summary.models += 1
         ck_dst = out / "checkpoints" / h if h else None
         if info is not None:
             rec["checkpoint"] = {"run_hash": h, **info["files"]}
@@ -461,7 +575,8 @@ def export_store(uri: str, out: str | os.PathLike, checkpoints: str | os.PathLik
         if _write_if_changed(out / "runs" / f"{aid}.json", _dumps(rec).encode()):
             summary.written += 1
         summary.runs += 1
-    _write_if_changed(out / "README.md", archive_readme(read_records(out)).encode())
+    held = frozenset(p.parent.name for p in (out / MODELS_DIR).glob(f"*/{MODEL_RECORD}"))
+    _write_if_changed(out / "README.md", archive_readme(read_records(out), held).encode())
     summary.bytes = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     return summary
 
@@ -471,9 +586,10 @@ def _last(metrics: dict, key: str) -> float | None:
     return values[-1] if values else None
 
 
-def archive_readme(recs: list[dict]) -> str:
-    """The archive's own page: what it holds (a row per cell run) and how to use it. It names
-    no time of export, so it changes only when a run does."""
+def archive_readme(recs: list[dict], models: frozenset[str] = frozenset()) -> str:
+    """The archive's own page: what it holds (a row per cell run; ``models``: the archive ids
+    whose LoggedModel it holds) and how to use it. It names no time of export, so it changes
+    only when a run does."""
     cells = [r for r in recs if r["tags"].get("kind") == "cell"]
     rows = []
     for r in sorted(cells, key=lambda r: (r["tags"].get("cell", ""), r["tags"].get("seed", ""),
@@ -487,7 +603,7 @@ def archive_readme(recs: list[dict]) -> str:
                     f"{fold if fold not in (None, 'None', 'null') else '–'} | {r['status']} | "
                     f"{'–' if acc is None else f'{100 * acc:.1f}'} | "
                     f"{'–' if mAP is None else f'{mAP:.3f}'} | {where or '–'} | "
-                    f"`{r['archive_id']}` |")
+                    f"{'yes' if r['archive_id'] in models else '–'} | `{r['archive_id']}` |")
     status = {}
     for r in cells:
         status[r["status"]] = status.get(r["status"], 0) + 1
@@ -501,13 +617,16 @@ def archive_readme(recs: list[dict]) -> str:
         f"- runs: {len(recs)} ({len(cells)} cell runs: {counts}; the rest are sweep parents)",
         f"- checkpoints: {sum(1 for r in cells if r.get('checkpoint'))} "
         "(`checkpoints/<run hash>/`)",
+        f"- models: {sum(1 for r in cells if r['archive_id'] in models)} "
+        "(`models/<archive id>/`: the cell's LoggedModel, `runs:/<id>/gwcnn`)",
         "- rebuild a store and its reports from it:",
         "  `gwcnn-store import <this folder> --tracking-uri sqlite:///store.db` "
         "(add `--checkpoints $GWCNN_CACHE/checkpoints` to resume the unfinished cells), then "
         "`gwcnn-report --tracking-uri sqlite:///store.db --profile <profile> --out DIR`",
         "",
-        "| cell | seed | fold | status | test accuracy % | test mAP | checkpoint | archive id |",
-        "|---|---|---|---|---|---|---|---|",
+        "| cell | seed | fold | status | test accuracy % | test mAP | checkpoint | model | "
+        "archive id |",
+        "|---|---|---|---|---|---|---|---|---|",
         *rows,
         "",
     ])
@@ -618,6 +737,91 @@ def _import_checkpoint(folder: Path, rec: dict, run_id: str, uri: str, root: Pat
     summary.checkpoints.append(h)
 
 
+def _model_files(folder: Path, aid: str, rec: dict, dst: Path) -> None:
+    """Write the archived model's files into ``dst``, each checked against its sha256."""
+    import numpy as np
+
+    src = folder / MODELS_DIR / aid
+    for rel, entry in rec["files"].items():
+        out = dst / rel
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if entry.get("same_as"):
+            art = folder / "artifacts" / aid / entry["same_as"]
+            d0 = _learned_d0(art)
+            if d0 is None:
+                raise ArchiveError(f"{art}: unreadable, and model {rec['model_id']} takes its "
+                                   f"{rel} from it")
+            d0 = d0.astype(np.dtype(entry["dtype"]))
+            if _array_sha(d0) != entry["array_sha256"]:
+                raise ArchiveError(f"{art}: its D0 is not the one model {rec['model_id']} "
+                                   f"was logged with ({rel})")
+            np.save(out, d0, allow_pickle=False)
+            continue
+        gz = src / f"{rel}.gz"
+        try:
+            raw = gzip.decompress(gz.read_bytes())
+        except (OSError, EOFError, gzip.BadGzipFile) as e:
+            raise ArchiveError(f"{gz}: unreadable ({e})") from None
+        if hashlib.sha256(raw).hexdigest() != entry["sha256"]:
+            raise ArchiveError(f"{gz}: its content is not the archived file's (sha256)")
+        out.write_bytes(raw)
+
+
+def _rewrite_mlmodel(path: Path, values: dict[str, str]) -> None:
+    """Set MLmodel's top-level ``key: value`` lines for the keys in ``values``."""
+    lines = path.read_text().splitlines(keepends=True)
+    for i, line in enumerate(lines):
+        key = line.split(":", 1)[0]
+        if key in values and not line[:1].isspace():
+            lines[i] = f"{key}: {values[key]}\n"
+    path.write_text("".join(lines))
+
+
+def import_model(client, folder: Path, aid: str, run_id: str) -> str | None:
+    """Log the archived model of run ``aid`` (if the archive has one) as a READY LoggedModel of
+    run ``run_id``, as ``gwcnn-run`` logged it: its name, type, tags, params, files, the run's
+    output link at its step and its linked metrics. Returns the new model id, or None when the
+    archive holds no model for the run."""
+    from mlflow.entities import LoggedModelOutput, LoggedModelStatus, Metric
+
+    path = folder / MODELS_DIR / aid / MODEL_RECORD
+    if not path.is_file():
+        return None
+    try:
+        rec = json.loads(path.read_text())
+    except ValueError as e:
+        raise ArchiveError(f"{path}: not valid JSON ({e})") from None
+    for key in ("model_id", "name", "files"):
+        if key not in rec:
+            raise ArchiveError(f"{path}: no {key!r}")
+    exp = client.get_run(run_id).info.experiment_id
+    with tempfile.TemporaryDirectory() as tmp:
+        _model_files(folder, aid, rec, Path(tmp))  # every file checked before the model exists
+        model = client.create_logged_model(
+            exp, name=rec["name"], source_run_id=run_id, model_type=rec.get("model_type"),
+            tags={**rec.get("tags", {}), MODEL_ARCHIVE_TAG: rec["model_id"]},
+            params=rec.get("params") or None)
+        try:
+            mlmodel = Path(tmp) / "MLmodel"
+            if mlmodel.is_file():
+                _rewrite_mlmodel(mlmodel, {"artifact_path": model.artifact_location,
+                                           "model_id": model.model_id,
+                                           "model_uuid": model.model_id, "run_id": run_id})
+            client.log_model_artifacts(model.model_id, tmp)
+        except BaseException:
+            client.finalize_logged_model(model.model_id, LoggedModelStatus.FAILED)
+            raise
+    if rec.get("step") is not None:
+        client.log_outputs(run_id, [LoggedModelOutput(model.model_id, int(rec["step"]))])
+    rows = [Metric(m["key"], float(m["value"]), int(m["timestamp"]), int(m["step"]),
+                   model_id=model.model_id, run_id=run_id, dataset_name=m.get("dataset_name"),
+                   dataset_digest=m.get("dataset_digest")) for m in rec.get("metrics", [])]
+    for page in _chunks(rows, BATCH):
+        client.log_batch(run_id, metrics=page)
+    client.finalize_logged_model(model.model_id, LoggedModelStatus.READY)
+    return model.model_id
+
+
 def import_archive(folder: str | os.PathLike, uri: str,
                    checkpoints: str | os.PathLike | None = None) -> ImportSummary:
     """Make the archive's runs in the store at ``uri`` and put their checkpoints back under
@@ -625,6 +829,7 @@ def import_archive(folder: str | os.PathLike, uri: str,
     from mlflow import MlflowClient
     from mlflow.entities import Param, RunTag
 
+    from gwcnn_repro.tracking.model import run_model
     from gwcnn_repro.tracking.runs import search_all
     from gwcnn_repro.tracking.store import ensure_store, store_lock
 
@@ -649,6 +854,11 @@ def import_archive(folder: str | os.PathLike, uri: str,
             aid = rec["archive_id"]
             if aid in new_ids:
                 summary.skipped.append(aid)
+                # a run imported before archives carried models gets its model now
+                if (folder / MODELS_DIR / aid / MODEL_RECORD).is_file() and run_model(
+                        client, new_ids[aid]) is None and import_model(
+                        client, folder, aid, new_ids[aid]) is not None:
+                    summary.models.append(aid)
                 continue
             rec = {**rec, **{k: _swap(rec.get(k) or ({} if k != "inputs" else []), local)
                              for k in ("params", "tags", "inputs")}}
@@ -684,6 +894,8 @@ def import_archive(folder: str | os.PathLike, uri: str,
                     raise ArchiveError(f"{src}: listed in {aid}.json but missing")
                 sub = str(Path(a["path"]).parent)
                 client.log_artifact(rid, str(src), None if sub == "." else sub)
+            if import_model(client, folder, aid, rid) is not None:
+                summary.models.append(aid)
             client.set_terminated(rid, status, end_time=rec.get("end_time"))
             summary.created[aid] = rid
             if ck and checkpoints is not None:
@@ -733,7 +945,8 @@ def main(argv: list[str] | None = None) -> int:
             s = export_store(args.tracking_uri, args.out, args.checkpoints,
                              args.max_artifact_bytes)
             print(f"{s.runs} runs ({s.written} files new or changed), {s.artifacts} artifacts "
-                  f"copied, {len(s.artifacts_skipped)} too large, checkpoints of "
+                  f"copied, {len(s.artifacts_skipped)} too large, {s.models} models new or "
+                  f"changed, checkpoints of "
                   f"{len(s.checkpoints)} unfinished runs, {len(s.checkpoints_removed)} "
                   f"removed (finished); archive {s.bytes / 2**20:.1f} MiB in {args.out}")
             for a in s.artifacts_skipped:
@@ -741,7 +954,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             s = import_archive(args.folder, args.tracking_uri, args.checkpoints)
             print(f"{len(s.created)} runs imported, {len(s.skipped)} already in the store, "
-                  f"{len(s.checkpoints)} checkpoints written back")
+                  f"{len(s.models)} models logged, {len(s.checkpoints)} checkpoints written "
+                  "back")
             for c in s.checkpoints_skipped:
                 print(f"  checkpoint not written: {c}")
     except ArchiveError as err:

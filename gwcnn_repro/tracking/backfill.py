@@ -9,8 +9,8 @@ run this:
 1. rebuilds the cell's data from the run's ``config.yaml`` (``prepare_cell_data``: the shape
    cache, the training split's normaliser, the cell's channels);
 2. loads the run's logged model (``runs:/<id>/gwcnn``: the CNN at the kept epoch and its D0,
-   :func:`gwcnn_repro.predict.load_model`), so it needs the store the run was made in (a
-   LoggedModel is not in the run archive);
+   :func:`gwcnn_repro.predict.load_model`): the store the run was made in, or one imported
+   from a run archive that carries the model (:mod:`gwcnn_repro.tracking.archive`);
 3. maps the evaluation split's shapes cold at that D0 (``map_images`` as stage 3 does; a fixed
    grid through the shared Γ cache, a learned D0 through a temporary one), at the run's torch
    threads, and runs the CNN on them (the predictions and the penultimate descriptors);
@@ -20,7 +20,7 @@ run this:
    reported and left as it is (:class:`BackfillError`).
 
 Runs without a logged model are skipped and named: the no-map baseline (no CNN), and runs
-imported from an archive (:mod:`gwcnn_repro.tracking.archive` carries no LoggedModel).
+imported from an archive written before archives carried models.
 """
 
 from __future__ import annotations
@@ -210,7 +210,8 @@ def backfill(tracking_uri: str, cache_dir: str | Path, experiment: str = "gwcnn"
         if "test_accuracy" not in run.data.metrics or not _has_model(client, rid):
             from gwcnn_repro.tracking.archive import ARCHIVE_TAG
 
-            why = ("imported from an archive, which carries no LoggedModel"
+            why = ("imported from an archive that did not carry it (written before "
+                   "archives carried models, or the model was lost before)"
                    if ARCHIVE_TAG in run.data.tags else "none was logged")
             summary.skipped.append(f"{what} (no logged model: {why})")
             continue

@@ -110,3 +110,19 @@ def ensure_store(uri: str, experiment: str) -> str:
             return exp.experiment_id
         return client.create_experiment(experiment, artifact_location=artifact_location(uri),
                                         tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND})
+
+
+@contextmanager
+def quiet_downloads() -> Iterator[None]:
+    """No MLflow artifact-download progress bar inside the block (a bar per small file would
+    flood a report's or an export's output); the variable is put back as it was."""
+    key = "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"
+    before = os.environ.get(key)
+    os.environ[key] = "false"
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = before
