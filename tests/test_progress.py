@@ -348,7 +348,12 @@ def test_the_disk_section_gives_the_peak_against_the_free_space(tmp_path, monkey
     import collections
     import shutil
 
-    from gwcnn_repro.diskspace import RESERVE_BYTES, shape_entry_bytes, warm_entry_bytes
+    from gwcnn_repro.diskspace import (
+        RESERVE_BYTES,
+        gamma_bytes,
+        shape_entry_bytes,
+        warm_entry_bytes,
+    )
     from gwcnn_repro.report.progress import disk_lines
 
     def learned(n_train, dataset="big"):
@@ -357,7 +362,9 @@ def test_the_disk_section_gives_the_peak_against_the_free_space(tmp_path, monkey
     rows = [("run", "running", 10.0, learned(10, "old")), ("a", "not started", 5.0, learned(8)),
             ("opt", "not started", 3.0, learned(30))]
     p = _hand_progress(rows)
-    cache = 10 * shape_entry_bytes(1000)
+    # the dataset's 10 shapes, each with its Γ at the grid for a learned job's tSNE plot
+    shapes, plot = 10 * shape_entry_bytes(1000), 10 * gamma_bytes(1024, 1000)
+    cache = shapes + plot
     g = warm_entry_bytes(1024, 1000)
     required, every = cache + 8 * g, cache + 30 * g  # a at 0 h; opt at 5 h, a has ended
     Usage = collections.namedtuple("Usage", "total used free")
@@ -373,7 +380,8 @@ def test_the_disk_section_gives_the_peak_against_the_free_space(tmp_path, monkey
         assert verdicts[1] in all_
         # the started dataset is listed, not counted
         assert "| old | 10 | 1000 |" in text and "| yes |" in text
-        assert f"| big | 10 | 1000 | {cache / 1e9:.1f} GB | {30 * g / 1e9:.1f} GB | no |" in text
+        assert (f"| big | 10 | 1000 | {shapes / 1e9:.1f} GB | {plot / 1e9:.1f} GB | "
+                f"{30 * g / 1e9:.1f} GB | no |") in text
 
 
 def test_write_progress_writes_the_page_and_its_figure(tmp_path):

@@ -268,3 +268,57 @@ def test_a_test_split_with_one_shape_per_class_stops_before_training(tmp_path, m
         with pytest.raises(DatasetError, match="'test' split has at most one shape per class "
                                                r"\(3 classes\), so its retrieval mAP"):
             run_cell(cfg)
+
+
+def test_tsne_sample_keeps_every_class_in_proportion():
+    """ModelNet10's class sizes (fold 0): 1,000 of 4,827 shapes, each class within one shape of
+    its share, every class present; the same draw every time; every shape when few."""
+    from gwcnn_repro.train.artifacts import tsne_sample
+
+    sizes = [156, 615, 306, 286, 286, 286, 687, 200, 565, 1440]  # sums to 4,827
+    labels = np.repeat(np.arange(10), sizes)
+    rng = np.random.default_rng(3)
+    labels = labels[rng.permutation(labels.size)]  # classes interleaved, as a dataset's order
+    idx = tsne_sample(labels, 1000)
+    assert idx.size == 1000 and np.all(np.diff(idx) > 0)
+    got = np.bincount(labels[idx], minlength=10)
+    share = np.array(sizes) * 1000 / labels.size
+    assert np.all(np.abs(got - share) < 1), (got, share)
+    assert np.array_equal(idx, tsne_sample(labels, 1000))
+    assert not np.array_equal(idx, tsne_sample(labels, 1000, seed=1))
+    assert np.array_equal(tsne_sample(labels[:600], 1000), np.arange(600))
+    tiny = np.r_[np.zeros(999, int), 1]  # a class of one shape keeps it
+    assert set(tiny[tsne_sample(tiny, 10)]) == {0, 1}
+
+
+def test_a_learned_cells_grid_tsne_maps_only_the_sampled_shapes(cache, monkeypatch):
+    """The second tSNE plot of a learned cell maps the sample's shapes at the initial grid, not
+    every shape (at ModelNet40's size: 1,000 of 12,311), and both plots show those shapes."""
+    from gwcnn_repro.evaluation import plots
+    from gwcnn_repro.train import artifacts, experiment
+
+    monkeypatch.setattr(artifacts, "TSNE_MAX_SHAPES", 7)
+    mapped, plotted = [], []
+    real_map, real_plot = experiment.map_shapes, plots.plot_tsne
+
+    def spy_map(data, D0, cfg, **kw):
+        mapped.append([r.shape_id for r in data.data.records])
+        return real_map(data, D0, cfg, **kw)
+
+    def spy_plot(x, labels, *a, **kw):
+        plotted.append((len(x), kw.get("title", "")))
+        return real_plot(x, labels, *a, **kw)
+
+    monkeypatch.setattr(experiment, "map_shapes", spy_map)
+    monkeypatch.setattr(plots, "plot_tsne", spy_plot)
+    monkeypatch.setattr("gwcnn_repro.evaluation.plot_tsne", spy_plot)
+    res = run_cell(smoke(cache, paths__output_dir=str(cache / "out")))
+    records = res.data.data.records
+    picked = artifacts.tsne_sample(res.data.labels, 7)
+    assert len(records) == 18 and 7 <= picked.size <= 7 + 3
+    # stage 3 maps every shape at the kept D0; the plot maps the sample at the grid, last
+    assert len(mapped[-2]) == len(records)
+    assert mapped[-1] == [records[i].shape_id for i in picked]
+    assert [n for n, _ in plotted] == [picked.size, picked.size]
+    assert all(f"({picked.size} of 18 shapes, by class)" in t for _, t in plotted)
+    assert Path(res.artifacts["tsne_grid"]).stat().st_size > 100

@@ -35,12 +35,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gwcnn_repro.data.dataset import ShapeDataset, read_members
+from gwcnn_repro.data.dataset import read_members
 from gwcnn_repro.errors import DatasetError
 from gwcnn_repro.gw.warm_store import tensor_fingerprint
 from gwcnn_repro.train import experiment
 from gwcnn_repro.train.config import CellConfig
-from gwcnn_repro.train.experiment import CellData, ChannelSubset, MappedShapes
+from gwcnn_repro.train.experiment import CellData, MappedShapes
 from gwcnn_repro.train.mapping import GammaCache, map_key
 
 DATASET_NAMES = {"shrec": "SHREC'11", "modelnet": "ModelNet", "synthetic": "synthetic",
@@ -167,13 +167,6 @@ class FigureData(CellData):
             feature_names=self.feature_names, vertices=(mesh.vertices - c) * s,
             faces=np.asarray(mesh.faces),
         )
-
-    def restrict(self, idx: Sequence[int]) -> FigureData:
-        """The same cell data with only shapes ``idx`` (same normaliser, channels, D0_init)."""
-        ds = self.data.ds
-        sub = ShapeDataset([ds.records[i] for i in idx], [ds.keys[i] for i in idx],
-                           cache_dir=ds.cache.root, normalizer=ds.normalizer, dtype=ds.dtype)
-        return dataclasses.replace(self, data=ChannelSubset(sub, self.data.channels))
 
     def maps(self, D0: Tensor, idx: Sequence[int] | None = None) -> MappedShapes:
         """Stage 3 (cold maps through the Γ cache) at D0, of every shape or of shapes ``idx``."""

@@ -847,6 +847,17 @@ def _store_bytes(s: JobShape) -> float:
     return s.n_train * warm_entry_bytes(s.n_cells, s.n_points) if s.maps == "learned" else 0.0
 
 
+def _plot_maps_bytes(s: JobShape) -> float:
+    """The Γ a learned job's grid tSNE plot leaves in the shared Γ cache, once per dataset:
+    its sample's shapes (``train.artifacts.TSNE_MAX_SHAPES``) mapped at the initial grid."""
+    from gwcnn_repro.diskspace import gamma_bytes
+    from gwcnn_repro.train.artifacts import TSNE_MAX_SHAPES
+
+    if s.maps != "learned":
+        return 0.0
+    return min(s.n_shapes, TSNE_MAX_SHAPES) * gamma_bytes(s.n_cells, s.n_points)
+
+
 def disk_peak(p: Progress, caches: dict[str, float], required_only: bool = False
               ) -> DiskPeak | None:
     """The peak of what :meth:`Progress.schedule` writes (:class:`DiskPeak`), evaluated at
@@ -878,7 +889,9 @@ def disk_peak(p: Progress, caches: dict[str, float], required_only: bool = False
 def disk_lines(p: Progress, cache_dir: str | Path) -> list[str]:
     """The disk the plan's datasets need (:mod:`gwcnn_repro.diskspace`'s estimates) against the
     free space of the cache: each dataset's shape cache (with or without the dense D, as its
-    jobs' ``data.dense_d``) and its largest learned job's warm-start store, then the peak of
+    jobs' ``data.dense_d``), the Γ its learned jobs' grid tSNE plot leaves in the shared Γ
+    cache (counted with the shape cache: written once, kept) and its largest learned job's
+    warm-start store, then the peak of
     what the lanes' schedule writes at once (:func:`disk_peak`), with and without the optional
     sweeps, against the free space less ``diskspace.RESERVE_BYTES`` (what a stage's own check
     keeps spare). A dataset with a started job is taken as cached already."""
@@ -892,9 +905,10 @@ def disk_lines(p: Progress, cache_dir: str | Path) -> list[str]:
         if not s.dataset:
             continue
         d = data.setdefault(s.dataset, {"shapes": 0, "n": s.n_points, "gamma": 0,
-                                        "started": False, "dense": s.dense_d})
+                                        "plot": 0, "started": False, "dense": s.dense_d})
         d["shapes"] = max(d["shapes"], s.n_shapes)
         d["gamma"] = max(d["gamma"], _store_bytes(s))
+        d["plot"] = max(d["plot"], _plot_maps_bytes(s))
         d["started"] |= j.status != "not started"
     if not data:
         return []
@@ -903,20 +917,23 @@ def disk_lines(p: Progress, cache_dir: str | Path) -> list[str]:
     lines = ["## Disk", "", f"Free at the cache (`{shown}`): **{gb(free)}**. A shape-cache "
              "entry holds the dense float64 D (8 MB at n = 1000) unless `data.dense_d` is false "
              "(0.58 MB: D's eigenpairs only); a stored Γ is 2 bytes a cell and point.", "",
-             "| dataset | shapes | n | shape cache | a learned job's warm-start store | started |",
-             "|---|---|---|---|---|---|"]
+             "| dataset | shapes | n | shape cache | grid tSNE maps (Γ cache) | "
+             "a learned job's warm-start store | started |",
+             "|---|---|---|---|---|---|---|"]
     caches: dict[str, float] = {}
     for name, d in data.items():
         cache = d["shapes"] * shape_entry_bytes(d["n"], dense_d=d["dense"])
         lines.append(f"| {name} | {d['shapes']} | {d['n']} | {gb(cache)}"
                      f"{'' if d['dense'] else ' (lean: no dense D)'} | "
+                     f"{gb(d['plot']) if d['plot'] else '–'} | "
                      f"{gb(d['gamma']) if d['gamma'] else '–'} | "
                      f"{'yes' if d['started'] else 'no'} |")
         if not d["started"]:
-            caches[name] = cache
+            caches[name] = cache + d["plot"]
     lines += ["", "The most the lanes' schedule writes at once (the caches of the datasets not "
-              "started, from their first job; the warm-start stores of the learned jobs running "
-              "together, each gone when its job finishes), against the free space less the "
+              "started, from their first job, grid tSNE maps included; the warm-start stores "
+              "of the learned jobs running together, each gone when its job finishes), against "
+              "the free space less the "
               f"{gb(RESERVE_BYTES)} a stage keeps spare:", ""]
     room = free - RESERVE_BYTES
     optional = any(j.job.optional for j in p.jobs if j.status != "finished")

@@ -102,28 +102,64 @@ def write_artifacts(out: Path, cfg: CellConfig, res) -> dict[str, str]:
     return arts
 
 
+#: At most about this many shapes in a run's tSNE plots: every SHREC'11 shape (600), a per-class
+#: sample of ModelNet's (4,827 or 12,311 shapes). A learned cell's second plot maps its shapes at
+#: the initial grid for the plot alone, through the shared Γ cache (2 MB a shape at n = 1000,
+#: 0.64 s a cold solve): every ModelNet40 shape would be about 2.2 h and 25 GB for one figure;
+#: 1,000 are 11 min and 2 GB, once per dataset (the sample is the same in every fold and seed).
+TSNE_MAX_SHAPES = 1000
+
+
+def tsne_sample(labels: np.ndarray, max_shapes: int, seed: int | None = None) -> np.ndarray:
+    """Sorted indices of the shapes a tSNE plot shows: all of them when there are at most
+    ``max_shapes``, else each class in proportion to its size (largest remainders first, at
+    least one shape a class, so up to one more per class than ``max_shapes`` when a class is
+    tiny), drawn with ``seed`` (default the fixed per-class subset seed, so every fold, seed and
+    cell of a dataset plots, and maps, the same shapes)."""
+    from gwcnn_repro.train.experiment import SUBSET_SEED
+
+    labels = np.asarray(labels)
+    n = labels.size
+    if n <= max_shapes:
+        return np.arange(n)
+    classes, counts = np.unique(labels, return_counts=True)
+    quota = counts * max_shapes / n
+    take = np.floor(quota).astype(int)
+    for i in np.argsort(-(quota - take), kind="stable")[:max_shapes - int(take.sum())]:
+        take[i] += 1
+    take = np.clip(take, 1, counts)
+    rng = np.random.default_rng(SUBSET_SEED if seed is None else seed)
+    picked = [rng.choice(np.flatnonzero(labels == c), size=k, replace=False)
+              for c, k in zip(classes, take, strict=True)]
+    return np.sort(np.concatenate(picked))
+
+
 def _tsnes(out: Path, cfg: CellConfig, res) -> dict[str, str]:
-    """tSNE of the mapped descriptors at the cell's D0 and, when learned, at the initial grid."""
+    """tSNE of the mapped descriptors at the cell's D0 and, when learned, at the initial grid,
+    both of the same shapes (:func:`tsne_sample`)."""
     from gwcnn_repro.evaluation import plot_tsne
     from gwcnn_repro.train.experiment import map_shapes
 
     images, labels, names = res.classification.maps.images, res.data.labels, res.class_names
+    idx = tsne_sample(labels, TSNE_MAX_SHAPES)
+    of = "" if idx.size == labels.size else f" ({idx.size} of {labels.size} shapes, by class)"
     learned = cfg.grid.kind == "learned"
     p = out / ("tsne_learned.png" if learned else f"tsne_{cfg.grid.kind}.png")
     what = f"{cfg.grid.kind} D0"
     if learned:
         best = res.d0.learned.best_epoch
         what += f" (kept epoch {best}{': the initial grid' if best == 0 else ''})"
-    plot_tsne(images.flatten(1).numpy(), labels, names, str(p),
-              title=f"tSNE of the mapped descriptors, {what}")
+    plot_tsne(images[idx].flatten(1).numpy(), labels[idx], names, str(p),
+              title=f"tSNE of the mapped descriptors, {what}{of}")
     arts = {"tsne": str(p)}
     if learned:
         quiet = dataclasses.replace(cfg, resources=dataclasses.replace(cfg.resources,
                                                                         progress=False))
-        grid = map_shapes(res.data, res.data.D0_init, quiet, timings=False)
+        data = res.data if idx.size == labels.size else res.data.restrict(idx)
+        grid = map_shapes(data, res.data.D0_init, quiet, timings=False)
         p = out / "tsne_grid.png"
-        plot_tsne(grid.images.flatten(1).numpy(), labels, names, str(p),
-                  title=f"tSNE of the mapped descriptors, fixed {cfg.grid.init} grid")
+        plot_tsne(grid.images.flatten(1).numpy(), labels[idx], names, str(p),
+                  title=f"tSNE of the mapped descriptors, fixed {cfg.grid.init} grid{of}")
         arts["tsne_grid"] = str(p)
     return arts
 

@@ -124,6 +124,13 @@ class CellData:
     def train(self) -> ChannelSubset:
         return self.data.split("train")
 
+    def restrict(self, idx: Sequence[int]) -> CellData:
+        """The same cell data with only shapes ``idx`` (same normaliser, channels, D0_init)."""
+        ds = self.data.ds
+        sub = ShapeDataset([ds.records[i] for i in idx], [ds.keys[i] for i in idx],
+                           cache_dir=ds.cache.root, normalizer=ds.normalizer, dtype=ds.dtype)
+        return dataclasses.replace(self, data=ChannelSubset(sub, self.data.channels))
+
 
 @dataclass
 class D0Fit:
