@@ -429,7 +429,7 @@ def _learned_d0(path: Path):
         return None
 
 
-def _model_record(client, run, model) -> dict:
+def _model_record(run, model) -> dict:
     outputs = run.outputs.model_outputs if run.outputs else []
     step = next((o.step for o in outputs or [] if o.model_id == model.model_id), None)
     return {"format": FORMAT, "model_id": model.model_id, "name": model.name,
@@ -455,7 +455,7 @@ def _export_model(client, run, aid: str, out: Path) -> bool:
     if model is None:
         return False
     dst = out / MODELS_DIR / aid
-    rec = _model_record(client, run, model)
+    rec = _model_record(run, model)
     try:
         old = json.loads((dst / MODEL_RECORD).read_text())
     except (OSError, ValueError):
