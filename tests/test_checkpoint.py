@@ -205,6 +205,29 @@ def test_siamese_stop_between_steps_checkpoints_there_and_resumes(train, uninter
     _same_learning(_learn(train, CellHooks(ck, attempt=2)), uninterrupted)
 
 
+@pytest.mark.parametrize("backing", ["disk", "memory"])
+def test_siamese_saves_within_an_epoch_so_a_crash_there_loses_only_a_step(train, tmp_path,
+                                                                           backing):
+    """``within_epoch_s`` tiny: every step boundary saves. A crash (SIGKILL: no stop, no save
+    of its own) before step 2 of epoch 2 resumes from ``siamese:2:step1``, not from epoch 1's
+    end, and the stage ends bit-identically to the uninterrupted one: the saves on the way
+    changed nothing."""
+    cfg = dataclasses.replace(CFG, store_backing=backing, pairs_per_step=1)  # more steps
+    ref = _learn(train, cfg=cfg)
+    ck = Checkpointer(tmp_path / "ck")
+    with pytest.raises(Crash):
+        _learn(train, CrashAt(ck, ("siamese", 2, "step2"), within_epoch_s=1e-9), cfg)
+    state = ck.load("siamese")
+    assert state["label"] == "siamese:2:step1" and state["open"]["done_steps"] == 1
+    assert state["epochs_done"] == 1
+    hooks = CellHooks(ck, every_s=0, attempt=1)
+    _same_learning(_learn(train, hooks, cfg), ref)
+    assert hooks.resumed == {"siamese": "siamese:2:step1"}
+    # and a stage that saved at every step, never crashed, gives the same result
+    _same_learning(_learn(train, CellHooks(Checkpointer(tmp_path / "ck2"), every_s=0,
+                                           within_epoch_s=1e-9), cfg), ref)
+
+
 # --- the classifier -----------------------------------------------------------------------------
 
 
@@ -299,6 +322,27 @@ def test_live_metrics_survive_a_store_hiccup():
     hooks.on_epoch_end("classifier", 1, 2, {"train/x": 1.0})  # the store fails: kept
     hooks.on_epoch_end("classifier", 2, 2, {"train/x": 2.0})
     assert [(k, s) for k, _, s in sent] == [("train/x", 1), ("train/x", 2)]
+
+
+def test_within_epoch_saves_come_once_their_interval_passed(tmp_path, monkeypatch):
+    from gwcnn_repro.train import checkpoint
+
+    clock = [0.0]
+    monkeypatch.setattr(checkpoint.time, "perf_counter", lambda: clock[0])
+    ck = Checkpointer(tmp_path / "ck")
+    run = _Run()
+    for within, saved in ((0.0, []), (600.0, ["siamese:1:step1", "siamese:1:step3"])):
+        hooks = CellHooks(ck, every_s=3600, within_epoch_s=within)
+        got = []
+        with hooks.guarded("siamese"):  # the stage's clock starts at its start
+            for k in range(5):  # steps 300 s apart; a save when 600 s passed since the last
+                clock[0] += 300.0
+                hooks.safe_point("siamese", 1, f"step{k}", run)
+                if ck.label("siamese") not in (None, *got):
+                    got.append(ck.label("siamese"))
+            hooks.safe_point("siamese", 1, "step9")  # no run given: nothing to save
+        assert got == saved and [s[0] for s in hooks.saves.get("siamese", [])] == saved
+    assert ck.load("siamese")["n"] == 2  # the stage went on: two saves, no stop
 
 
 def test_a_signal_stops_at_the_next_safe_point_or_at_once_outside_a_stage(tmp_path):

@@ -37,14 +37,15 @@ def cache(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("cache")
 
 
-def _args(work: Path, attempt: int = 0) -> list[str]:
-    return [*CELL, f"tracking.uri=sqlite:///{work / 'mlflow.db'}",
+def _args(work: Path, attempt: int = 0, extra: tuple[str, ...] = ()) -> list[str]:
+    return [*CELL, *extra, f"tracking.uri=sqlite:///{work / 'mlflow.db'}",
             f"paths.gamma_dir={work / 'gamma'}", f"hydra.run.dir={work / f'run{attempt}'}"]
 
 
-def _job(work: Path, cache: Path, attempt: int = 0, kill: str | None = None):
+def _job(work: Path, cache: Path, attempt: int = 0, kill: str | None = None,
+         extra: tuple[str, ...] = ()):
     env = {"GWCNN_TEST_KILL_AT": kill} if kill else {}
-    return subprocess.run([*_cmd("gwcnn-run"), *_args(work, attempt)], cwd=work,
+    return subprocess.run([*_cmd("gwcnn-run"), *_args(work, attempt, extra)], cwd=work,
                           env={**_env(cache), **env}, stdout=subprocess.PIPE,
                           stderr=subprocess.STDOUT, text=True, timeout=600)
 
@@ -142,6 +143,20 @@ def test_sigkill_then_rerun_gives_the_uninterrupted_result(tmp_path, cache, refe
         assert len(list((ck / "gamma").rglob("*.npy"))) == 8
         assert not list((tmp_path / "gamma").rglob("*.npy"))
     _resumed(tmp_path, cache, first, label, reference)
+
+
+def test_sigkill_mid_epoch_resumes_from_the_last_within_epoch_save(tmp_path, cache,
+                                                                   reference):
+    """``resources.checkpoint_within_epoch_s`` tiny (the default is 600 s: ModelNet epochs take
+    30 min to 2 h): the first attempt saves at every step boundary, so a SIGKILL before step 1
+    of Siamese epoch 2 resumes inside that epoch (``siamese:2:step0``, with no step of it
+    lost), not from epoch 1's end as above, and the cell ends with the uninterrupted result."""
+    p = _job(tmp_path, cache, kill="siamese:2:step1",
+             extra=("resources.checkpoint_within_epoch_s=0.000001",))
+    assert p.returncode == -signal.SIGKILL, p.stdout[-3000:]
+    (first,) = _children(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    assert first.info.status == "RUNNING"  # SIGKILL: nobody ended it
+    _resumed(tmp_path, cache, first, "siamese:2:step0", reference)
 
 
 def _stopped_by_sigterm(work: Path, cache: Path, point: str, says: str):

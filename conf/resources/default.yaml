@@ -12,4 +12,7 @@ progress: false      # tqdm bars
 # since the last save (0: every epoch), at a stage's last epoch after 10 s of unsaved work, and
 # on SIGTERM/SIGINT (so a stage shorter than this is redone after a kill, not resumed)
 checkpoint_every_s: 60
+# ... and between two steps of a Siamese epoch once this many seconds passed since the last save
+# (0: epoch ends only), so a SIGKILL or a machine's end loses at most this much of a long epoch
+checkpoint_within_epoch_s: 600
 keep_checkpoints: false   # keep them when the run FINISHES (default: removed)

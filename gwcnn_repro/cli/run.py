@@ -123,6 +123,7 @@ def run(cfg: DictConfig) -> dict:
     if claim.state == "run":
         ckpt.start(claim.run_id, config_hash=h)
     hooks = CellHooks(ckpt, every_s=cell_cfg.resources.checkpoint_every_s,
+                      within_epoch_s=cell_cfg.resources.checkpoint_within_epoch_s,
                       attempt=claim.resume_count, kill_at=KillPoint.from_env())
     system_metrics = bool(tr.get("system_metrics", True))
     with tracked_run(client, claim.run_id, close_parent=claim.close_parent,

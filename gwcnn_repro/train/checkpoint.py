@@ -23,9 +23,11 @@ steps), ``"classifier:12"``.
 (without, the stages get hooks that save and log nothing: :func:`or_default`). After every
 epoch a stage calls :meth:`CellHooks.on_epoch_end`, which logs the epoch's metrics with the epoch
 as step, writes a progress line and saves the stage's state when it is due
-(``resources.checkpoint_every_s``); between steps it calls :meth:`CellHooks.safe_point`. A stop
-asked for by a signal (:func:`stop_on_signals`: SIGTERM, SIGINT and, under submitit, SIGUSR2) is
-carried out there: the state is saved and :class:`Preempted` raised.
+(``resources.checkpoint_every_s``); between steps it calls :meth:`CellHooks.safe_point`, which
+also saves inside a long epoch every ``resources.checkpoint_within_epoch_s`` (a SIGKILL then
+loses at most that much of it). A stop asked for by a signal (:func:`stop_on_signals`: SIGTERM,
+SIGINT and, under submitit, SIGUSR2) is carried out there: the state is saved and
+:class:`Preempted` raised.
 
 Test hook (for the tests only): ``GWCNN_TEST_KILL_AT=<stage>:<epoch>:<point>[:<SIGNAL>]`` makes
 the first attempt of a run (``resume_count`` 0) send itself SIGNAL (default KILL) at that point:
@@ -259,6 +261,10 @@ class CellHooks:
         every_s: save a stage's state at an epoch end when this many seconds have passed since
             its last save (or its start; 0: every epoch); a stage's last epoch saves after
             FINAL_SAVE_S of unsaved work (or every_s, if less); a stop always saves.
+        within_epoch_s: also save at a safe point inside an epoch (one that is given the
+            stage's ``run``: the Siamese stage's steps) once this many seconds passed since the
+            last save (0: never), labelled as a stop's save is (``siamese:3:step40``), so a
+            SIGKILL loses at most this much of a long epoch; the run goes on unchanged.
         attempt: 0 for a run's first attempt, n for its n-th resume (the test hook fires only on
             attempt 0).
         kill_at: the test hook (the CLI passes :meth:`KillPoint.from_env`; default none).
@@ -266,10 +272,12 @@ class CellHooks:
 
     def __init__(self, checkpointer: Checkpointer | None = None,
                  log_metrics: Callable[[list[tuple[str, float, int]]], None] | None = None,
-                 every_s: float = 0.0, attempt: int = 0, kill_at: KillPoint | None = None):
+                 every_s: float = 0.0, attempt: int = 0, kill_at: KillPoint | None = None,
+                 within_epoch_s: float = 0.0):
         self.checkpointer = checkpointer
         self.log_metrics = log_metrics
         self.every_s = float(every_s)
+        self.within_epoch_s = float(within_epoch_s)
         self.attempt = attempt
         self.kill_at = kill_at
         self.stop_signal: int | None = None
@@ -355,13 +363,20 @@ class CellHooks:
 
     def safe_point(self, stage: str, epoch: int, where: str, run=None) -> None:
         """A point where the stage may stop: on a stop request, ``run``'s state (if given) is
-        saved with the label ``stage:epoch:where`` and :class:`Preempted` raised."""
+        saved with the label ``stage:epoch:where`` and :class:`Preempted` raised. Without one,
+        the state is saved under that label when ``within_epoch_s`` passed since the last
+        save, and the stage goes on."""
         self.point(stage, epoch, where)
+        label = f"{stage}:{epoch}:{where}"
+        can_save = run is not None and self.checkpointer is not None
         if self.stop_signal is not None:
-            label = f"{stage}:{epoch}:{where}"
-            if run is not None and self.checkpointer is not None:
+            if can_save:
                 self.save(stage, run, label)
             self._stop_now(label)
+        if can_save and self.within_epoch_s > 0:
+            now = time.perf_counter()
+            if now - self._last_save.setdefault(stage, now) >= self.within_epoch_s:
+                self.save(stage, run, label)
 
     def on_epoch_end(self, stage: str, epoch: int, total: int, metrics: dict[str, float],
                      run=None) -> None:

@@ -375,6 +375,10 @@ class ResourcesConfig:
             an epoch end once this many seconds passed since the last save (0: every epoch; a
             stage's last epoch after 10 s of unsaved work, a stop always); see
             ``gwcnn_repro/train/checkpoint.py``.
+        checkpoint_within_epoch_s: the Siamese stage also saves between two steps of an epoch
+            once this many seconds passed since the last save (0: only at epoch ends), so a
+            SIGKILL or a machine's end (a session's, without warning) loses at most this much
+            of an epoch that takes longer (a ModelNet epoch: 30 min to 2 h on 2 cores).
         keep_checkpoints: keep a run's checkpoints when it FINISHES (default: removed).
     """
 
@@ -383,12 +387,16 @@ class ResourcesConfig:
     device: str = "cpu"
     progress: bool = False
     checkpoint_every_s: float = 60.0
+    checkpoint_within_epoch_s: float = 600.0
     keep_checkpoints: bool = False
 
     def validate(self, prefix: str = "resources") -> None:
         _check_ints(self, prefix, ("n_jobs",), 1)
         if not _real(self.checkpoint_every_s) or self.checkpoint_every_s < 0:
             raise _fail(f"{prefix}.checkpoint_every_s", self.checkpoint_every_s, "a number >= 0")
+        if not _real(self.checkpoint_within_epoch_s) or self.checkpoint_within_epoch_s < 0:
+            raise _fail(f"{prefix}.checkpoint_within_epoch_s", self.checkpoint_within_epoch_s,
+                        "a number >= 0")
         if self.torch_threads is not None and not _int_at_least(self.torch_threads, 1):
             raise _fail(f"{prefix}.torch_threads", self.torch_threads, "null or an integer >= 1")
         if self.device.split(":")[0] not in DEVICES:
