@@ -14,8 +14,10 @@
 #    10 minutes. Commit reports/paper_store before the session ends (its checkpoints once a
 #    session: 6-8 MB per learned cell each time).
 #
-# It refuses to start while a paper_runs.sh runs. To stop the lanes (each job checkpoints):
-#   pkill -f scripts/paper_runs.sh; pkill -TERM -f gwcnn-run
+# It refuses to start while a paper_runs.sh runs. To stop the lanes, each job checkpointing where
+# it is, and export the archive (scripts/paper_stop.sh; --at HH:MM to stop before a session's
+# end, which comes without warning):
+#   bash scripts/paper_stop.sh
 # Env: CLONE, RUNS, CACHE, GWCNN_DATA, PLAN (passed on).
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -575,6 +575,7 @@ def export_store(uri: str, out: str | os.PathLike, checkpoints: str | os.PathLik
         if _write_if_changed(out / "runs" / f"{aid}.json", _dumps(rec).encode()):
             summary.written += 1
         summary.runs += 1
+    (out / "runs").mkdir(parents=True, exist_ok=True)  # an empty store: an empty archive
     held = frozenset(p.parent.name for p in (out / MODELS_DIR).glob(f"*/{MODEL_RECORD}"))
     _write_if_changed(out / "README.md", archive_readme(read_records(out), held).encode())
     summary.bytes = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
