@@ -761,3 +761,53 @@ def test_the_trend_legend_names_each_selection_loss_in_its_own_colour():
     assert [k for k, _ in both] == [VAL_COLD, TRAIN]
     assert "validation loss, cold maps" in both[0][1] and "training loss" in both[1][1]
     assert STYLE[VAL_COLD]["color"] != STYLE[TRAIN]["color"]
+
+
+def test_a_datasets_jobs_are_priced_by_its_own_runs_and_its_first_learned_job_plots(tmp_path):
+    """Dataset A's run measured 2.0 s a Siamese shape-epoch, B's 3.0 (the plan's median 2.5):
+    B's next job is priced at 3.0, a job of C (no run) at the plan's 2.5. A has a FINISHED
+    learned job, so its grid tSNE maps are cached; B's running job is the first to make them
+    (its 1,500 shapes sampled down to TSNE_MAX_SHAPES), C's first job makes its 150."""
+    from gwcnn_repro.report.progress import (
+        Paces,
+        Progress,
+        RunState,
+        _dataset_pace_lines,
+        dataset_paces,
+        estimate,
+        grid_plot_maps,
+        measure_paces,
+    )
+    from gwcnn_repro.train.artifacts import TSNE_MAX_SHAPES
+
+    def state(status: str, epoch_s: float) -> RunState:
+        return RunState("r", status, 0, None, None, status == "RUNNING", {},
+                        siamese_epoch_s={e: epoch_s for e in range(2, 12)})
+
+    ja, jb0, jb1, jc = (Job(1, "s", "a", 0), Job(1, "s", "b", 0), Job(1, "s", "b", 1),
+                        Job(1, "s", "c", 0))
+    shapes = {ja: JobShape("learned", 10, 20, 100, 50, dataset="A", n_shapes=150),
+              jb0: JobShape("learned", 10, 20, 100, 50, dataset="B", n_shapes=1500),
+              jb1: JobShape("learned", 10, 20, 100, 50, dataset="B", n_shapes=1500),
+              jc: JobShape("learned", 10, 20, 100, 50, dataset="C")}
+    states = {ja: state("FINISHED", 200.0), jb0: state("RUNNING", 300.0)}
+    plan = measure_paces(states, shapes)
+    assert plan.siamese == pytest.approx(2.5) and plan.n_siamese == 2
+    by = dataset_paces(states, shapes, plan)
+    assert by["A"].siamese == pytest.approx(2.0) and by["B"].siamese == pytest.approx(3.0)
+    assert by["B"].n_siamese == 1 and by["C"] == plan
+    assert math.isnan(by["B"].cold_map)  # measured nowhere: still unknown
+    assert grid_plot_maps([ja, jb0, jb1, jc], shapes, states) == {
+        jb0: TSNE_MAX_SHAPES, jc: 150}
+    # a job's price: B's own pace; its plot's maps at the cold-map pace
+    priced = Paces(3.0, 1.0, 0.01, 1, 1, 1, first_epoch=4.0, n_first=1)
+    base = estimate(jb1, shapes[jb1], None, priced, False, NOW)
+    plotting = estimate(jb1, shapes[jb1], None, priced, False, NOW, plot_maps=1000)
+    assert base.remaining_s == pytest.approx(100 * 4.0 + 9 * 100 * 3.0 + 150 * 1.0 + 20)
+    assert plotting.remaining_s - base.remaining_s == pytest.approx(1000 * 1.0)
+    (tmp_path / "plan.yaml").write_text(PLAN)
+    lines = _dataset_pace_lines(Progress(load_plan(tmp_path / "plan.yaml"), [], plan, NOW, by))
+    assert "- `A`'s jobs, by its own runs: Siamese shape-epoch 2 s (1 run)" in lines
+    assert "- `B`'s jobs, by its own runs: Siamese shape-epoch 3 s (1 run)" in lines
+    assert not any("`C`" in line for line in lines)  # priced as the plan
+

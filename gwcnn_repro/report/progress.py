@@ -41,6 +41,13 @@ model with six units, each priced by what the store's runs of the plan's profile
   ``total_s`` over its shapes (train and test); until one is measured, such a job is priced as
   its classifier epochs.
 
+Each unit is measured twice: over all the plan's runs, and over each dataset's own
+(:func:`dataset_paces`); a job is priced by its dataset's paces, the plan's where its dataset's
+runs have not measured a unit (a ModelNet10 shape-epoch took 0.55 s, SHREC'11's 0.42, at the
+same n and grid). A learned cell's grid tSNE plot maps its sample of the shapes (at most
+``train.artifacts.TSNE_MAX_SHAPES``) at the initial grid: the first learned job of a dataset
+pays those cold maps (:func:`grid_plot_maps`), later ones read them from the Γ cache.
+
 A job's Siamese epoch costs n_train × the shape-epoch + n_val × the validation shape-epoch, and
 its epoch 1 n_train × the first-epoch shape + n_val × the validation shape-epoch; once a job has
 ``PACE_EPOCHS`` warm epochs, its own median epoch prices its remaining epochs instead. A unit no
@@ -448,6 +455,18 @@ class Paces:
     no_map: float = math.nan
     n_no_map: int = 0
 
+    def overlay(self, base: Paces) -> Paces:
+        """These paces where they are measured, ``base``'s (with their run counts) elsewhere:
+        a dataset's own paces over the whole plan's."""
+        pairs = (("siamese", "n_siamese"), ("cold_map", "n_cold"),
+                 ("classifier", "n_classifier"), ("first_epoch", "n_first"),
+                 ("validation", "n_validation"), ("no_map", "n_no_map"))
+        out = {}
+        for value, count in pairs:
+            src = base if math.isnan(getattr(self, value)) else self
+            out[value], out[count] = getattr(src, value), getattr(src, count)
+        return Paces(**out)
+
     @property
     def first_epoch_or_map(self) -> float:
         """The first-epoch shape's price: measured, else a cold map's."""
@@ -615,8 +634,10 @@ def _end_s(state: RunState, status: str, now: float) -> float:
 
 
 def estimate(job: Job, shape: JobShape, state: RunState | None, paces: Paces,
-             fixed_maps_done: bool, now: float) -> JobProgress:
-    """One job's progress and its remaining seconds under the cost model (module docstring)."""
+             fixed_maps_done: bool, now: float, plot_maps: int = 0) -> JobProgress:
+    """One job's progress and its remaining seconds under the cost model (module docstring);
+    ``plot_maps``: the cold maps at the initial grid its grid tSNE plot makes (the first
+    learned job of a dataset; later ones read them from the Γ cache)."""
     status = _status(state)
     if state is None:
         elapsed = 0.0
@@ -643,6 +664,8 @@ def estimate(job: Job, shape: JobShape, state: RunState | None, paces: Paces,
     maps_pending = shape.maps == "learned" or (shape.maps == "fixed" and not fixed_maps_done)
     if maps_pending and clf_done == 0:
         left += (shape.n_train + shape.n_test) * paces.cold_map
+    if plot_maps:
+        left += plot_maps * paces.cold_map
     if shape.maps == "none" and not math.isnan(paces.no_map):
         left += (shape.n_train + shape.n_test) * paces.no_map  # a rerun starts it over
     else:
@@ -661,6 +684,8 @@ class Progress:
     jobs: list[JobProgress]
     paces: Paces
     now: float
+    #: each dataset's paces (:func:`dataset_paces`), which price its jobs
+    dataset_paces: dict[str, Paces] = field(default_factory=dict)
 
     def remaining_s(self, jobs: Iterable[JobProgress] | None = None) -> float:
         return sum(j.remaining_s for j in (self.jobs if jobs is None else jobs))
@@ -730,10 +755,46 @@ def collect_progress(uri: str, plan: Plan, experiment: str = "gwcnn",
         shapes[j] = cache[k]
     states = {j: found[j.key] for j in jobs if j.key in found}
     paces = measure_paces(states, shapes)
+    by_dataset = dataset_paces(states, shapes, paces)
     fixed_done = {j.cell for j, s in states.items() if s.status == "FINISHED"}
-    out = [estimate(j, shapes[j], states.get(j), paces, j.cell in fixed_done, now)
+    plots = grid_plot_maps(jobs, shapes, states)
+    out = [estimate(j, shapes[j], states.get(j), by_dataset.get(shapes[j].dataset, paces),
+                    j.cell in fixed_done, now, plots.get(j, 0))
            for j in jobs]
-    return Progress(plan, out, paces, now)
+    return Progress(plan, out, paces, now, by_dataset)
+
+
+def dataset_paces(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape],
+                  paces: Paces) -> dict[str, Paces]:
+    """Each dataset's paces: what its own runs measured (:func:`measure_paces` over them),
+    the whole plan's ``paces`` for a unit they have not measured. A ModelNet10 Siamese
+    shape-epoch took 0.55 s where SHREC'11's took 0.42 (the same n and grid), so a dataset's
+    jobs are priced by its own runs once it has them."""
+    out = {}
+    for ds in sorted({sh.dataset for sh in shapes.values()}):
+        own = {j: st for j, st in states.items() if shapes[j].dataset == ds}
+        out[ds] = measure_paces(own, shapes).overlay(paces) if own else paces
+    return out
+
+
+def grid_plot_maps(jobs: Iterable[Job], shapes: Mapping[Job, JobShape],
+                   states: Mapping[Job, RunState]) -> dict[Job, int]:
+    """The cold maps a learned job's grid tSNE plot makes at the initial grid: its sample of
+    the dataset's shapes (``train.artifacts.TSNE_MAX_SHAPES``), made by the first learned job
+    of the dataset in plan order that has not FINISHED, when none of the dataset has
+    (after one, the Γ cache has them). Cells of one dataset that map other distances (a
+    Euclidean D) make their own; the rule counts them once per dataset."""
+    from gwcnn_repro.train.artifacts import TSNE_MAX_SHAPES
+
+    plotted = {shapes[j].dataset for j, st in states.items()
+               if st.status == "FINISHED" and shapes[j].maps == "learned"}
+    out = {}
+    for j in jobs:
+        sh = shapes[j]
+        if sh.maps == "learned" and sh.dataset not in plotted:
+            out[j] = min(sh.n_shapes or sh.n_train + sh.n_test, TSNE_MAX_SHAPES)
+            plotted.add(sh.dataset)
+    return out
 
 
 # --- the report ---------------------------------------------------------------------------------
@@ -748,6 +809,33 @@ def _pace_line(name: str, value: float, n: int, unit: str, stand_in: str = "") -
     if math.isnan(value):
         return f"- {name}: not measured yet" + (f" (priced as {stand_in})" if stand_in else "")
     return f"- {name}: {value:.3g} {unit} (median of {n} run{'s' * (n != 1)})"
+
+
+#: The paces' names on the page, by field (value, run count).
+PACE_NAMES = {("siamese", "n_siamese"): "Siamese shape-epoch",
+              ("first_epoch", "n_first"): "first-epoch shape",
+              ("validation", "n_validation"): "validation shape-epoch",
+              ("cold_map", "n_cold"): "cold map",
+              ("classifier", "n_classifier"): "classifier image-epoch",
+              ("no_map", "n_no_map"): "no-map shape"}
+
+
+def _dataset_pace_lines(p: Progress) -> list[str]:
+    """A line per dataset whose own runs set a pace other than the plan's (its jobs' price)."""
+    lines = []
+    for ds, own in p.dataset_paces.items():
+        parts = []
+        for (value, count), name in PACE_NAMES.items():
+            v, base = getattr(own, value), getattr(p.paces, value)
+            if not math.isnan(v) and v != base:
+                n = getattr(own, count)
+                parts.append(f"{name} {v:.3g} s ({n} run{'s' * (n != 1)})")
+        if parts:
+            lines.append(f"- `{ds}`'s jobs, by its own runs: " + ", ".join(parts))
+    if lines:
+        lines[:0] = ["", "A dataset's jobs are priced by its own runs where they measured a "
+                         "unit (the plan's median above elsewhere):", ""]
+    return lines
 
 
 def render_progress(p: Progress, provenance: str = "", resume: str = "",
@@ -797,7 +885,7 @@ def render_progress(p: Progress, provenance: str = "", resume: str = "",
               _pace_line("classifier image-epoch", p.paces.classifier, p.paces.n_classifier,
                          "s"),
               _pace_line("no-map shape (a baseline job)", p.paces.no_map, p.paces.n_no_map, "s",
-                         "its classifier epochs"), ""]
+                         "its classifier epochs"), *_dataset_pace_lines(p), ""]
     for g, jobs in p.by_group().items():
         gl = p.remaining_s(jobs)
         done = sum(j.status == "finished" for j in jobs)
