@@ -21,10 +21,7 @@
 # Env: CLONE, RUNS, CACHE, GWCNN_DATA, PLAN (passed on).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-here="$PWD"
-clone="$(realpath -m "${CLONE:-../paper}")"
-runs="$(realpath -m "${RUNS:-../runs/paper}")"
-cache="$(realpath -m "${CACHE:-../cache}")"
+. scripts/paper_env.sh  # here, clone, runs, cache
 data="$(realpath -m "${GWCNN_DATA:-../shared/data}")"
 if pgrep -f "scripts/paper_runs.sh" > /dev/null; then
   echo "paper_resume: a paper_runs.sh runs already (pgrep -f scripts/paper_runs.sh); stop it first"

@@ -24,10 +24,7 @@
 # (reports/paper_store of this checkout), WAIT_S.
 set -uo pipefail
 cd "$(dirname "$0")/.."
-here="$PWD"
-clone="$(realpath -m "${CLONE:-../paper}")"
-runs="$(realpath -m "${RUNS:-../runs/paper}")"
-cache="$(realpath -m "${CACHE:-../cache}")"
+. scripts/paper_env.sh  # here, clone, runs, cache
 archive="$(realpath -m "${ARCHIVE:-reports/paper_store}")"
 wait_s="${WAIT_S:-600}"
 say() { echo "paper_stop: $(date -u +%T) UTC: $*"; }
