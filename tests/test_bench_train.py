@@ -116,3 +116,6 @@ def test_modelnet_bench_writes_stage_times_rss_and_the_paper_size_estimate(
                  "after the Siamese epochs", "## The paper-size run here", "total, 5 folds",
                  "25 h", "git commit"):
         assert what in text, what
+    # the campaign's solver by default (profile=paper), not the dense products
+    assert "low-rank GW products: D factored (rank auto, tolerance 0.005), fixed D0 factored " \
+           "(rank auto)" in text

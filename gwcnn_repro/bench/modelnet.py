@@ -19,6 +19,7 @@ report gives both the measured peak and that growth, scaled to the full set.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import resource
 import tempfile
@@ -29,6 +30,7 @@ import numpy as np
 import torch
 
 from gwcnn_repro.bench._report import table_runner
+from gwcnn_repro.gw.settings import GWSettings
 from gwcnn_repro.train import experiment
 from gwcnn_repro.train.config import CellConfig
 
@@ -36,6 +38,28 @@ from gwcnn_repro.train.config import CellConfig
 FULL_SIZES = {"modelnet10": (3991, 908), "modelnet40": (9843, 2468)}
 #: Folders under $GWCNN_DATA.
 ROOTS = {"modelnet10": "modelnet10", "modelnet40": "modelnet40_points"}
+
+
+def _rank(text: str) -> int | str | None:
+    """``--d-rank`` / ``--d0-rank``: 'auto', 'none' (dense products) or a rank >= 1."""
+    if text in ("auto", "none"):
+        return None if text == "none" else text
+    try:
+        r = int(text)
+    except ValueError:
+        r = 0
+    if r < 1:
+        raise argparse.ArgumentTypeError(
+            f"rank must be 'auto', 'none' or an integer >= 1, got {text!r}")
+    return r
+
+
+def _solver_text(cfg: CellConfig) -> str:
+    from gwcnn_repro.report.tables import solver_form
+
+    sv = cfg.solver
+    return solver_form({"solver.d_rank": str(sv.d_rank), "solver.d0_rank": str(sv.d0_rank),
+                        "solver.d_rank_tol": f"{sv.d_rank_tol:g}"})
 
 
 def _hwm_mib() -> float:
@@ -63,6 +87,7 @@ def bench_config(args, root: Path) -> CellConfig:
         metric_learning=rep(d.metric_learning, epochs=args.epochs, margin="auto",
                             margin_shapes=64, pairs_per_step=args.pairs,
                             val_pairs=args.val_pairs, store_backing=args.store),
+        solver=rep(d.solver, d_rank=args.d_rank, d0_rank=args.d0_rank, d_rank_tol=args.d_tol),
         trainer=rep(d.trainer, epochs=3, l2=1e-3, weight_decay=1e-4),
         resources=rep(d.resources, n_jobs=args.jobs, torch_threads=args.threads,
                       device=args.device),
@@ -139,7 +164,8 @@ def _report(args, root: Path, cfg: CellConfig, data, ml, maps, clf, run: dict) -
         f"{args.train_per_class or 'all'} / {args.test_per_class or 'all'} per class), "
         f"n = {args.n}, {args.distance} D, features {','.join(features)}, "
         f"{args.grid}x{args.grid} grid, {args.epochs} Siamese epochs, pairs of {args.pairs}, "
-        f"warm-start store on {args.store}, {args.device}, {args.threads} torch threads",
+        f"warm-start store on {args.store}, {args.device}, {args.threads} torch threads; "
+        f"{_solver_text(cfg)}",
         "", "| stage | wall time | note |", "|---|---:|---|",
     ]
     lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
@@ -199,6 +225,14 @@ def add_parser(sub) -> None:
     p.add_argument("--pairs", type=int, default=8, help="pairs per step")
     p.add_argument("--val-pairs", type=int, default=8)
     p.add_argument("--store", choices=("disk", "memory"), default="disk")
+    # the campaign's solver (profile=paper: conf/profile/paper.yaml), not GWSettings' dense
+    # default: a benchmark of the dense products prices Table 4 about 4 x too high
+    p.add_argument("--d-rank", type=_rank, default="auto",
+                   help="solver.d_rank: 'auto' (the paper profile's), an int, or 'none' (dense)")
+    p.add_argument("--d0-rank", type=_rank, default="auto",
+                   help="solver.d0_rank (the fixed D0's: the cold maps at a kept grid)")
+    p.add_argument("--d-tol", type=float, default=GWSettings().d_rank_tol,
+                   help="solver.d_rank_tol: the relative Frobenius error 'auto' allows")
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
