@@ -27,8 +27,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from gwcnn_repro.bench._args import add_rank_args
 from gwcnn_repro.bench._report import table_runner
-from gwcnn_repro.bench.train import _rank, bench_config, form_solver, subset_root
+from gwcnn_repro.bench.train import bench_config, form_solver, subset_root
 from gwcnn_repro.train import experiment
 
 
@@ -136,9 +137,7 @@ def add_parser(sub) -> None:
     p.add_argument("--rounds", type=int, default=2,
                    help="pairs of runs; 2 runs off, on, on, off")
     p.add_argument("--threads", type=int, default=1, help="torch threads (a lane has 1)")
-    p.add_argument("--d-rank", type=_rank, default="auto")
-    p.add_argument("--d0-rank", type=_rank, default="auto")
-    p.add_argument("--d-tol", type=float, default=5e-3)
+    add_rank_args(p, "solver.d_rank: 'auto' or an int", "solver.d0_rank: 'auto' or an int")
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--store", choices=("disk", "memory"), default="disk")

@@ -19,7 +19,6 @@ report gives both the measured peak and that growth, scaled to the full set.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import resource
 import tempfile
@@ -29,8 +28,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from gwcnn_repro.bench._args import add_rank_args
 from gwcnn_repro.bench._report import table_runner
-from gwcnn_repro.gw.settings import GWSettings
 from gwcnn_repro.train import experiment
 from gwcnn_repro.train.config import CellConfig
 
@@ -38,20 +37,6 @@ from gwcnn_repro.train.config import CellConfig
 FULL_SIZES = {"modelnet10": (3991, 908), "modelnet40": (9843, 2468)}
 #: Folders under $GWCNN_DATA.
 ROOTS = {"modelnet10": "modelnet10", "modelnet40": "modelnet40_points"}
-
-
-def _rank(text: str) -> int | str | None:
-    """``--d-rank`` / ``--d0-rank``: 'auto', 'none' (dense products) or a rank >= 1."""
-    if text in ("auto", "none"):
-        return None if text == "none" else text
-    try:
-        r = int(text)
-    except ValueError:
-        r = 0
-    if r < 1:
-        raise argparse.ArgumentTypeError(
-            f"rank must be 'auto', 'none' or an integer >= 1, got {text!r}")
-    return r
 
 
 def _solver_text(cfg: CellConfig) -> str:
@@ -227,12 +212,9 @@ def add_parser(sub) -> None:
     p.add_argument("--store", choices=("disk", "memory"), default="disk")
     # the campaign's solver (profile=paper: conf/profile/paper.yaml), not GWSettings' dense
     # default: a benchmark of the dense products prices Table 4 about 4 x too high
-    p.add_argument("--d-rank", type=_rank, default="auto",
-                   help="solver.d_rank: 'auto' (the paper profile's), an int, or 'none' (dense)")
-    p.add_argument("--d0-rank", type=_rank, default="auto",
-                   help="solver.d0_rank (the fixed D0's: the cold maps at a kept grid)")
-    p.add_argument("--d-tol", type=float, default=GWSettings().d_rank_tol,
-                   help="solver.d_rank_tol: the relative Frobenius error 'auto' allows")
+    add_rank_args(p, "solver.d_rank: 'auto' (the paper profile's), an int, or 'none' (dense)",
+                  "solver.d0_rank (the fixed D0's: the cold maps at a kept grid)",
+                  allow_none=True)
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")

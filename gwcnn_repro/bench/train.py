@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from gwcnn_repro.bench._args import add_rank_args
 from gwcnn_repro.bench._report import table_runner
 from gwcnn_repro.gw import GWSettings, factor_grid_metric
 from gwcnn_repro.train import experiment
@@ -63,18 +64,6 @@ def parse_forms(text: str) -> tuple[str, ...]:
     if len(set(forms)) != len(forms):
         raise argparse.ArgumentTypeError(f"a form is repeated in {text!r}")
     return forms
-
-
-def _rank(text: str) -> int | str:
-    if text == "auto":
-        return text
-    try:
-        r = int(text)
-    except ValueError:
-        r = 0
-    if r < 1:
-        raise argparse.ArgumentTypeError(f"rank must be 'auto' or an integer >= 1, got {text!r}")
-    return r
 
 
 def form_solver(form: str, solver: GWSettings, args) -> GWSettings:
@@ -413,12 +402,8 @@ def add_parser(sub) -> None:
                    help="forms of the metrics, comma-separated, run in this order: dense "
                    "(d_rank and d0_rank null), d (d_rank --d-rank), d+d0 (also d0_rank "
                    "--d0-rank); default dense,d,d+d0")
-    p.add_argument("--d-rank", type=_rank, default="auto",
-                   help="solver.d_rank of the factored forms: 'auto' or an int")
-    p.add_argument("--d0-rank", type=_rank, default="auto",
-                   help="solver.d0_rank of the d+d0 form: 'auto' or an int")
-    p.add_argument("--d-tol", type=float, default=GWSettings().d_rank_tol,
-                   help="solver.d_rank_tol: the relative Frobenius error 'auto' allows")
+    add_rank_args(p, "solver.d_rank of the factored forms: 'auto' or an int",
+                  "solver.d0_rank of the d+d0 form: 'auto' or an int")
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--finetune", action="store_true",
