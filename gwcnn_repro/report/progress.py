@@ -436,6 +436,15 @@ def job_shape(job: Job, profile: str) -> JobShape:
                     n_cells=cfg.grid.size ** 2, dense_d=cfg.data.dense_d, n_val=n_val)
 
 
+#: The paces' names on the page, by field (value, run count).
+PACE_NAMES = {("siamese", "n_siamese"): "Siamese shape-epoch",
+              ("first_epoch", "n_first"): "first-epoch shape",
+              ("validation", "n_validation"): "validation shape-epoch",
+              ("cold_map", "n_cold"): "cold map",
+              ("classifier", "n_classifier"): "classifier image-epoch",
+              ("no_map", "n_no_map"): "no-map shape"}
+
+
 @dataclass(frozen=True)
 class Paces:
     """Seconds per unit (NaN: not measured yet): a Siamese shape-epoch, a cold map, a classifier
@@ -458,11 +467,8 @@ class Paces:
     def overlay(self, base: Paces) -> Paces:
         """These paces where they are measured, ``base``'s (with their run counts) elsewhere:
         a dataset's own paces over the whole plan's."""
-        pairs = (("siamese", "n_siamese"), ("cold_map", "n_cold"),
-                 ("classifier", "n_classifier"), ("first_epoch", "n_first"),
-                 ("validation", "n_validation"), ("no_map", "n_no_map"))
         out = {}
-        for value, count in pairs:
+        for value, count in PACE_NAMES:
             src = base if math.isnan(getattr(self, value)) else self
             out[value], out[count] = getattr(src, value), getattr(src, count)
         return Paces(**out)
@@ -784,15 +790,13 @@ def grid_plot_maps(jobs: Iterable[Job], shapes: Mapping[Job, JobShape],
     of the dataset in plan order that has not FINISHED, when none of the dataset has
     (after one, the Γ cache has them). Cells of one dataset that map other distances (a
     Euclidean D) make their own; the rule counts them once per dataset."""
-    from gwcnn_repro.train.artifacts import TSNE_MAX_SHAPES
-
     plotted = {shapes[j].dataset for j, st in states.items()
                if st.status == "FINISHED" and shapes[j].maps == "learned"}
     out = {}
     for j in jobs:
         sh = shapes[j]
         if sh.maps == "learned" and sh.dataset not in plotted:
-            out[j] = min(sh.n_shapes or sh.n_train + sh.n_test, TSNE_MAX_SHAPES)
+            out[j] = plot_shapes(sh)
             plotted.add(sh.dataset)
     return out
 
@@ -809,15 +813,6 @@ def _pace_line(name: str, value: float, n: int, unit: str, stand_in: str = "") -
     if math.isnan(value):
         return f"- {name}: not measured yet" + (f" (priced as {stand_in})" if stand_in else "")
     return f"- {name}: {value:.3g} {unit} (median of {n} run{'s' * (n != 1)})"
-
-
-#: The paces' names on the page, by field (value, run count).
-PACE_NAMES = {("siamese", "n_siamese"): "Siamese shape-epoch",
-              ("first_epoch", "n_first"): "first-epoch shape",
-              ("validation", "n_validation"): "validation shape-epoch",
-              ("cold_map", "n_cold"): "cold map",
-              ("classifier", "n_classifier"): "classifier image-epoch",
-              ("no_map", "n_no_map"): "no-map shape"}
 
 
 def _dataset_pace_lines(p: Progress) -> list[str]:
@@ -939,11 +934,17 @@ def _plot_maps_bytes(s: JobShape) -> float:
     """The Γ a learned job's grid tSNE plot leaves in the shared Γ cache, once per dataset:
     its sample's shapes (``train.artifacts.TSNE_MAX_SHAPES``) mapped at the initial grid."""
     from gwcnn_repro.diskspace import gamma_bytes
-    from gwcnn_repro.train.artifacts import TSNE_MAX_SHAPES
 
     if s.maps != "learned":
         return 0.0
-    return min(s.n_shapes, TSNE_MAX_SHAPES) * gamma_bytes(s.n_cells, s.n_points)
+    return plot_shapes(s) * gamma_bytes(s.n_cells, s.n_points)
+
+
+def plot_shapes(s: JobShape) -> int:
+    """The shapes a learned job's tSNE plots show (and its grid plot maps)."""
+    from gwcnn_repro.train.artifacts import TSNE_MAX_SHAPES
+
+    return min(s.n_shapes or s.n_train + s.n_test, TSNE_MAX_SHAPES)
 
 
 def disk_peak(p: Progress, caches: dict[str, float], required_only: bool = False
