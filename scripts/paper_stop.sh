@@ -18,11 +18,17 @@
 # since its last save (resources.checkpoint_within_epoch_s, 10 min, inside a Siamese epoch).
 # Stopping a few minutes before the end loses nothing.
 #
+# --at HH:MM is the next such time: today, or tomorrow when it has passed today (a session may
+# cross midnight); the time it will stop at is printed first. A full date-time (--at
+# '2026-12-25 02:05') that has passed is refused. The whole script is read before it waits, so
+# editing this file (a git pull, a branch switch) while it waits changes nothing.
+#
 # Only the processes of the lanes' clone are stopped: scripts whose working folder is $CLONE,
 # jobs run from $CLONE/.venv/bin/gwcnn-run (another checkout's tests and lanes go on).
 # Env: CLONE (default ../paper), RUNS (../runs/paper), CACHE (../cache), ARCHIVE
 # (reports/paper_store of this checkout), WAIT_S.
 set -uo pipefail
+main() {  # the whole body, parsed before anything runs (see above)
 cd "$(dirname "$0")/.."
 . scripts/paper_env.sh  # here, clone, runs, cache
 archive="$(realpath -m "${ARCHIVE:-reports/paper_store}")"
@@ -38,8 +44,11 @@ case "${1:-}" in
       exit 2
     fi
     now="$(date +%s)"
+    if [ "$target" -le "$now" ] && [[ "$2" =~ ^[0-9]{1,2}:[0-9]{2}(:[0-9]{2})?$ ]]; then
+      target="$(date -d "tomorrow $2" +%s)"  # a time of day already past today: tomorrow's
+    fi
     if [ "$target" -le "$now" ]; then
-      echo "paper_stop: --at '$2' ($(date -d "@$target" +%T)) is past; stop now without --at" >&2
+      echo "paper_stop: --at '$2' ($(date -d "@$target" '+%F %T')) is past; stop now without --at" >&2
       exit 2
     fi
     say "will stop the lanes of $clone at $(date -d "@$target" '+%F %T %Z')"
@@ -98,3 +107,6 @@ if [ "$rc" -ne 0 ]; then
   exit "$rc"
 fi
 say "archive exported to $archive: commit it; resume with scripts/paper_resume.sh"
+}
+main "$@"
+exit $?

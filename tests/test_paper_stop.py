@@ -145,9 +145,60 @@ def test_a_stop_at_a_time_waits_for_it(tmp_path):
         _kill_all(clone)
 
 
+def test_a_time_of_day_already_past_is_tomorrows(tmp_path):
+    """A session may cross midnight: ``--at 02:05`` at 23:20 means tomorrow's 02:05."""
+    clone = _clone(tmp_path / "paper")
+    try:
+        _start(clone)
+        past = time.time() - 120
+        at = time.strftime("%H:%M", time.localtime(past))
+        p = subprocess.Popen(["bash", str(STOP), "--at", at], stdout=subprocess.PIPE, text=True,
+                             env={**os.environ, "CLONE": str(clone), "RUNS": str(tmp_path / "r"),
+                                  "CACHE": str(tmp_path / "c"), "ARCHIVE": str(tmp_path / "a")},
+                             start_new_session=True)
+        try:
+            line = p.stdout.readline()
+            tomorrow = time.strftime("%Y-%m-%d", time.localtime(past + 86400))
+            assert f"will stop the lanes of {clone} at {tomorrow} {at}:00" in line, line
+            time.sleep(1.0)
+            assert p.poll() is None  # it waits, and nothing was stopped
+            assert not (clone / "checkpointed").exists()
+        finally:
+            os.killpg(p.pid, 9)
+            p.wait()
+    finally:
+        _kill_all(clone)
+
+
+def test_editing_the_script_while_it_waits_changes_nothing(tmp_path):
+    """The body is parsed before the wait: a pull that rewrites the file cannot derail it."""
+    clone = _clone(tmp_path / "paper")
+    repo = tmp_path / "repo" / "scripts"
+    repo.mkdir(parents=True)
+    stop = repo / "paper_stop.sh"
+    stop.write_text(STOP.read_text())
+    (repo / "paper_env.sh").write_text((ROOT / "scripts" / "paper_env.sh").read_text())
+    try:
+        _start(clone)
+        at = time.strftime("%H:%M:%S", time.localtime(time.time() + 4))
+        p = subprocess.Popen(["bash", str(stop), "--at", at], stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT, text=True,
+                             env={**os.environ, "CLONE": str(clone), "RUNS": str(tmp_path / "r"),
+                                  "CACHE": str(tmp_path / "c"), "ARCHIVE": str(tmp_path / "a")})
+        assert "will stop the lanes" in p.stdout.readline()
+        # rewritten in place while it sleeps (same inode, as an editor or git may do)
+        with open(stop, "r+") as f:
+            f.write("echo derailed; exit 7\n" * 400)
+        out, _ = p.communicate(timeout=60)
+        assert p.returncode == 0 and "derailed" not in out, out
+        assert "every job stopped" in out and len(_lines(clone / "checkpointed")) == 2
+    finally:
+        _kill_all(clone)
+
+
 @pytest.mark.parametrize("args,says", [
     (("--at", "half past never"), "is not a time of day"),
-    (("--at", "00:00:00"), "is past"),
+    (("--at", "2020-01-01 00:00"), "is past"),
     (("--now",), "usage"),
 ])
 def test_bad_arguments_are_refused_before_anything_stops(tmp_path, args, says):
