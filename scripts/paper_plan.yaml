@@ -12,6 +12,12 @@ profile: paper
 # plan in order with one job at a time; a job another lane is running is skipped (its claim),
 # so the lanes act as one queue and no core waits at the end of a sweep or of a group.
 parallel: 2
+# A dataset whose runs have not measured a unit yet (gwcnn-report --progress) is priced by its
+# kin's runs, then by the whole plan's: ModelNet40's clouds cost what ModelNet10's meshes do per
+# shape at n = 1000 (gwcnn-bench modelnet, reports/modelnet_benchmark_mn{40,10}_n1000.md: warm
+# GW 0.505 / 0.501 s, cold 0.99 / 1.10 s, maps 0.64 / 0.74 s), and SHREC'11's (most of the
+# plan's runs) are about 30 % cheaper
+price_like: {modelnet40: modelnet10}
 groups:
   1:  # Tables 1 and 2 on SHREC'11: 3 seeds for split 10's learned (paper), distorted and baseline
       # (issue 18), and for the D4-augmented grid too (12 min a seed), so that both links of

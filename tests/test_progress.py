@@ -91,6 +91,9 @@ groups:
     (GOOD + "extra: 1\n", "unknown key"),
     (GOOD.replace("seeds: [0]", "seeds: [0], optional: 1"), "optional must be true or false"),
     ("groups: [\n", "not YAML"),
+    (GOOD + "price_like: [a]\n", "price_like must map dataset names"),
+    (GOOD + "price_like: {a: a}\n", "no self or chain"),
+    (GOOD + "price_like: {a: b, b: c}\n", "no self or chain"),
 ])
 def test_a_bad_plan_names_its_file_and_the_problem(tmp_path, text, message):
     path = tmp_path / "plan.yaml"
@@ -810,4 +813,48 @@ def test_a_datasets_jobs_are_priced_by_its_own_runs_and_its_first_learned_job_pl
     assert "- `A`'s jobs, by its own runs: Siamese shape-epoch 2 s (1 run)" in lines
     assert "- `B`'s jobs, by its own runs: Siamese shape-epoch 3 s (1 run)" in lines
     assert not any("`C`" in line for line in lines)  # priced as the plan
+
+
+def test_a_dataset_without_runs_is_priced_by_its_kin_then_by_the_plan(tmp_path):
+    """``price_like: {C: B}``: C has no run, so C's Siamese shape-epoch is B's 3.0 s (not
+    the plan's 2.5); B measured no classifier epoch, so C's is the plan's (A's); once C has a
+    run of its own, its pace is its own. A kin named by the plan but not on any planned job is
+    refused by name."""
+    from gwcnn_repro.report.progress import (
+        Progress,
+        RunState,
+        _dataset_pace_lines,
+        dataset_paces,
+        measure_paces,
+    )
+
+    def state(status: str, epoch_s: float, clf: float = 0.0) -> RunState:
+        return RunState("r", status, 0, None, None, status == "RUNNING",
+                        {"classifier_epoch_s": clf}, siamese_epoch_s={e: epoch_s
+                                                                      for e in range(2, 12)})
+
+    ja, jb, jc = Job(1, "s", "a", 0), Job(1, "s", "b", 0), Job(1, "s", "c", 0)
+    shapes = {ja: JobShape("learned", 10, 20, 100, 50, dataset="A"),
+              jb: JobShape("learned", 10, 20, 100, 50, dataset="B"),
+              jc: JobShape("learned", 10, 20, 100, 50, dataset="C")}
+    states = {ja: state("FINISHED", 200.0, clf=5.0), jb: state("RUNNING", 300.0)}
+    plan = measure_paces(states, shapes)
+    assert plan.siamese == pytest.approx(2.5) and plan.classifier == pytest.approx(0.05)
+    by = dataset_paces(states, shapes, plan, {"C": "B"})
+    assert by["C"].siamese == pytest.approx(3.0) and by["C"].n_siamese == 1
+    assert by["C"].classifier == pytest.approx(0.05)  # B has none: the plan's
+    assert dataset_paces(states, shapes, plan)["C"] == plan  # without the kin: the plan's
+    own = dataset_paces({**states, jc: state("RUNNING", 400.0)}, shapes, plan, {"C": "B"})
+    assert own["C"].siamese == pytest.approx(4.0)
+    (tmp_path / "plan.yaml").write_text(PLAN + "price_like: {C: B}\n")
+    loaded = load_plan(tmp_path / "plan.yaml")
+    assert loaded.price_like == {"C": "B"}
+    lines = _dataset_pace_lines(Progress(loaded, [], plan, NOW, by))
+    assert ("- `C`'s jobs, by its own runs, or by `B`'s where its own have not measured a "
+            "unit: Siamese shape-epoch 3 s (1 run)") in lines
+    (tmp_path / "bad.yaml").write_text(PLAN + "price_like: {C: Z}\n")
+    with pytest.raises(PlanError, match=r"price_like: C -> Z: no planned job is on dataset"):
+        collect_progress(f"sqlite:///{tmp_path / 'none.db'}", load_plan(tmp_path / "bad.yaml"),
+                         shape_of=lambda j, p: JobShape("learned", 10, 20, 100, 50,
+                                                        dataset="C"))
 

@@ -44,9 +44,11 @@ model with six units, each priced by what the store's runs of the plan's profile
 Each unit is measured twice: over all the plan's runs, and over each dataset's own
 (:func:`dataset_paces`); a job is priced by its dataset's paces, the plan's where its dataset's
 runs have not measured a unit (a ModelNet10 shape-epoch took 0.55 s, SHREC'11's 0.42, at the
-same n and grid). A learned cell's grid tSNE plot maps its sample of the shapes (at most
-``train.artifacts.TSNE_MAX_SHAPES``) at the initial grid: the first learned job of a dataset
-pays those cold maps (:func:`grid_plot_maps`), later ones read them from the Γ cache.
+same n and grid), or, for a dataset the plan's ``price_like`` names, first its kin dataset's
+(ModelNet40 is priced by ModelNet10's runs until it has its own). A learned cell's grid tSNE
+plot maps its sample of the shapes (at most ``train.artifacts.TSNE_MAX_SHAPES``) at the initial
+grid: the first learned job of a dataset pays those cold maps (:func:`grid_plot_maps`), later
+ones read them from the Γ cache.
 
 A job's Siamese epoch costs n_train × the shape-epoch + n_val × the validation shape-epoch, and
 its epoch 1 n_train × the first-epoch shape + n_val × the validation shape-epoch; once a job has
@@ -155,6 +157,8 @@ class Plan:
     profile: str
     parallel: int
     groups: dict[int, tuple[Sweep, ...]]
+    #: dataset -> the dataset whose runs price its units until its own runs measure them
+    price_like: dict[str, str] = field(default_factory=dict)
 
     def sweeps(self, groups: Iterable[int] | None = None) -> list[Sweep]:
         wanted = list(self.groups) if groups is None else list(groups)
@@ -201,7 +205,7 @@ def load_plan(path: str | Path = PLAN_FILE) -> Plan:
     missing = [k for k in ("profile", "parallel", "groups") if k not in raw]
     if missing:
         raise PlanError(f"{path}: missing {', '.join(missing)}")
-    unknown = sorted(set(raw) - {"profile", "parallel", "groups"})
+    unknown = sorted(set(raw) - {"profile", "parallel", "groups", "price_like"})
     if unknown:
         raise PlanError(f"{path}: unknown key(s) {', '.join(unknown)}")
     parallel = raw["parallel"]
@@ -245,7 +249,16 @@ def load_plan(path: str | Path = PLAN_FILE) -> Plan:
             out.append(Sweep(name, g, tuple(cells), _ints(s["seeds"], f"{where} ({name}): "
                                                                       "seeds"), folds, optional))
         groups[g] = tuple(out)
-    return Plan(path, raw["profile"], parallel, groups)
+    like = raw.get("price_like") or {}
+    if not isinstance(like, dict) or not all(
+            isinstance(k, str) and k and isinstance(v, str) and v for k, v in like.items()):
+        raise PlanError(f"{path}: price_like must map dataset names to dataset names, "
+                        f"got {like!r}")
+    for k, v in like.items():
+        if k == v or like.get(v) is not None:
+            raise PlanError(f"{path}: price_like: {k} -> {v} must name a dataset priced by "
+                            f"its own runs (no self or chain)")
+    return Plan(path, raw["profile"], parallel, groups, dict(like))
 
 
 def sweep_lines(plan: Plan, groups: Iterable[int] | None = None) -> list[str]:
@@ -751,7 +764,6 @@ def collect_progress(uri: str, plan: Plan, experiment: str = "gwcnn",
     is counted, by default from its composed config; ``now``: the clock, for tests)."""
     now = time.time() if now is None else now
     jobs = plan.jobs()
-    found = read_run_states(uri, plan.profile, experiment, now)
     shapes: dict[Job, JobShape] = {}
     cache: dict[tuple, JobShape] = {}
     for j in jobs:  # seeds of one cell and fold have the same counts
@@ -759,9 +771,15 @@ def collect_progress(uri: str, plan: Plan, experiment: str = "gwcnn",
         if k not in cache:
             cache[k] = shape_of(j, plan.profile)
         shapes[j] = cache[k]
+    datasets = {sh.dataset for sh in shapes.values()}
+    for ds, kin in plan.price_like.items():
+        if kin not in datasets:
+            raise PlanError(f"{plan.path}: price_like: {ds} -> {kin}: no planned job is on "
+                            f"dataset {kin!r} (datasets: {', '.join(sorted(datasets))})")
+    found = read_run_states(uri, plan.profile, experiment, now)
     states = {j: found[j.key] for j in jobs if j.key in found}
     paces = measure_paces(states, shapes)
-    by_dataset = dataset_paces(states, shapes, paces)
+    by_dataset = dataset_paces(states, shapes, paces, plan.price_like)
     fixed_done = {j.cell for j, s in states.items() if s.status == "FINISHED"}
     plots = grid_plot_maps(jobs, shapes, states)
     out = [estimate(j, shapes[j], states.get(j), by_dataset.get(shapes[j].dataset, paces),
@@ -771,15 +789,25 @@ def collect_progress(uri: str, plan: Plan, experiment: str = "gwcnn",
 
 
 def dataset_paces(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape],
-                  paces: Paces) -> dict[str, Paces]:
-    """Each dataset's paces: what its own runs measured (:func:`measure_paces` over them),
-    the whole plan's ``paces`` for a unit they have not measured. A ModelNet10 Siamese
-    shape-epoch took 0.55 s where SHREC'11's took 0.42 (the same n and grid), so a dataset's
-    jobs are priced by its own runs once it has them."""
-    out = {}
+                  paces: Paces, price_like: Mapping[str, str] | None = None
+                  ) -> dict[str, Paces]:
+    """Each dataset's paces: what its own runs measured (:func:`measure_paces` over them);
+    for a unit they have not measured, its kin's (``price_like[dataset]``, the plan's
+    ``price_like``) where the kin's runs measured it, else the whole plan's ``paces``. A
+    ModelNet10 Siamese shape-epoch took 0.55 s where SHREC'11's took 0.42 (the same n and
+    grid), so a dataset's jobs are priced by its own runs once it has them; and ModelNet40's
+    per-shape costs equal ModelNet10's (``gwcnn-bench modelnet``), so before its first run
+    ModelNet10's price it better than SHREC'11's."""
+    price_like = price_like or {}
+    own: dict[str, Paces | None] = {}  # None: no run of the dataset
     for ds in sorted({sh.dataset for sh in shapes.values()}):
-        own = {j: st for j, st in states.items() if shapes[j].dataset == ds}
-        out[ds] = measure_paces(own, shapes).overlay(paces) if own else paces
+        mine = {j: st for j, st in states.items() if shapes[j].dataset == ds}
+        own[ds] = measure_paces(mine, shapes) if mine else None
+    out = {}
+    for ds, mine in own.items():
+        kin = own.get(price_like.get(ds, ""))
+        under = kin.overlay(paces) if kin is not None else paces
+        out[ds] = mine.overlay(under) if mine is not None else under
     return out
 
 
@@ -825,8 +853,11 @@ def _dataset_pace_lines(p: Progress) -> list[str]:
             if not math.isnan(v) and v != base:
                 n = getattr(own, count)
                 parts.append(f"{name} {v:.3g} s ({n} run{'s' * (n != 1)})")
+        kin = p.plan.price_like.get(ds)
         if parts:
-            lines.append(f"- `{ds}`'s jobs, by its own runs: " + ", ".join(parts))
+            by = (f"by its own runs, or by `{kin}`'s where its own have not measured a unit"
+                  if kin else "by its own runs")
+            lines.append(f"- `{ds}`'s jobs, {by}: " + ", ".join(parts))
     if lines:
         lines[:0] = ["", "A dataset's jobs are priced by its own runs where they measured a "
                          "unit (the plan's median above elsewhere):", ""]
