@@ -310,6 +310,32 @@ def test_hooks_save_when_due_log_every_epoch_and_show_progress(tmp_path, caplog,
         "classifier:1", "classifier:2", "classifier:3"]
 
 
+def test_a_resume_inside_an_epoch_times_whole_epochs_only(tmp_path, caplog, monkeypatch):
+    """Resumed at ``siamese:4:step168``, the attempt ran only the end of epoch 4: its first
+    progress line comes at epoch 5's end and prices an epoch by epoch 5 alone (it once said
+    342 s an epoch, the rest of epoch 4, where an epoch takes 1,700 s)."""
+    from gwcnn_repro.train import checkpoint
+
+    clock = [1000.0]
+    monkeypatch.setattr(checkpoint.time, "perf_counter", lambda: clock[0])
+    monkeypatch.setattr(checkpoint, "PROGRESS_EVERY_S", 0.0)
+    caplog.set_level("INFO", logger="gwcnn_repro.train.checkpoint")
+    ck = Checkpointer(tmp_path / "ck")
+    for label, first in (("siamese:4:step168", 5), ("siamese:3", 4)):
+        ck.save("siamese", {"label": label})
+        caplog.clear()
+        hooks = CellHooks(ck, every_s=3600)
+        assert hooks.load("siamese")["label"] == label
+        with hooks.guarded("siamese"):
+            for e, seconds in ((4, 300.0), (5, 1700.0), (6, 1700.0)):
+                clock[0] += seconds
+                hooks.on_epoch_end("siamese", e, 10, {})
+        lines = [r.getMessage() for r in caplog.records if "per epoch" in r.getMessage()]
+        assert lines[0].startswith(f"siamese: epoch {first} of 10, ")
+        # resumed at an epoch's end, epoch 4 ran whole in this attempt (its 300 s)
+        assert f"{1700.0 if first == 5 else 300.0:.2f} s per epoch" in lines[0], lines
+
+
 def test_live_metrics_survive_a_store_hiccup():
     sent, fail = [], [True]
 

@@ -424,8 +424,11 @@ class CellHooks:
         now = time.perf_counter()
         t0, base, last = self._clock.get(stage, (now, None, 0.0))
         if base is None:  # the first epoch end of this attempt
-            if epoch == 0:  # the Siamese stage's initial D0: the clock starts now
-                self._clock[stage] = (now, 0, 0.0)
+            # the Siamese stage's initial D0, or the end of an epoch this attempt resumed
+            # inside (a "stage:E:where" checkpoint, so it ran part of the epoch only): the
+            # clock starts now, the first line comes at the next epoch's end
+            if epoch == 0 or self.resumed.get(stage, "").count(":") >= 2:
+                self._clock[stage] = (now, epoch, 0.0)
                 return
             base = epoch - 1
         done = epoch - base
