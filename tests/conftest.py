@@ -2,12 +2,24 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from gwcnn_repro.settings import data_root
+
+
+def pytest_configure(config) -> None:
+    """Under pytest-xdist (``scripts/test.sh`` runs one worker a core), each worker's torch
+    takes one thread: two workers of torch's default (a thread a core) would oversubscribe the
+    cores, and OpenMP threads spin while they wait. The jobs the tests start take
+    ``resources.torch_threads`` (1) anyway."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        import torch
+
+        torch.set_num_threads(1)
 
 
 def _data_dir(name: str) -> Path:
