@@ -228,6 +228,23 @@ def test_siamese_saves_within_an_epoch_so_a_crash_there_loses_only_a_step(train,
                                            within_epoch_s=1e-9), cfg), ref)
 
 
+def test_the_siamese_stage_says_how_far_each_epoch_is(train, caplog, monkeypatch):
+    """With no interval, each step of each epoch after the first of its attempt gives a line
+    that names the epoch and its number of steps (the pairs over pairs_per_step)."""
+    from gwcnn_repro.train import checkpoint
+
+    monkeypatch.setattr(checkpoint, "WITHIN_PROGRESS_EVERY_S", 0.0)
+    caplog.set_level("INFO", logger="gwcnn_repro.train.checkpoint")
+    cfg = dataclasses.replace(CFG, pairs_per_step=1)
+    _learn(train, CellHooks(), cfg)
+    steps = len(train) // 2  # the paper's pairs: consecutive shapes of a permutation
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("siamese ep")]
+    for e in range(1, cfg.epochs + 1):
+        mine = [m for m in lines if m.startswith(f"siamese epoch {e}: ")]
+        assert [m.split(",")[0] for m in mine] == [
+            f"siamese epoch {e}: step {k} of {steps}" for k in range(1, steps)]
+
+
 # --- the classifier -----------------------------------------------------------------------------
 
 
@@ -334,6 +351,31 @@ def test_a_resume_inside_an_epoch_times_whole_epochs_only(tmp_path, caplog, monk
         assert lines[0].startswith(f"siamese: epoch {first} of 10, ")
         # resumed at an epoch's end, epoch 4 ran whole in this attempt (its 300 s)
         assert f"{1700.0 if first == 5 else 300.0:.2f} s per epoch" in lines[0], lines
+
+
+def test_a_long_epoch_or_stage_says_how_far_it_is_every_few_minutes(caplog, monkeypatch):
+    """``within``: a line at most every WITHIN_PROGRESS_EVERY_S, its pace from the first call
+    (a resumed epoch's earlier steps are not counted), its end from the units left."""
+    from gwcnn_repro.train import checkpoint
+
+    clock = [0.0]
+    monkeypatch.setattr(checkpoint.time, "perf_counter", lambda: clock[0])
+    monkeypatch.setattr(checkpoint, "WITHIN_PROGRESS_EVERY_S", 300.0)
+    caplog.set_level("INFO", logger="gwcnn_repro.train.checkpoint")
+    hooks = CellHooks()
+    for k in range(200, 1571):  # resumed at step 200; 2 s a step from there
+        hooks.within("siamese epoch 5", k, 1571, "step")
+        clock[0] += 2.0
+    lines = [r.getMessage() for r in caplog.records]
+    # one line per 300 s of steps: at steps 350, 500, ... (150 steps of 2 s each)
+    assert len(lines) == (1570 - 200) // 150
+    assert lines[0].startswith("siamese epoch 5: step 350 of 1571, 2 s a step, expected end ")
+    assert lines[-1].startswith("siamese epoch 5: step 1550 of 1571, 2 s a step")
+    caplog.clear()
+    hooks.within("maps", 0, 10, "map")  # another name: its own clock
+    clock[0] += 301.0
+    hooks.within("maps", 1, 10, "map")
+    assert [r.getMessage()[:30] for r in caplog.records] == ["maps: map 1 of 10, 301 s a map"]
 
 
 def test_live_metrics_survive_a_store_hiccup():

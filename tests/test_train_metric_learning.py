@@ -120,10 +120,16 @@ def test_fixed_d0_maps_are_cached_and_equal_a_fresh_cold_solve(data, learned):
     ds, root = data
     settings = SOLVER
     gdir = root / "gamma"
-    imgs, info = map_images(ds, learned.D0, settings, cache_dir=gdir, progress=False)
+    calls, calls2 = [], []
+    imgs, info = map_images(ds, learned.D0, settings, cache_dir=gdir, progress=False,
+                            batch_size=4, on_solved=lambda k, n: calls.append((k, n)))
     assert info["solved"] == len(ds) and info["hits"] == 0
-    again, info2 = map_images(ds, learned.D0, settings, cache_dir=gdir, progress=False)
+    # the progress callback: after each batch of 4, the maps solved of those to solve
+    assert calls == [(min(k, len(ds)), len(ds)) for k in range(4, len(ds) + 4, 4)]
+    again, info2 = map_images(ds, learned.D0, settings, cache_dir=gdir, progress=False,
+                              on_solved=lambda k, n: calls2.append((k, n)))
     assert info2["hits"] == len(ds) and torch.equal(again, imgs)
+    assert calls2 == []  # nothing solved: no progress lines
     layer = MetricAlignment(GWSettings(alpha=0.01, n_iter_cold=20), grid_size=6,
                             metric=LearnableMetric(learned.D0, learnable=False))
     fresh = cold_images(layer, ds, list(range(len(ds))), torch.device("cpu"))

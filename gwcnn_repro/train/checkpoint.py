@@ -67,6 +67,9 @@ KILL_ENV = "GWCNN_TEST_KILL_AT"
 MANIFEST = "manifest.json"
 #: Seconds between two progress lines of one stage (the first and last epochs always log).
 PROGRESS_EVERY_S = 10.0
+#: Seconds between two progress lines inside one long epoch or the maps (:meth:`CellHooks.within`):
+#: a ModelNet Siamese epoch takes 30-75 min and a cell's maps an hour, silent otherwise.
+WITHIN_PROGRESS_EVERY_S = 300.0
 #: A stage's last epoch is saved (so that a kill later in the cell does not redo the stage) when
 #: at least this much work (or ``every_s``, if less) was done since its last save.
 FINAL_SAVE_S = 10.0
@@ -285,6 +288,7 @@ class CellHooks:
         self._guarded = 0  # > 0 inside a stage whose safe points carry out a stop
         self._last_save: dict[str, float] = {}
         self._clock: dict[str, tuple] = {}  # stage: (t0, epoch at t0, time of the last line)
+        self._within: dict[str, tuple] = {}  # what: (t0, done at t0, time of the last line)
         #: per stage: [(label, seconds, bytes)] of every save of this attempt
         self.saves: dict[str, list[tuple[str, float, int]]] = {}
         self.resumed: dict[str, str] = {}
@@ -377,6 +381,21 @@ class CellHooks:
             now = time.perf_counter()
             if now - self._last_save.setdefault(stage, now) >= self.within_epoch_s:
                 self.save(stage, run, label)
+
+    def within(self, what: str, done: int, total: int, unit: str) -> None:
+        """A progress line inside a long epoch or stage ("siamese epoch 5: step 1200 of 1571,
+        1.05 s a step, expected end 00:41"), at most every ``WITHIN_PROGRESS_EVERY_S``; ``done``
+        of ``total`` units are done. The pace is this attempt's, from the first call for
+        ``what``: a resumed epoch's steps before the resume are not counted."""
+        now = time.perf_counter()
+        t0, k0, last = self._within.setdefault(what, (now, done, now))
+        if done <= k0 or now - last < WITHIN_PROGRESS_EVERY_S:
+            return
+        per = (now - t0) / (done - k0)
+        end = datetime.now() + timedelta(seconds=per * max(0, total - done))
+        log.info("%s: %s %d of %d, %.3g s a %s, expected end %s", what, unit, done, total, per,
+                 unit, end.strftime("%H:%M"))
+        self._within[what] = (t0, k0, now)
 
     def on_epoch_end(self, stage: str, epoch: int, total: int, metrics: dict[str, float],
                      run=None) -> None:

@@ -508,10 +508,12 @@ def map_shapes(data: CellData, D0: Tensor, cfg: CellConfig, timings: bool = True
     ds = data.data
     if hooks is not None:
         ds = _Watched(ds, lambda k: hooks.safe_point("maps", 0, f"item{k}"))
+    solved = None if hooks is None else (lambda k, n: hooks.within("maps", k, n, "map"))
     with hooks.guarded("maps") if hooks is not None else contextlib.nullcontext():
         images, info = map_images(ds, D0, cfg.solver, device=r.device,
                                   cache_dir=gamma_dir or cfg.paths.gamma, progress=r.progress,
-                                  keep="gamma" if gamma_dir is None else "images")
+                                  keep="gamma" if gamma_dir is None else "images",
+                                  on_solved=solved)
     maps = MappedShapes(images=images, D0=D0, hits=info["hits"], solved=info["solved"],
                         seconds=time.perf_counter() - t0,
                         seconds_per_solve=info["seconds_per_solve"])

@@ -23,6 +23,7 @@ import hashlib
 import json
 import logging
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -111,6 +112,7 @@ def map_images(
     batch_size: int = 8,
     progress: bool = True,
     keep: str = "gamma",
+    on_solved: Callable[[int, int], None] | None = None,
 ) -> tuple[Tensor, dict]:
     """Cold images of every shape of ``ds`` at the fixed metric D0, through the Γ cache.
 
@@ -125,6 +127,8 @@ def map_images(
         keep: ``"gamma"``: store each solved Γ (a cache any dataset with other features or
             channels shares); ``"images"``: store only its image (:class:`ImageCache`, a run's
             own maps: the same images, from the same rounded Γ).
+        on_solved: called after each solved batch with (maps solved so far, maps to solve:
+            those the cache did not have) for a progress line.
 
     Returns:
         ``(images, info)``: (S,K,k,k) float32 images in dataset order, and ``{"hits": h,
@@ -142,6 +146,7 @@ def map_images(
     fill = _Filler(ds, layer, cache, settings, D0_hash, M, device, batch_size)
     bar = tqdm(total=len(ds), desc="fixed-D0 maps", unit="shape", disable=not progress)
     todo = fill.read_hits(bar)
+    fill.on_solved = None if on_solved is None else (lambda k: on_solved(k, len(todo)))
     if todo and keep == "gamma":
         n = int(ds[todo[0]].mu.shape[-1])
         require_space(cache_dir, len(todo) * gamma_bytes(M, n, np.dtype(fill.dtype).itemsize),
@@ -173,6 +178,7 @@ class _Filler:
         self.images: list[Tensor | None] = [None] * len(ds)
         self.hits = self.solved = self.filled = 0
         self.t_solve = 0.0
+        self.on_solved: Callable[[int], None] | None = None
 
     @property
     def _keeps_images(self) -> bool:
@@ -244,6 +250,8 @@ class _Filler:
             lock.release()
         self.solved += len(held)
         bar.update(len(held))
+        if self.on_solved is not None:
+            self.on_solved(self.solved)
         del b, sol
         release_memory()  # the batch's solver temporaries back to the OS
 

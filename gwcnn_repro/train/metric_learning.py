@@ -310,13 +310,19 @@ def learn_metric(
         bar = tqdm(range(run.epochs_done + 1, cfg.epochs + 1), desc="metric learning",
                    unit="epoch", disable=not progress)
         for epoch in bar:
-            rec = run.epoch(epoch, between_steps=lambda k, e=epoch: hooks.safe_point(
-                "siamese", e, f"step{k}", run))
+            rec = run.epoch(epoch, between_steps=lambda k, e=epoch: _between_steps(
+                hooks, run, e, k))
             hooks.on_epoch_end("siamese", epoch, cfg.epochs, epoch_metrics(rec), run)
             bar.set_postfix(warm=f"{rec.train_loss_warm:.2f}",
                             cold_val=f"{rec.val_loss_cold:.2f}", best=run.best_epoch)
     hooks.stage_done("siamese", "warm" if warm_dir is not None else None)
     return run.result()
+
+
+def _between_steps(hooks, run: SiameseRun, epoch: int, k: int) -> None:
+    """Before step k of an epoch: a safe point, and now and then a progress line."""
+    hooks.safe_point("siamese", epoch, f"step{k}", run)
+    hooks.within(f"siamese epoch {epoch}", k, run.open_steps, "step")
 
 
 def epoch_metrics(rec: EpochRecord) -> dict[str, float]:
@@ -507,6 +513,12 @@ class SiameseRun:
         pairs = (balanced_epoch_pairs(self.labels, self.rng) if cfg.pairs == "balanced"
                  else epoch_pairs(len(self.train), self.rng))
         return _OpenEpoch(epoch, pairs)
+
+    @property
+    def open_steps(self) -> int:
+        """The steps of the epoch under way (0 between epochs)."""
+        p = self._open
+        return 0 if p is None else -(-len(p.pairs) // self.cfg.pairs_per_step)
 
     def epoch(self, epoch: int,
               between_steps: Callable[[int], None] | None = None) -> EpochRecord:
