@@ -858,3 +858,37 @@ def test_a_dataset_without_runs_is_priced_by_its_kin_then_by_the_plan(tmp_path):
                          shape_of=lambda j, p: JobShape("learned", 10, 20, 100, 50,
                                                         dataset="C"))
 
+
+
+def test_a_datasets_first_job_pays_its_preprocessing_at_the_measured_pace():
+    """Dataset B has no run: its first job in plan order prepares its 500 shapes, priced as a
+    cold map (1.0 s) until a run logs ``preprocess_prepared``; then at preprocess_s over it
+    (A's 300 s for 100 shapes: 3 s). A started dataset prepares nothing more."""
+    from gwcnn_repro.report.progress import (
+        Paces,
+        RunState,
+        estimate,
+        measure_paces,
+        preparing_jobs,
+    )
+
+    ja, jb0, jb1 = Job(1, "s", "a", 0), Job(1, "s", "b", 0), Job(1, "s", "b", 1)
+    shapes = {ja: JobShape("fixed", 0, 20, 100, 50, dataset="A", n_shapes=150),
+              jb0: JobShape("fixed", 0, 20, 100, 50, dataset="B", n_shapes=500),
+              jb1: JobShape("fixed", 0, 20, 100, 50, dataset="B", n_shapes=500)}
+    done = RunState("r", "FINISHED", 0, None, None, False,
+                    {"preprocess_s": 300.0, "preprocess_prepared": 100.0})
+    states = {ja: done}
+    assert preparing_jobs([ja, jb0, jb1], shapes, states) == {jb0: 500}
+    assert preparing_jobs([ja, jb0, jb1], shapes, {**states, jb1: done}) == {}
+    assert measure_paces(states, shapes).prepare == pytest.approx(3.0)
+    cached = RunState("r", "FINISHED", 0, None, None, False,
+                      {"preprocess_s": 5.0, "preprocess_prepared": 0.0})
+    assert math.isnan(measure_paces({ja: cached}, shapes).prepare)  # all hits: not a pace
+    unmeasured = Paces(3.0, 1.0, 0.01, 1, 1, 1)
+    base = estimate(jb0, shapes[jb0], None, unmeasured, False, NOW)
+    first = estimate(jb0, shapes[jb0], None, unmeasured, False, NOW, prepare_shapes=500)
+    assert first.remaining_s - base.remaining_s == pytest.approx(500 * 1.0)
+    measured = Paces(3.0, 1.0, 0.01, 1, 1, 1, prepare=3.0, n_prepare=1)
+    first = estimate(jb0, shapes[jb0], None, measured, False, NOW, prepare_shapes=500)
+    assert first.remaining_s - base.remaining_s == pytest.approx(500 * 3.0)

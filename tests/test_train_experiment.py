@@ -101,6 +101,8 @@ def test_fixed_grid_cells_share_the_gamma_cache(cache):
                        trainer__augment_d4=True, trainer__epochs=5))
     assert b.metrics["maps_cached"] == 18
     assert b.metrics["test_accuracy"] >= 0
+    # the first cell prepared the 18 shapes, the second read them all from the shape cache
+    assert a.timings["preprocess_prepared"] == 18 and b.timings["preprocess_prepared"] == 0
 
 
 def test_the_no_map_baseline_cell_classifies_without_any_gw_solve(cache):

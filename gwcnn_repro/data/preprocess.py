@@ -217,7 +217,8 @@ def prepare_lazy_dataset(
             (``ShapeDataset(dense_d=False)``). True: a lean entry is prepared again, in full.
 
     Returns:
-        ``(dataset, skipped)``: the records that succeeded in index order, and the failures.
+        ``(dataset, skipped)``: the records that succeeded in index order, and the failures;
+        ``dataset.n_prepared``: how many entries this call prepared (the rest were hits).
         Factors: ``dataset.with_factors(rank)``.
     """
     import torch
@@ -237,6 +238,7 @@ def prepare_lazy_dataset(
         dtype=torch.float32 if dtype is None else dtype,
         dense_d=dense_d,
     )
+    ds.n_prepared = out.n_prepared  # this call's (not kept by with_normalizer and the like)
     log.info("lazy dataset: %d shapes (%d cache hits, %d prepared here), %d skipped", len(ds),
              out.n_hits, out.n_prepared, len(out.skipped))
     return ds, out.skipped

@@ -9,7 +9,7 @@ running (with its stage and epoch), stopped (KILLED, or RUNNING but dead by
 checkpoint), failed, or not started.
 
 What is left is an **estimate** in wall-clock seconds at the campaign's own pace, from a cost
-model with six units, each priced by what the store's runs of the plan's profile measured:
+model with seven units, each priced by what the store's runs of the plan's profile measured:
 
 - a Siamese shape-epoch (the training pairs' steps, warm): a paper-protocol run's
   ``time/siamese_epoch_s`` over its training shapes (the median of its last ``PACE_WINDOW``
@@ -39,7 +39,11 @@ model with six units, each priced by what the store's runs of the plan's profile
 - a classifier image-epoch: ``classifier_epoch_s`` over the run's training images;
 - a no-map shape (the histogram baselines, which train no CNN): a FINISHED no-map run's
   ``total_s`` over its shapes (train and test); until one is measured, such a job is priced as
-  its classifier epochs.
+  its classifier epochs;
+- a prepared shape (the shape cache's entry: sampling, D, descriptors): a run's
+  ``preprocess_s`` over the shapes it prepared (``preprocess_prepared``, logged since
+  2026-12-25); until one is measured, priced as a cold map (the same order at n = 1000). The
+  first job of a dataset no job has started pays its whole set (:func:`preparing_jobs`).
 
 Each unit is measured twice: over all the plan's runs, and over each dataset's own
 (:func:`dataset_paces`); a job is priced by its dataset's paces, the plan's where its dataset's
@@ -55,8 +59,8 @@ its epoch 1 n_train × the first-epoch shape + n_val × the validation shape-epo
 ``PACE_EPOCHS`` warm epochs, its own median epoch prices its remaining epochs instead. A unit no
 run has measured yet (and with no stand-in above) is priced "unknown" and the job's estimate
 says so. Not counted:
-preprocessing (the shape cache is shared by the whole campaign; a new dataset's first job fills
-it), the initial D0's scoring, and the test maps' share of a learned cell's epochs. The
+what a dataset's first job has left to prepare once it has started (a started dataset counts as
+cached), the initial D0's scoring, and the test maps' share of a learned cell's epochs. The
 campaign's remaining time is the lanes' schedule (:meth:`Progress.finish_times`): the
 ``parallel`` lanes of ``paper_runs.sh`` take the jobs in plan order, each the next one nobody
 runs, so the estimate simulates that queue.
@@ -455,7 +459,8 @@ PACE_NAMES = {("siamese", "n_siamese"): "Siamese shape-epoch",
               ("validation", "n_validation"): "validation shape-epoch",
               ("cold_map", "n_cold"): "cold map",
               ("classifier", "n_classifier"): "classifier image-epoch",
-              ("no_map", "n_no_map"): "no-map shape"}
+              ("no_map", "n_no_map"): "no-map shape",
+              ("prepare", "n_prepare"): "prepared shape"}
 
 
 @dataclass(frozen=True)
@@ -476,6 +481,8 @@ class Paces:
     n_validation: int = 0
     no_map: float = math.nan
     n_no_map: int = 0
+    prepare: float = math.nan
+    n_prepare: int = 0
 
     def overlay(self, base: Paces) -> Paces:
         """These paces where they are measured, ``base``'s (with their run counts) elsewhere:
@@ -490,6 +497,12 @@ class Paces:
     def first_epoch_or_map(self) -> float:
         """The first-epoch shape's price: measured, else a cold map's."""
         return self.cold_map if math.isnan(self.first_epoch) else self.first_epoch
+
+    @property
+    def prepare_or_map(self) -> float:
+        """A prepared shape's price: measured, else a cold map's (the same order at n = 1000:
+        0.93 s against 0.74 s a ModelNet10 shape in ``gwcnn-bench modelnet``)."""
+        return self.cold_map if math.isnan(self.prepare) else self.prepare
 
     @property
     def validation_or_map(self) -> float:
@@ -565,7 +578,7 @@ def _validation(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape], 
 
 def measure_paces(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape]) -> Paces:
     """The plan's paces: medians over its runs (:class:`Paces`)."""
-    siamese, cold, timed, clf, no_map = [], [], [], [], []
+    siamese, cold, timed, clf, no_map, prepare = [], [], [], [], [], []
     cold_protocol = []  # (warm epoch seconds, n_train, n_val) of the cold-protocol runs
     firsts = []  # (epoch-1 seconds, its next epochs' median or NaN, n_train, n_val)
     for job, st in states.items():
@@ -592,6 +605,8 @@ def measure_paces(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape]
                 no_map.append(m["total_s"] / (sh.n_train + sh.n_test))
         if m.get("gw_initial_s", 0.0) > 0:
             timed.append(m["gw_initial_s"])
+        if m.get("preprocess_prepared", 0.0) > 0 and m.get("preprocess_s", 0.0) > 0:
+            prepare.append(m["preprocess_s"] / m["preprocess_prepared"])
     if not cold:  # every map came from the Γ cache: the runs' timed cold solves instead
         cold = timed
     pace = _median(siamese)
@@ -599,7 +614,8 @@ def measure_paces(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape]
     first = _first_epoch(firsts, pace, _median(val))
     return Paces(pace, _median(cold), _median(clf), len(siamese), len(cold), len(clf),
                  first_epoch=_median(first), validation=_median(val), n_first=len(first),
-                 n_validation=len(val), no_map=_median(no_map), n_no_map=len(no_map))
+                 n_validation=len(val), no_map=_median(no_map), n_no_map=len(no_map),
+                 prepare=_median(prepare), n_prepare=len(prepare))
 
 
 @dataclass
@@ -653,10 +669,12 @@ def _end_s(state: RunState, status: str, now: float) -> float:
 
 
 def estimate(job: Job, shape: JobShape, state: RunState | None, paces: Paces,
-             fixed_maps_done: bool, now: float, plot_maps: int = 0) -> JobProgress:
+             fixed_maps_done: bool, now: float, plot_maps: int = 0,
+             prepare_shapes: int = 0) -> JobProgress:
     """One job's progress and its remaining seconds under the cost model (module docstring);
     ``plot_maps``: the cold maps at the initial grid its grid tSNE plot makes (the first
-    learned job of a dataset; later ones read them from the Γ cache)."""
+    learned job of a dataset; later ones read them from the Γ cache); ``prepare_shapes``: the
+    shapes it prepares into the shape cache (the first job of a dataset no job has started)."""
     status = _status(state)
     if state is None:
         elapsed = 0.0
@@ -685,6 +703,8 @@ def estimate(job: Job, shape: JobShape, state: RunState | None, paces: Paces,
         left += (shape.n_train + shape.n_test) * paces.cold_map
     if plot_maps:
         left += plot_maps * paces.cold_map
+    if prepare_shapes:
+        left += prepare_shapes * paces.prepare_or_map
     if shape.maps == "none" and not math.isnan(paces.no_map):
         left += (shape.n_train + shape.n_test) * paces.no_map  # a rerun starts it over
     else:
@@ -782,8 +802,9 @@ def collect_progress(uri: str, plan: Plan, experiment: str = "gwcnn",
     by_dataset = dataset_paces(states, shapes, paces, plan.price_like)
     fixed_done = {j.cell for j, s in states.items() if s.status == "FINISHED"}
     plots = grid_plot_maps(jobs, shapes, states)
+    preps = preparing_jobs(jobs, shapes, states)
     out = [estimate(j, shapes[j], states.get(j), by_dataset.get(shapes[j].dataset, paces),
-                    j.cell in fixed_done, now, plots.get(j, 0))
+                    j.cell in fixed_done, now, plots.get(j, 0), preps.get(j, 0))
            for j in jobs]
     return Progress(plan, out, paces, now, by_dataset)
 
@@ -808,6 +829,23 @@ def dataset_paces(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape]
         kin = own.get(price_like.get(ds, ""))
         under = kin.overlay(paces) if kin is not None else paces
         out[ds] = mine.overlay(under) if mine is not None else under
+    return out
+
+
+def preparing_jobs(jobs: Iterable[Job], shapes: Mapping[Job, JobShape],
+                   states: Mapping[Job, RunState]) -> dict[Job, int]:
+    """The shapes each job prepares into the shared shape cache: a dataset's whole set, by its
+    first job in plan order, when no job of the dataset has a run yet (after one starts, the
+    cache has them or is being filled: as the disk section, a started dataset counts as
+    cached, so a first job stopped while it prepares is not priced for what it has left).
+    Jobs whose shapes have no dataset name (tests' stand-ins) prepare nothing."""
+    started = {shapes[j].dataset for j in states}
+    out = {}
+    for j in jobs:
+        sh = shapes[j]
+        if sh.dataset and sh.dataset not in started and sh.n_shapes:
+            out[j] = sh.n_shapes
+            started.add(sh.dataset)
     return out
 
 
@@ -894,9 +932,10 @@ def render_progress(p: Progress, provenance: str = "", resume: str = "",
         lines.append(f"- resume (skips what is FINISHED, resumes what stopped, on this machine or "
                      f"a new one, from the run archive `reports/{p.plan.profile}_store`): "
                      f"`{resume}`")
-    lines += ["", "The estimate prices six units by what this store's runs measured (the "
-              "module docstring of `gwcnn_repro/report/progress.py` says how); preprocessing "
-              "and the initial D0's scoring are not counted. Wall time so far: the time a job's "
+    lines += ["", "The estimate prices seven units by what this store's runs measured (the "
+              "module docstring of `gwcnn_repro/report/progress.py` says how); a started "
+              "dataset's preprocessing left and the initial D0's scoring are not counted. Wall "
+              "time so far: the time a job's "
               "attempts ran (their `usage.attempt<k>` tags); where an attempt left none (runs "
               "begun before the tags kept it), the run's end − start, which for a resumed run "
               "(marked *) includes the time it lay stopped between sessions.", "", "Paces:",
@@ -911,7 +950,10 @@ def render_progress(p: Progress, provenance: str = "", resume: str = "",
               _pace_line("classifier image-epoch", p.paces.classifier, p.paces.n_classifier,
                          "s"),
               _pace_line("no-map shape (a baseline job)", p.paces.no_map, p.paces.n_no_map, "s",
-                         "its classifier epochs"), *_dataset_pace_lines(p), ""]
+                         "its classifier epochs"),
+              _pace_line("prepared shape (the first job of a dataset fills its shape cache)",
+                         p.paces.prepare, p.paces.n_prepare, "s", "a cold map"),
+              *_dataset_pace_lines(p), ""]
     for g, jobs in p.by_group().items():
         gl = p.remaining_s(jobs)
         done = sum(j.status == "finished" for j in jobs)

@@ -101,6 +101,7 @@ class CellData:
         skipped: (path, reason) of the shapes left out.
         D0_init: (M,M) the initial grid metric (a fixed cell's D0; a learned one's start).
         preprocess_s: wall time of the preprocessing (cache reads when warm).
+        n_prepared: the shapes this job prepared (not read from the shape cache).
     """
 
     data: ChannelSubset
@@ -108,6 +109,7 @@ class CellData:
     skipped: list[tuple[str, str]]
     D0_init: Tensor
     preprocess_s: float
+    n_prepared: int = 0
 
     @property
     def labels(self) -> np.ndarray:
@@ -270,7 +272,8 @@ class CellResult:
 
     @property
     def timings(self) -> dict:
-        t = {"preprocess_s": self.data.preprocess_s}
+        t = {"preprocess_s": self.data.preprocess_s,
+             "preprocess_prepared": float(self.data.n_prepared)}
         if self.baseline_s is not None:
             t["baseline_s"] = self.baseline_s
         if self.d0 is not None and self.d0.learned is not None:
@@ -435,6 +438,7 @@ def prepare_cell_data(cfg: CellConfig) -> CellData:
         cache_dir=cfg.paths.shapes, dense_d=cfg.data.dense_d,
     )
     seconds = time.perf_counter() - t0
+    n_prepared = ds.n_prepared
     names = class_names_of(records)
     _check_splits(ds.records, _used_splits(cfg), "the shapes left after skipping bad meshes",
                   names)
@@ -449,6 +453,7 @@ def prepare_cell_data(cfg: CellConfig) -> CellData:
         data=ChannelSubset(ds, cfg.features.channels), class_names=names,
         skipped=[(s.path, s.reason) for s in skipped],
         D0_init=make_grid_metric(cfg.grid.size, cfg.grid.initial), preprocess_s=seconds,
+        n_prepared=n_prepared,
     )
 
 
