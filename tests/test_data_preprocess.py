@@ -104,6 +104,29 @@ def test_second_pass_hits_the_cache(dataset, tmp_path):
     assert other.n_cache_hits == 0 and other.shapes[0].D.shape == (6, 6)
 
 
+def test_the_lazy_pass_reports_each_shape_a_worker_settles(dataset, tmp_path):
+    """on_prepared (a campaign's progress lines): one call a prepared or failed shape, counting
+    the cache hits read before; a pass that only reads the cache makes none."""
+    from gwcnn_repro.data import prepare_lazy_dataset
+
+    records = index_shrec(dataset)
+    kw = {"n_points": 8, "distance": "euclidean", "features": ("gc",), "n_jobs": 1,
+          "cache_dir": str(tmp_path / "cache"), "progress": False, "prepare_fn": fake_prepare,
+          "cache_code": CODE}
+    part = prepare_lazy_dataset(records[:3], **kw)[0]
+    assert part.n_prepared == 3
+    calls = []
+    ds, skipped = prepare_lazy_dataset(records, on_prepared=lambda k, n: calls.append((k, n)),
+                                       **kw)
+    n = len(records)
+    assert ds.n_prepared == n - 3 and len(skipped) == 2
+    # the 3 hits come first, then one call a settled shape (the two garbage files included)
+    assert calls == [(k, n) for k in range(4, n + 1)]
+    again = []
+    prepare_lazy_dataset(records, on_prepared=lambda k, n: again.append(k), **kw)
+    assert again == []
+
+
 def test_without_cache_nothing_is_written(dataset, tmp_path):
     out = _run(index_shrec(dataset), tmp_path / "cache", use_cache=False)
     assert len(out) == GOOD and not (tmp_path / "cache").exists()

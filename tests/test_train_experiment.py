@@ -105,6 +105,26 @@ def test_fixed_grid_cells_share_the_gamma_cache(cache):
     assert a.timings["preprocess_prepared"] == 18 and b.timings["preprocess_prepared"] == 0
 
 
+def test_a_cells_preprocessing_reports_its_progress_through_the_hooks(cache):
+    """Stage 1 hands each prepared shape to ``hooks.within("preprocess", ...)`` (a cold
+    ModelNet40 cache is hours of it, silent before); a warm cache calls nothing."""
+    from gwcnn_repro.train.experiment import prepare_cell_data
+
+    class Hooks:
+        def __init__(self):
+            self.calls = []
+
+        def within(self, what, done, total, unit):
+            self.calls.append((what, done, total, unit))
+
+    cold, warm = Hooks(), Hooks()
+    data = prepare_cell_data(smoke(cache), hooks=cold)
+    assert data.n_prepared == 18
+    assert [c[1] for c in cold.calls] == list(range(1, 19))
+    assert {(c[0], c[2], c[3]) for c in cold.calls} == {("preprocess", 18, "shape")}
+    assert prepare_cell_data(smoke(cache), hooks=warm).n_prepared == 0 and warm.calls == []
+
+
 def test_the_no_map_baseline_cell_classifies_without_any_gw_solve(cache):
     res = run_cell(smoke(cache, model__kind="histogram", paths__output_dir=str(cache / "out")))
     m = res.metrics

@@ -198,6 +198,7 @@ def prepare_lazy_dataset(
     dtype: torch.dtype | None = None,
     retry_failed: bool = False,
     dense_d: bool = True,
+    on_prepared: Callable[[int, int], None] | None = None,
 ) -> tuple[ShapeDataset, list[SkippedShape]]:
     """Make sure every record is in the cache, and return a lazy dataset over the entries.
 
@@ -215,6 +216,9 @@ def prepare_lazy_dataset(
         dense_d: keep each entry's dense D (``data.dense_d``); False: new entries are lean (D's
             eigenpairs only), any entry serves, and the items' D is rebuilt from the eigenpairs
             (``ShapeDataset(dense_d=False)``). True: a lean entry is prepared again, in full.
+        on_prepared: called as ``on_prepared(done, total)`` after each shape a worker settles
+            (prepared, failed, or found made by another job); ``done`` counts the cache hits
+            read before too. A campaign's progress lines (``CellHooks.within``).
 
     Returns:
         ``(dataset, skipped)``: the records that succeeded in index order, and the failures;
@@ -228,7 +232,7 @@ def prepare_lazy_dataset(
     out = _prepare_all(
         records, n_points, distance, features, seed, n_jobs, cache_dir, True, progress,
         prepare_fn, prepare_kwargs, cache_code, strict, keep_shapes=False,
-        retry_failed=retry_failed, dense_d=dense_d,
+        retry_failed=retry_failed, dense_d=dense_d, on_prepared=on_prepared,
     )
     ds = ShapeDataset(
         [records[i] for i in out.ok],
@@ -269,6 +273,8 @@ class _Pass:
     # hit (found by this process's read), filled (found under the lock: another job made it
     # meanwhile), prepared, failed (prepared and failed), recorded (a recorded failure)
     counts: Counter = field(default_factory=Counter)
+    # called as on_taken(done, n) after each worker's result (done: the records settled so far)
+    on_taken: Callable[[int, int], None] | None = None
 
     def __post_init__(self) -> None:
         self.keys, self.shapes, self.done = [None] * self.n, [None] * self.n, [False] * self.n
@@ -286,6 +292,8 @@ class _Pass:
             else:
                 self.shapes[i], self.done[i] = shape, True
             bar.update()
+            if self.on_taken is not None:
+                self.on_taken(sum(self.counts.values()), self.n)
         return busy
 
 
@@ -306,6 +314,7 @@ def _prepare_all(
     keep_shapes: bool,
     retry_failed: bool = False,
     dense_d: bool = True,
+    on_prepared: Callable[[int, int], None] | None = None,
 ) -> _Outcome:
     started = time.time()  # failures recorded from now on are honoured even by retry_failed
     fn = _resolve(prepare_fn)
@@ -320,7 +329,7 @@ def _prepare_all(
     # Keys are computed even without the cache: they are the shapes' fingerprints.
     keyer = ShapeCache(cache_dir, code=cache_code)
     cache = keyer if use_cache else None
-    st = _Pass(len(records))
+    st = _Pass(len(records), on_taken=on_prepared)
     # strict retries every recorded failure (to raise it); retry_failed those older than the call
     honour_after = None if strict else (started if retry_failed else 0.0)
 

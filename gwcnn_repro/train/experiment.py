@@ -417,10 +417,12 @@ def _used_splits(cfg: CellConfig) -> tuple[str, ...]:
     return ("train", cfg.eval_split) + ((cfg.select_split,) if cfg.select_split else ())
 
 
-def prepare_cell_data(cfg: CellConfig) -> CellData:
+def prepare_cell_data(cfg: CellConfig, hooks=None) -> CellData:
     """Stage 1: index the dataset, prepare every shape once through the shared shape cache
     (every feature of the set, so Table 3's ablation shares one preprocessing), fit the
     normaliser on the training split, take the cell's channels, and the initial D0.
+    ``hooks``: progress lines while shapes are prepared (``CellHooks.within``; a ModelNet40
+    cold cache is hours of it).
 
     Raises:
         SettingError: a bad setting; DatasetError: the dataset is missing or a split is empty.
@@ -432,10 +434,12 @@ def prepare_cell_data(cfg: CellConfig) -> CellData:
     records = index_records(cfg)
     _check_splits(records, _used_splits(cfg), "the index")
     t0 = time.perf_counter()
+    prepared = None if hooks is None else (
+        lambda k, n: hooks.within("preprocess", k, n, "shape"))
     ds, skipped = prepare_lazy_dataset(
         records, n_points=cfg.data.n_points, distance=cfg.distance.kind,
         features=cfg.features.prepare, n_jobs=res.n_jobs, progress=res.progress,
-        cache_dir=cfg.paths.shapes, dense_d=cfg.data.dense_d,
+        cache_dir=cfg.paths.shapes, dense_d=cfg.data.dense_d, on_prepared=prepared,
     )
     seconds = time.perf_counter() - t0
     n_prepared = ds.n_prepared
@@ -688,7 +692,7 @@ def run_cell(cfg: CellConfig, hooks=None) -> CellResult:
     """
     t_start = time.perf_counter()
     out = Path(cfg.paths.output_dir) if cfg.paths.output_dir else None
-    data = prepare_cell_data(cfg)
+    data = prepare_cell_data(cfg, hooks=hooks)
     check_retrieval(data, cfg.eval_split)
     if cfg.model.kind == "histogram":
         ev, seconds = classify_histogram(data, cfg)
