@@ -52,14 +52,14 @@ def _job(work: Path, cache: Path, attempt: int = 0, kill: str | None = None,
 
 def _result(uri: str, run) -> dict:
     """The run's result figures (no wall times, no cache counters, no resource usage: cpu_s,
-    peak_rss_mb and MLflow's system/* metrics measure the attempt, not the result) and its
-    curves."""
+    peak_rss_mb and MLflow's system/* metrics measure the attempt, not the result; nor the
+    shapes it prepared, which a resume reads from the cache) and its curves."""
     from mlflow import MlflowClient
 
     client = MlflowClient(uri)
     final = {k: v for k, v in run.data.metrics.items()
              if not (k.endswith("_s") or k.split("/")[0] in ("time", "checkpoint", "system")
-                     or k in ("maps_cached", "peak_rss_mb"))}
+                     or k in ("maps_cached", "peak_rss_mb", "preprocess_prepared"))}
     curves = {k: [(m.step, m.value) for m in sorted(client.get_metric_history(
         run.info.run_id, k), key=lambda m: m.step)] for k in CURVES}
     return {"final": final, "curves": curves}

@@ -87,11 +87,13 @@ class FigureData(CellData):
     """Stage 1's :class:`~gwcnn_repro.train.experiment.CellData` of a cell, with its config.
 
     Attributes (besides the stage's ``data``, ``class_names``, ``skipped``, ``D0_init``,
-    ``preprocess_s``):
+    ``preprocess_s``, ``n_prepared``):
         cfg: the cell's settings: the solver and Γ cache of every map, the classifier of Fig. 9.
     """
 
-    cfg: CellConfig
+    # keyword-only: CellData's last fields have defaults (n_prepared), so a positional field
+    # after them is a TypeError when the module is imported
+    cfg: CellConfig = dataclasses.field(kw_only=True)
 
     @classmethod
     def of(cls, data: CellData, cfg: CellConfig) -> FigureData:
