@@ -133,7 +133,8 @@ def test_errors_name_the_root_and_the_class(tree, tmp_path):
 
 def test_a_folder_cell_skips_and_records_a_corrupt_mesh(tmp_path, monkeypatch):
     """run_cell on a user folder (OBJ, OFF and PLY in nested folders): the corrupt file is
-    skipped and recorded, the rest trains and is evaluated."""
+    skipped and recorded, a mesh with a degenerate face is repaired and recorded, the rest
+    trains and is evaluated."""
     import trimesh
 
     from gwcnn_repro.data.synthetic import make_synthetic_shape, write_obj, write_off
@@ -155,6 +156,9 @@ def test_a_folder_cell_skips_and_records_a_corrupt_mesh(tmp_path, monkeypatch):
                 trimesh.Trimesh(m.vertices, m.faces, process=False).export(p.with_suffix(".ply"))
     bad = root / "snake" / "train" / "s1.off"
     bad.write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n")  # truncated: the face line is missing
+    fixed = root / "star" / "train" / "s0.obj"
+    with fixed.open("a") as fh:
+        fh.write("f 1 1 2\n")  # a face with a repeated vertex: dropped on loading, recorded
     cfg = tc.CellConfig(
         data=tc.DataConfig(name="mine", dataset="folder", root=str(root), train_fraction=0.6,
                            n_points=50),
@@ -170,6 +174,9 @@ def test_a_folder_cell_skips_and_records_a_corrupt_mesh(tmp_path, monkeypatch):
     assert res.class_names == ["biped", "snake", "star"]
     assert res.metrics["n_skipped"] == 1
     assert res.skipped[0][0] == str(bad) and "truncated" in res.skipped[0][1]
+    assert res.metrics["n_repaired"] == 1 and res.metrics["n_repairs_unrecorded"] == 0
+    assert res.data.repaired[0][0] == str(fixed)
+    assert res.data.repaired[0][1][0].startswith("dropped 1 degenerate faces")
     n = {"train": 9, "test": 6}
     n[bad_split] -= 1
     assert (res.metrics["n_train"], res.metrics["n_test"]) == (n["train"], n["test"])

@@ -215,3 +215,61 @@ def test_real_geometry_skips_garbage_meshes(tmp_path):
     reasons = {Path(s.path).stem: s.reason for s in out.skipped}
     assert set(reasons) == {"T900", "T901", "T902"}
     assert all(reason.startswith(str(ds)) for reason in reasons.values())  # MeshError: names file
+
+
+
+def _sphere_obj(path: Path, defects: bool) -> Path:
+    """An icosphere's OBJ; with ``defects``, vertex 0 written twice (a face uses the copy) and
+    one face with a repeated vertex: validate merges 1 duplicate vertex, drops 1 degenerate
+    face."""
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=2)
+    v, f = m.vertices, m.faces
+    if defects:
+        v = np.vstack([v, v[:1]])
+        f = np.vstack([f[1:], [[len(v) - 1, *f[0][1:]]], [[1, 1, 2]]])
+    path.write_text("".join(f"v {a:.9f} {b:.9f} {c:.9f}\n" for a, b, c in v)
+                    + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in f))
+    return path
+
+
+def _loading_prepare(path, **kw):
+    """fake_prepare after the real mesh loader (geometry.load_mesh), whose repairs warn."""
+    from gwcnn_repro.geometry import load_mesh
+
+    load_mesh(path)
+    return fake_prepare(path, **kw)
+
+
+def test_a_meshs_repairs_are_kept_in_its_entry_and_reported_from_the_cache(tmp_path):
+    """The repairs geometry.validate warns of go into the entry's meta (in worker processes
+    too), so a later run that only reads the cache reports them; a clean mesh records none,
+    and an entry made before repairs were kept counts as unrecorded, not as clean."""
+    import dataclasses
+
+    from gwcnn_repro.data import prepare_lazy_dataset, shape_repairs
+
+    bad = _sphere_obj(tmp_path / "bad.obj", defects=True)
+    good = _sphere_obj(tmp_path / "good.obj", defects=False)
+    records = [ShapeRecord(path=str(p), label=0, class_name="a", split="train", shape_id=p.stem)
+               for p in (bad, good)]
+    kw = {"n_points": 8, "features": ("gc",), "n_jobs": 2, "cache_dir": str(tmp_path / "c"),
+          "progress": False, "cache_code": CODE, "prepare_fn": _loading_prepare}
+    ds, skipped = prepare_lazy_dataset(records, **kw)
+    assert not skipped and ds.n_prepared == 2
+    repaired, unrecorded = shape_repairs(ds)
+    assert unrecorded == 0 and [p for p, _ in repaired] == [str(bad)]
+    msgs = repaired[0][1]
+    assert len(msgs) == 2 and msgs[0].startswith("merged 1 duplicate vertices")
+    assert msgs[1].startswith("dropped 1 degenerate faces") and str(bad) not in msgs[1]
+    # a run that only reads the cache reports the same
+    again, _ = prepare_lazy_dataset(records, **kw)
+    assert again.n_prepared == 0 and shape_repairs(again) == (repaired, 0)
+    # an entry written before repairs were recorded: unknown, not "none"
+    key = again.keys[1]
+    shape = again.cache.get(key)
+    again.cache.entry_path(key).unlink()
+    again.cache.put(key, dataclasses.replace(
+        shape, meta={k: v for k, v in shape.meta.items() if k != "repairs"}))
+    assert shape_repairs(again) == (repaired, 1)

@@ -24,6 +24,7 @@ from gwcnn_repro.data.preprocess import (
     SkippedShape,
     prepare_lazy_dataset,
     preprocess_dataset,
+    shape_repairs,
 )
 from gwcnn_repro.data.records import ShapeRecord, class_index, class_names_of, select
 from gwcnn_repro.data.shrec import SHREC11_CLASS_ALIASES, ClaFile, index_shrec, read_cla
@@ -57,6 +58,7 @@ __all__ = [
     "make_synthetic_dataset",
     "make_synthetic_shape",
     "prepare_lazy_dataset",
+    "shape_repairs",
     "preprocess_dataset",
     "read_members",
     "read_cla",

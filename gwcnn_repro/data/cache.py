@@ -189,6 +189,19 @@ class ShapeCache:
         corrupt one is deleted), without building the shape (nor a lean entry's D)."""
         return self._read(key, dense_d, build=False) is not None
 
+    def read_meta(self, key: str) -> dict | None:
+        """The entry's json meta alone (its zip member checked by CRC-32), or None when the
+        entry is missing or unreadable (left for :meth:`get` to judge and replace)."""
+        p = self.entry_path(key)
+        try:
+            with open(p, "rb") as f:
+                infos = {i.filename.removesuffix(".npy"): i
+                         for i in zipfile.ZipFile(f).infolist()}
+                return json.loads(str(_read_member(f, infos["meta"], None)))
+        except (FileNotFoundError, CorruptEntryError, OSError, KeyError, ValueError,
+                zipfile.BadZipFile):
+            return None
+
     def _read(self, key: str, dense_d: bool, build: bool) -> PreparedShape | bool | None:
         p = self.entry_path(key)
         try:

@@ -519,8 +519,9 @@ def _prepare_one(
         sys.modules["torch"].set_num_threads(1)
     cache = ShapeCache(cache_dir, code=cache_code) if cache_dir is not None and key else None
     try:
-        with threadpool_limits(limits=1):
+        with threadpool_limits(limits=1), _RepairLog() as repairs:
             shape = with_eigen_factors(fn(path, **settings))
+        shape = _with_meta(shape, {**shape.meta, "repairs": repairs.messages(path)})
         if cache is not None:
             cache.put(key, shape, dense_d)  # type: ignore[arg-type]
         if not return_shape:
@@ -536,6 +537,60 @@ def _prepare_one(
         if strict:
             raise
         return i, None, reason
+
+
+#: The logger whose warnings are a mesh's repairs (``geometry.validate``: duplicate vertices
+#: merged, degenerate faces or unreferenced vertices dropped).
+REPAIR_LOGGER = "gwcnn_repro.geometry"
+
+
+class _RepairLog(logging.Handler):
+    """The warnings of :data:`REPAIR_LOGGER` while one shape is prepared: its repairs, kept in
+    the entry's meta (``meta["repairs"]``) so that a run reading the cache reports them too.
+    The warnings still reach the log as before."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.records: list[str] = []
+        self._logger = logging.getLogger(REPAIR_LOGGER)
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.records.append(record.getMessage())
+
+    def messages(self, path: str) -> list[str]:
+        """The repairs, without the leading "<path>: " the warnings name the file with."""
+        head = f"{path}: "
+        return [m.removeprefix(head) for m in self.records]
+
+    def __enter__(self) -> _RepairLog:
+        self._level = self._logger.level
+        if not self._logger.isEnabledFor(logging.WARNING):  # e.g. a quiet worker's logging
+            self._logger.setLevel(logging.WARNING)
+        self._logger.addHandler(self)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._logger.removeHandler(self)
+        self._logger.setLevel(self._level)
+
+
+def shape_repairs(ds: ShapeDataset) -> tuple[list[tuple[str, list[str]]], int]:
+    """The repairs of a lazy dataset's meshes, read from their cache entries' meta.
+
+    Returns:
+        ``(repaired, n_unrecorded)``: (path, repairs) of each shape with at least one repair,
+        in the dataset's order, and how many entries do not record repairs (prepared before
+        they were kept: such a shape may have been repaired or not).
+    """
+    repaired, unrecorded = [], 0
+    for r, key in zip(ds.records, ds.keys, strict=True):
+        meta = ds.cache.read_meta(key)
+        got = None if meta is None else meta.get("repairs")
+        if got is None:
+            unrecorded += 1
+        elif got:
+            repaired.append((r.path, [str(m) for m in got]))
+    return repaired, unrecorded
 
 
 def _resolve(prepare_fn: PrepareFn | str | None) -> PrepareFn:

@@ -37,6 +37,7 @@ from gwcnn_repro.data import (
     index_shrec,
     make_synthetic_dataset,
     prepare_lazy_dataset,
+    shape_repairs,
 )
 from gwcnn_repro.data.dataset import ShapeDataset, ShapeItem
 from gwcnn_repro.data.modelnet import mark_fold
@@ -102,6 +103,9 @@ class CellData:
         D0_init: (M,M) the initial grid metric (a fixed cell's D0; a learned one's start).
         preprocess_s: wall time of the preprocessing (cache reads when warm).
         n_prepared: the shapes this job prepared (not read from the shape cache).
+        repaired: (path, repairs) of the meshes repaired on loading (duplicate vertices merged,
+            degenerate faces dropped: ``geometry.validate``), from their cache entries.
+        n_repairs_unrecorded: shapes whose entry predates the repair record (unknown).
     """
 
     data: ChannelSubset
@@ -110,6 +114,8 @@ class CellData:
     D0_init: Tensor
     preprocess_s: float
     n_prepared: int = 0
+    repaired: list[tuple[str, list[str]]] = field(default_factory=list)
+    n_repairs_unrecorded: int = 0
 
     @property
     def labels(self) -> np.ndarray:
@@ -249,7 +255,9 @@ class CellResult:
     def metrics(self) -> dict:
         ev = self.evaluation
         m = {"test_accuracy": ev.test_accuracy, "test_map": ev.test_map, "n_train": ev.n_train,
-             "n_test": ev.n_test, "n_skipped": len(self.data.skipped), **ev.extra}
+             "n_test": ev.n_test, "n_skipped": len(self.data.skipped),
+             "n_repaired": len(self.data.repaired),
+             "n_repairs_unrecorded": self.data.n_repairs_unrecorded, **ev.extra}
         if ev.train_accuracy is not None:
             m["train_accuracy"] = ev.train_accuracy
         if self.d0 is not None and self.d0.learned is not None:
@@ -443,6 +451,10 @@ def prepare_cell_data(cfg: CellConfig, hooks=None) -> CellData:
     )
     seconds = time.perf_counter() - t0
     n_prepared = ds.n_prepared
+    repaired, unrecorded = shape_repairs(ds)
+    if repaired:
+        log.info("%d of %d meshes were repaired on loading (metrics.json: repaired)",
+                 len(repaired), len(ds))
     names = class_names_of(records)
     _check_splits(ds.records, _used_splits(cfg), "the shapes left after skipping bad meshes",
                   names)
@@ -457,7 +469,7 @@ def prepare_cell_data(cfg: CellConfig, hooks=None) -> CellData:
         data=ChannelSubset(ds, cfg.features.channels), class_names=names,
         skipped=[(s.path, s.reason) for s in skipped],
         D0_init=make_grid_metric(cfg.grid.size, cfg.grid.initial), preprocess_s=seconds,
-        n_prepared=n_prepared,
+        n_prepared=n_prepared, repaired=repaired, n_repairs_unrecorded=unrecorded,
     )
 
 
@@ -717,7 +729,8 @@ def run_cell(cfg: CellConfig, hooks=None) -> CellResult:
 
 
 def write_metrics(out: Path, res: CellResult) -> None:
-    """``metrics.json``: the cell's metrics, timings and skipped shapes."""
+    """``metrics.json``: the cell's metrics, timings, skipped shapes and repaired meshes."""
     (out / "metrics.json").write_text(json.dumps(
-        {"metrics": res.metrics, "timings": res.timings, "skipped": res.skipped}, indent=2))
+        {"metrics": res.metrics, "timings": res.timings, "skipped": res.skipped,
+         "repaired": res.data.repaired}, indent=2))
     res.artifacts["metrics"] = str(out / "metrics.json")
