@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import subprocess
@@ -892,3 +893,57 @@ def test_a_datasets_first_job_pays_its_preprocessing_at_the_measured_pace():
     measured = Paces(3.0, 1.0, 0.01, 1, 1, 1, prepare=3.0, n_prepare=1)
     first = estimate(jb0, shapes[jb0], None, measured, False, NOW, prepare_shapes=500)
     assert first.remaining_s - base.remaining_s == pytest.approx(500 * 3.0)
+
+
+def test_the_shapes_missing_from_this_machines_cache_are_paid_by_their_sets_first_open_job():
+    """With the cache's counts (``to_prepare``, by ``prepare_set``): a set's first job in plan
+    order that has not FINISHED pays what is missing, started or not (a new machine's resume,
+    a Euclidean cell's own entries); a set all in the cache costs nothing; a job whose set is
+    not counted keeps the started-dataset rule."""
+    from gwcnn_repro.report.progress import RunState, preparing_jobs
+
+    j0, j1, j2, je, jx = (Job(1, "s", c, 0) for c in ("a0", "a1", "a2", "eu", "x"))
+    geo = '{"dataset": "A", "distance": "geodesic"}'
+    eu = '{"dataset": "A", "distance": "euclidean"}'
+    shapes = {j0: JobShape("fixed", 0, 20, 100, 50, dataset="A", n_shapes=150,
+                           prepare_set=geo),
+              j1: JobShape("fixed", 0, 20, 100, 50, dataset="A", n_shapes=150,
+                           prepare_set=geo),
+              j2: JobShape("fixed", 0, 20, 100, 50, dataset="A", n_shapes=150,
+                           prepare_set=geo),
+              je: JobShape("fixed", 0, 20, 100, 50, dataset="A", n_shapes=150,
+                           prepare_set=eu),
+              jx: JobShape("fixed", 0, 20, 100, 50, dataset="X", n_shapes=70)}
+    done = RunState("r", "FINISHED", 0, None, None, False, {})
+    running = RunState("r", "RUNNING", 0, None, None, False, {})
+    jobs = [j0, j1, j2, je, jx]
+    # a new machine: j0 finished elsewhere, j1 (running) pays the whole geodesic set
+    assert preparing_jobs(jobs, shapes, {j0: done, j1: running}, {geo: 150, eu: 150}) == {
+        j1: 150, je: 150, jx: 70}
+    # the set partly in the cache: the rest only
+    assert preparing_jobs(jobs, shapes, {j0: done}, {geo: 40, eu: 0}) == {j1: 40, jx: 70}
+    # all its jobs finished: nobody pays
+    assert preparing_jobs(jobs, shapes, dict.fromkeys([j0, j1, j2], done),
+                          {geo: 150, eu: 0}) == {jx: 70}
+
+
+def test_shapes_to_prepare_counts_the_entries_a_pass_would_make(tmp_path):
+    """shapes_to_prepare hashes the files for the pass's own keys: every shape on an empty
+    cache, none after the pass (a recorded failure counts as done), and a setting the keys
+    cover (n_points) starts a new set; a missing file is nothing to prepare."""
+    from gwcnn_repro.data import make_synthetic_dataset, prepare_lazy_dataset, shapes_to_prepare
+
+    recs = make_synthetic_dataset(tmp_path / "syn", n_classes=2, n_per_class=2, n_train=1,
+                                  n_vertices=200)
+    bad = tmp_path / "bad.obj"
+    bad.write_text("v 1 2 banana\n")
+    missing = tmp_path / "gone.obj"
+    recs = [*recs, dataclasses.replace(recs[0], path=str(bad), shape_id="bad"),
+            dataclasses.replace(recs[0], path=str(missing), shape_id="gone")]
+    kw = {"n_points": 30, "distance": "geodesic", "features": ("gc",),
+          "cache_dir": str(tmp_path / "cache")}
+    assert shapes_to_prepare(recs, **kw) == len(recs) - 1  # gone.obj cannot be read
+    _, skipped = prepare_lazy_dataset(recs, n_jobs=1, progress=False, **kw)
+    assert len(skipped) == 2
+    assert shapes_to_prepare(recs, **kw) == 0
+    assert shapes_to_prepare(recs, **{**kw, "n_points": 31}) == len(recs) - 1

@@ -117,9 +117,16 @@ def test_a_cells_preprocessing_reports_its_progress_through_the_hooks(cache):
         def within(self, what, done, total, unit):
             self.calls.append((what, done, total, unit))
 
+    from gwcnn_repro.data import shapes_to_prepare
+    from gwcnn_repro.train.experiment import index_records, shape_settings
+
     cold, warm = Hooks(), Hooks()
-    data = prepare_cell_data(smoke(cache), hooks=cold)
-    assert data.n_prepared == 18
+    cfg = smoke(cache)
+    # what the progress page counts is what the cell prepares (the same keys)
+    left = lambda: shapes_to_prepare(index_records(cfg), **shape_settings(cfg))  # noqa: E731
+    assert left() == 18
+    data = prepare_cell_data(cfg, hooks=cold)
+    assert data.n_prepared == 18 and left() == 0
     assert [c[1] for c in cold.calls] == list(range(1, 19))
     assert {(c[0], c[2], c[3]) for c in cold.calls} == {("preprocess", 18, "shape")}
     assert prepare_cell_data(smoke(cache), hooks=warm).n_prepared == 0 and warm.calls == []

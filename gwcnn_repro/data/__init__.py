@@ -25,6 +25,7 @@ from gwcnn_repro.data.preprocess import (
     prepare_lazy_dataset,
     preprocess_dataset,
     shape_repairs,
+    shapes_to_prepare,
 )
 from gwcnn_repro.data.records import ShapeRecord, class_index, class_names_of, select
 from gwcnn_repro.data.shrec import SHREC11_CLASS_ALIASES, ClaFile, index_shrec, read_cla
@@ -59,6 +60,7 @@ __all__ = [
     "make_synthetic_shape",
     "prepare_lazy_dataset",
     "shape_repairs",
+    "shapes_to_prepare",
     "preprocess_dataset",
     "read_members",
     "read_cla",

@@ -318,14 +318,7 @@ def _prepare_all(
 ) -> _Outcome:
     started = time.time()  # failures recorded from now on are honoured even by retry_failed
     fn = _resolve(prepare_fn)
-    settings = {
-        "n_points": int(n_points),
-        "distance": str(distance),
-        "features": list(features),
-        "seed": int(seed),
-        **dict(prepare_kwargs or {}),
-    }
-    key_settings = {**settings, "prepare_fn": f"{fn.__module__}.{fn.__qualname__}"}
+    settings, key_settings = _settings(n_points, distance, features, seed, fn, prepare_kwargs)
     # Keys are computed even without the cache: they are the shapes' fingerprints.
     keyer = ShapeCache(cache_dir, code=cache_code)
     cache = keyer if use_cache else None
@@ -371,6 +364,51 @@ def _prepare_all(
         cache_root=None if cache is None else str(cache.root),
         n_prepared=c["prepared"] + c["failed"],
     )
+
+
+def _settings(n_points: int, distance: str, features: Sequence[str], seed: int, fn: PrepareFn,
+              prepare_kwargs: Mapping[str, object] | None) -> tuple[dict, dict]:
+    """``prepare_fn``'s keyword arguments, and the settings a cache key covers (the same and
+    the function's dotted name)."""
+    settings = {
+        "n_points": int(n_points),
+        "distance": str(distance),
+        "features": list(features),
+        "seed": int(seed),
+        **dict(prepare_kwargs or {}),
+    }
+    return settings, {**settings, "prepare_fn": f"{fn.__module__}.{fn.__qualname__}"}
+
+
+def shapes_to_prepare(
+    records: Sequence[ShapeRecord],
+    n_points: int = 1000,
+    distance: str = "geodesic",
+    features: Sequence[str] = ("gc", "cf", "wks"),
+    seed: int = 0,
+    cache_dir: str | Path | None = None,
+    prepare_fn: PrepareFn | str | None = None,
+    prepare_kwargs: Mapping[str, object] | None = None,
+    cache_code: str | None = None,
+) -> int:
+    """How many of ``records`` a pass with these settings would prepare into the shape cache:
+    those with neither an entry nor a recorded failure there (each file is hashed for its key,
+    as the pass does; nothing is read from the cache but the names). An entry is not checked,
+    so a corrupt one, or a lean one where the pass wants the dense D, counts as present; an
+    unreadable file counts as nothing to prepare (the pass skips it). On a new machine (no
+    cache) it is every record: a campaign's progress page prices that preprocessing.
+    """
+    _, key_settings = _settings(n_points, distance, features, seed, _resolve(prepare_fn),
+                                prepare_kwargs)
+    cache = ShapeCache(cache_dir, code=cache_code)
+    n = 0
+    for r in records:
+        try:
+            key = cache.key(r.path, key_settings)
+        except OSError:
+            continue
+        n += not (cache.entry_path(key).exists() or cache.failure_path(key).exists())
+    return n
 
 
 def _compute_keys(

@@ -43,7 +43,8 @@ model with seven units, each priced by what the store's runs of the plan's profi
 - a prepared shape (the shape cache's entry: sampling, D, descriptors): a run's
   ``preprocess_s`` over the shapes it prepared (``preprocess_prepared``, logged since
   2026-12-25); until one is measured, priced as a cold map (the same order at n = 1000). The
-  first job of a dataset no job has started pays its whole set (:func:`preparing_jobs`).
+  shapes missing from this machine's shape cache (every one on a new machine) are paid by the
+  first unfinished job that reads them (:func:`preparing_jobs`).
 
 Each unit is measured twice: over all the plan's runs, and over each dataset's own
 (:func:`dataset_paces`); a job is priced by its dataset's paces, the plan's where its dataset's
@@ -59,8 +60,8 @@ its epoch 1 n_train × the first-epoch shape + n_val × the validation shape-epo
 ``PACE_EPOCHS`` warm epochs, its own median epoch prices its remaining epochs instead. A unit no
 run has measured yet (and with no stand-in above) is priced "unknown" and the job's estimate
 says so. Not counted:
-what a dataset's first job has left to prepare once it has started (a started dataset counts as
-cached), the initial D0's scoring, and the test maps' share of a learned cell's epochs. The
+the initial D0's scoring, the test maps' share of a learned cell's epochs, and, on a new
+machine, the Γ cache's maps the finished runs had made (fixed grids, the grid tSNE plot). The
 campaign's remaining time is the lanes' schedule (:meth:`Progress.finish_times`): the
 ``parallel`` lanes of ``paper_runs.sh`` take the jobs in plan order, each the next one nobody
 runs, so the estimate simulates that queue.
@@ -69,6 +70,7 @@ runs, so the estimate simulates that queue.
 from __future__ import annotations
 
 import itertools
+import json
 import math
 import os
 import statistics
@@ -428,6 +430,9 @@ class JobShape:
     #: shapes of the cold validation pairs each Siamese epoch maps (protocol cold; at most
     #: 2 × metric_learning.val_pairs, fewer where pairs share a shape); 0 under "paper"
     n_val: int = 0
+    #: the shape-cache entries it reads: jobs with the same set share their preparation
+    #: ("" for tests' stand-ins: the started-dataset rule of :func:`preparing_jobs`)
+    prepare_set: str = ""
 
 
 def job_shape(job: Job, profile: str) -> JobShape:
@@ -447,10 +452,27 @@ def job_shape(job: Job, profile: str) -> JobShape:
     ml = cfg.metric_learning
     n_val = (min(n_train, 2 * ml.val_pairs)
              if maps == "learned" and ml.protocol == "cold" else 0)
+    settings = experiment.shape_settings(cfg)
+    prepare_set = json.dumps({"dataset": cfg.data.name, **settings,
+                              "features": list(settings["features"])}, sort_keys=True,
+                             default=str)
     return JobShape(maps, ml.epochs if maps == "learned" else 0,
                     cfg.trainer.epochs, n_train, n_test, dataset=cfg.data.name,
                     n_shapes=len(records), n_points=cfg.data.n_points,
-                    n_cells=cfg.grid.size ** 2, dense_d=cfg.data.dense_d, n_val=n_val)
+                    n_cells=cfg.grid.size ** 2, dense_d=cfg.data.dense_d, n_val=n_val,
+                    prepare_set=prepare_set)
+
+
+def job_to_prepare(job: Job, profile: str) -> int:
+    """The shapes the job's preprocessing would prepare into this machine's shape cache now
+    (:func:`~gwcnn_repro.data.shapes_to_prepare`: its whole set on a new machine, none once a
+    job has filled it)."""
+    from gwcnn_repro.cli.prepare import cell_config
+    from gwcnn_repro.data import shapes_to_prepare
+    from gwcnn_repro.train import experiment
+
+    _, cfg = cell_config(job.overrides(profile), jobs=1, threads=1, progress=False)
+    return shapes_to_prepare(experiment.index_records(cfg), **experiment.shape_settings(cfg))
 
 
 #: The paces' names on the page, by field (value, run count).
@@ -725,6 +747,10 @@ class Progress:
     now: float
     #: each dataset's paces (:func:`dataset_paces`), which price its jobs
     dataset_paces: dict[str, Paces] = field(default_factory=dict)
+    #: shapes missing from this machine's shape cache, by ``JobShape.prepare_set``
+    to_prepare: dict[str, int] = field(default_factory=dict)
+    #: the jobs that pay them (:func:`preparing_jobs`)
+    preparing: dict[Job, int] = field(default_factory=dict)
 
     def remaining_s(self, jobs: Iterable[JobProgress] | None = None) -> float:
         return sum(j.remaining_s for j in (self.jobs if jobs is None else jobs))
@@ -779,9 +805,12 @@ def _known(seconds: float) -> float:
 
 def collect_progress(uri: str, plan: Plan, experiment: str = "gwcnn",
                      shape_of: Callable[[Job, str], JobShape] = job_shape,
-                     now: float | None = None) -> Progress:
+                     now: float | None = None,
+                     to_prepare_of: Callable[[Job, str], int] = job_to_prepare) -> Progress:
     """Every planned job's progress from the store at ``uri`` (``shape_of``: how a job's work
-    is counted, by default from its composed config; ``now``: the clock, for tests)."""
+    is counted, by default from its composed config; ``to_prepare_of``: the shapes it has to
+    prepare on this machine, asked once per ``JobShape.prepare_set``; ``now``: the clock, for
+    tests)."""
     now = time.time() if now is None else now
     jobs = plan.jobs()
     shapes: dict[Job, JobShape] = {}
@@ -802,11 +831,16 @@ def collect_progress(uri: str, plan: Plan, experiment: str = "gwcnn",
     by_dataset = dataset_paces(states, shapes, paces, plan.price_like)
     fixed_done = {j.cell for j, s in states.items() if s.status == "FINISHED"}
     plots = grid_plot_maps(jobs, shapes, states)
-    preps = preparing_jobs(jobs, shapes, states)
+    to_prepare: dict[str, int] = {}
+    for j in jobs:
+        ps = shapes[j].prepare_set
+        if ps and ps not in to_prepare:
+            to_prepare[ps] = to_prepare_of(j, plan.profile)
+    preps = preparing_jobs(jobs, shapes, states, to_prepare)
     out = [estimate(j, shapes[j], states.get(j), by_dataset.get(shapes[j].dataset, paces),
                     j.cell in fixed_done, now, plots.get(j, 0), preps.get(j, 0))
            for j in jobs]
-    return Progress(plan, out, paces, now, by_dataset)
+    return Progress(plan, out, paces, now, by_dataset, to_prepare, preps)
 
 
 def dataset_paces(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape],
@@ -833,17 +867,31 @@ def dataset_paces(states: Mapping[Job, RunState], shapes: Mapping[Job, JobShape]
 
 
 def preparing_jobs(jobs: Iterable[Job], shapes: Mapping[Job, JobShape],
-                   states: Mapping[Job, RunState]) -> dict[Job, int]:
-    """The shapes each job prepares into the shared shape cache: a dataset's whole set, by its
-    first job in plan order, when no job of the dataset has a run yet (after one starts, the
-    cache has them or is being filled: as the disk section, a started dataset counts as
-    cached, so a first job stopped while it prepares is not priced for what it has left).
-    Jobs whose shapes have no dataset name (tests' stand-ins) prepare nothing."""
+                   states: Mapping[Job, RunState],
+                   to_prepare: Mapping[str, int] | None = None) -> dict[Job, int]:
+    """The shapes each job prepares into the shared shape cache.
+
+    Where ``to_prepare`` counts a job's ``prepare_set`` (the entries missing from this
+    machine's cache, :func:`job_to_prepare`), the first job of the set in plan order that has
+    not FINISHED prepares them all (the lanes share the work; the first to start pays it in
+    the schedule): a new machine's resume, a stopped first job's remainder and a Euclidean
+    cell's own entries are priced. Otherwise (tests' stand-ins), a dataset's whole set, by
+    its first job in plan order, when no job of the dataset has a run yet (a started dataset
+    counts as cached). Jobs whose shapes have no dataset name prepare nothing."""
+    to_prepare = to_prepare or {}
     started = {shapes[j].dataset for j in states}
+    seen: set[str] = set()
     out = {}
     for j in jobs:
         sh = shapes[j]
-        if sh.dataset and sh.dataset not in started and sh.n_shapes:
+        if sh.prepare_set in to_prepare:
+            st = states.get(j)
+            if sh.prepare_set in seen or (st is not None and st.status == "FINISHED"):
+                continue
+            seen.add(sh.prepare_set)
+            if to_prepare[sh.prepare_set]:
+                out[j] = to_prepare[sh.prepare_set]
+        elif sh.dataset and sh.dataset not in started and sh.n_shapes:
             out[j] = sh.n_shapes
             started.add(sh.dataset)
     return out
@@ -868,6 +916,27 @@ def grid_plot_maps(jobs: Iterable[Job], shapes: Mapping[Job, JobShape],
 
 
 # --- the report ---------------------------------------------------------------------------------
+
+def _to_prepare_lines(p: Progress) -> list[str]:
+    """Each shape set's entries missing from this machine's shape cache, by the job that pays
+    them (:func:`preparing_jobs`)."""
+    if not p.to_prepare:
+        return []
+    lines = ["", "Shape cache of this machine (its sets of entries, each shared by the jobs "
+             "that read it):", ""]
+    for ps, n in p.to_prepare.items():
+        d = json.loads(ps)
+        what = (f"`{d['dataset']}` ({d['distance']}, n = {d['n_points']}, "
+                f"{'+'.join(d['features'])})")
+        payer = next((j.job.label for j in p.jobs
+                      if j.job in p.preparing and j.shape.prepare_set == ps), None)
+        if n:
+            lines.append(f"- {what}: {n} shapes to prepare"
+                         + (f", priced in `{payer}`" if payer else " (its jobs are finished)"))
+        else:
+            lines.append(f"- {what}: all in the cache")
+    return lines
+
 
 def _hours(s: float) -> str:
     if math.isnan(s) or math.isinf(s):
@@ -933,9 +1002,8 @@ def render_progress(p: Progress, provenance: str = "", resume: str = "",
                      f"a new one, from the run archive `reports/{p.plan.profile}_store`): "
                      f"`{resume}`")
     lines += ["", "The estimate prices seven units by what this store's runs measured (the "
-              "module docstring of `gwcnn_repro/report/progress.py` says how); a started "
-              "dataset's preprocessing left and the initial D0's scoring are not counted. Wall "
-              "time so far: the time a job's "
+              "module docstring of `gwcnn_repro/report/progress.py` says how); the initial "
+              "D0's scoring is not counted. Wall time so far: the time a job's "
               "attempts ran (their `usage.attempt<k>` tags); where an attempt left none (runs "
               "begun before the tags kept it), the run's end − start, which for a resumed run "
               "(marked *) includes the time it lay stopped between sessions.", "", "Paces:",
@@ -951,9 +1019,9 @@ def render_progress(p: Progress, provenance: str = "", resume: str = "",
                          "s"),
               _pace_line("no-map shape (a baseline job)", p.paces.no_map, p.paces.n_no_map, "s",
                          "its classifier epochs"),
-              _pace_line("prepared shape (the first job of a dataset fills its shape cache)",
-                         p.paces.prepare, p.paces.n_prepare, "s", "a cold map"),
-              *_dataset_pace_lines(p), ""]
+              _pace_line("prepared shape (the shapes missing from this machine's shape "
+                         "cache)", p.paces.prepare, p.paces.n_prepare, "s", "a cold map"),
+              *_dataset_pace_lines(p), *_to_prepare_lines(p), ""]
     for g, jobs in p.by_group().items():
         gl = p.remaining_s(jobs)
         done = sum(j.status == "finished" for j in jobs)

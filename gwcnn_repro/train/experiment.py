@@ -425,6 +425,13 @@ def _used_splits(cfg: CellConfig) -> tuple[str, ...]:
     return ("train", cfg.eval_split) + ((cfg.select_split,) if cfg.select_split else ())
 
 
+def shape_settings(cfg: CellConfig) -> dict:
+    """The shape cache's settings of a cell (its entries' keys): those of
+    :func:`prepare_cell_data` and :func:`~gwcnn_repro.data.shapes_to_prepare` alike."""
+    return {"n_points": cfg.data.n_points, "distance": cfg.distance.kind,
+            "features": tuple(cfg.features.prepare), "cache_dir": cfg.paths.shapes}
+
+
 def prepare_cell_data(cfg: CellConfig, hooks=None) -> CellData:
     """Stage 1: index the dataset, prepare every shape once through the shared shape cache
     (every feature of the set, so Table 3's ablation shares one preprocessing), fit the
@@ -445,9 +452,8 @@ def prepare_cell_data(cfg: CellConfig, hooks=None) -> CellData:
     prepared = None if hooks is None else (
         lambda k, n: hooks.within("preprocess", k, n, "shape"))
     ds, skipped = prepare_lazy_dataset(
-        records, n_points=cfg.data.n_points, distance=cfg.distance.kind,
-        features=cfg.features.prepare, n_jobs=res.n_jobs, progress=res.progress,
-        cache_dir=cfg.paths.shapes, dense_d=cfg.data.dense_d, on_prepared=prepared,
+        records, **shape_settings(cfg), n_jobs=res.n_jobs, progress=res.progress,
+        dense_d=cfg.data.dense_d, on_prepared=prepared,
     )
     seconds = time.perf_counter() - t0
     n_prepared = ds.n_prepared
