@@ -4,6 +4,8 @@ dataset.py, preprocess.py)."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -79,6 +81,31 @@ def test_a_dense_reader_prepares_a_lean_entry_again_in_full_and_lean_readers_tak
     assert dense[0].D.shape == (N, N)
 
 
+def test_a_subset_keeps_the_lean_setting_and_a_dense_read_of_a_lean_entry_keeps_it(
+        records, tmp_path):
+    """The grid tSNE plot's subset (CellData.restrict) of a lean dataset reads lean entries;
+    before, it dropped dense_d, asked a lean entry for its D, deleted it as corrupt and failed
+    a ModelNet10 fold after its 200 classifier epochs. A dense read of a lean entry is now an
+    error naming the shape, and the entry stays for every lean reader."""
+    from gwcnn_repro.data.dataset import LeanEntryError, ShapeDataset
+    from gwcnn_repro.train.experiment import CellData, ChannelSubset
+
+    cache_dir = tmp_path / "c"
+    lean, _ = prepare_lazy_dataset(records, cache_dir=str(cache_dir), dense_d=False, **KW)
+    lean = lean.with_factors("auto", keep_D=False)
+    data = CellData(data=ChannelSubset(lean, [0]), class_names=["a", "b"], skipped=[],
+                    D0_init=torch.zeros(4, 4), preprocess_s=0.0)
+    sub = data.restrict([2, 0]).data.ds
+    assert (sub.dense_d, sub.keep_D, sub.factor_rank) == (False, False, "auto")
+    assert [r.shape_id for r in sub.records] == [records[2].shape_id, records[0].shape_id]
+    assert sub[0].U is not None and sub[0].D is None
+    dense_reader = ShapeDataset(lean.records, lean.keys, cache_dir=str(cache_dir))
+    with pytest.raises(LeanEntryError, match=f"shape {records[0].shape_id} .*lean"):
+        dense_reader[0]
+    assert ShapeCache(cache_dir).entry_path(lean.keys[0]).exists()
+    assert lean[0].U is not None  # the lean readers still have it
+
+
 def test_factored_d_is_u_s_ut_made_symmetric_with_a_zero_diagonal():
     rng = np.random.default_rng(0)
     A = rng.normal(size=(7, 7))
@@ -108,18 +135,24 @@ def test_the_setting_is_checked_and_hashed_only_when_false():
 
 
 @pytest.mark.parametrize("cell", ["modelnet10", "modelnet10_baseline"])
-def test_a_cell_runs_on_lean_entries_and_leaves_only_lean_ones(cell, tmp_path):
+def test_a_cell_runs_on_lean_entries_and_leaves_only_lean_ones(cell, tmp_path, monkeypatch):
     """The smoke ModelNet10 stand-in with data.dense_d=false (as profile=paper sets for
     ModelNet): the GWCNN cell on the factored solve, the no-map baseline on the rebuilt D."""
     from gwcnn_repro.cli.prepare import cell_config
     from gwcnn_repro.train.experiment import run_cell
 
     torch.set_num_threads(1)
+    # the tSNE plots on a sample of the shapes, as at paper size: the learned cell's grid plot
+    # maps a subset (CellData.restrict) of the lean entries
+    monkeypatch.setattr("gwcnn_repro.train.artifacts.TSNE_MAX_SHAPES", 6)
     _, cfg = cell_config([f"cell={cell}", "profile=smoke", "data.fold=0", "data.dense_d=false",
                           "solver.d_rank=auto", f"paths.cache_dir={tmp_path / 'cache'}"],
                          jobs=1, threads=1, progress=False)
+    cfg = dataclasses.replace(cfg, paths=dataclasses.replace(cfg.paths,
+                                                             output_dir=str(tmp_path / "out")))
     assert cfg.data.dense_d is False
     res = run_cell(cfg)
     assert 0 <= res.metrics["test_accuracy"] <= 1 and res.metrics["n_skipped"] == 0
+    assert (tmp_path / "out" / "metrics.json").exists()  # the artifacts too
     entries = _entries(tmp_path / "cache" / "shapes")
     assert entries and all("D" not in np.load(p).files for p in entries)

@@ -295,6 +295,12 @@ class ShapeDataset(Dataset):
         keep = [i for i, r in enumerate(self.records) if r.split == name]
         return self._subset(keep, self.normalizer)
 
+    def subset(self, idx: Sequence[int]) -> ShapeDataset:
+        """Shapes ``idx`` (in that order), with every setting of this dataset: normaliser,
+        dtype, factors, ``keep_D`` and ``dense_d`` (a copy that dropped ``dense_d`` would ask
+        a lean entry for the D it does not store)."""
+        return self._subset(idx, self.normalizer)
+
     def with_normalizer(self, normalizer: FeatureNormalizer | None) -> ShapeDataset:
         """The same shapes, with items normalised by ``normalizer`` (None: raw features)."""
         return self._subset(range(len(self)), normalizer)
@@ -353,9 +359,12 @@ class ShapeDataset(Dataset):
         )
 
     def _load(self, i: int, names: Sequence[str]) -> dict[str, np.ndarray]:
-        z = read_members(self.cache, self.keys[i], names)
+        r = self.records[i]
+        try:
+            z = read_members(self.cache, self.keys[i], names)
+        except LeanEntryError as e:
+            raise LeanEntryError(f"shape {r.shape_id} ({r.path}): {e}") from None
         if z is None:
-            r = self.records[i]
             raise DatasetError(
                 f"shape {r.shape_id} ({r.path}): cache entry {self.keys[i][:16]}... under "
                 f"{self.cache.root} is missing or corrupt; run prepare_lazy_dataset (or "
@@ -379,13 +388,20 @@ def _cast(a: np.ndarray, dtype: torch.dtype) -> Tensor:
     return torch.from_numpy(np.ascontiguousarray(a)).to(dtype)
 
 
+class LeanEntryError(DatasetError):
+    """A lean shape-cache entry (no dense D) was asked for its D: a reader with the wrong
+    ``dense_d``, not a corrupt entry."""
+
+
 def read_members(
     cache: ShapeCache, key: str, names: Sequence[str]
 ) -> dict[str, np.ndarray] | None:
     """Only the named members of a cache entry, each checked against the entry's manifest.
 
     Like ``ShapeCache.get``, a corrupt entry (or one holding another key) is logged, deleted and
-    reported as a miss; members not asked for are not read (nor checked).
+    reported as a miss; members not asked for are not read (nor checked). A lean entry asked
+    for its D raises :class:`LeanEntryError` and is kept: it serves every reader of its
+    eigenpairs (other jobs of a campaign among them).
 
     Args:
         cache: the cache to read.
@@ -407,6 +423,10 @@ def read_members(
                 raise CorruptEntryError(f"bad zip directory: {e}") from e
             want = ("key", *names)
             missing = [m for m in (*want, "manifest") if m not in infos]
+            if missing == ["D"]:  # a lean entry (data.dense_d false): valid, kept
+                raise LeanEntryError(
+                    f"shape cache entry {p} is lean (no dense D: made with data.dense_d "
+                    "false); read it with dense_d=False (D from its eigenpairs)")
             if missing:
                 raise CorruptEntryError(f"missing members {missing}")
             manifest = json.loads(str(_read_member(f, infos["manifest"], None)))
@@ -418,6 +438,8 @@ def read_members(
             raise CorruptEntryError("entry holds another key")
     except FileNotFoundError:
         return None
+    except LeanEntryError:  # a ValueError too, but not corrupt: kept
+        raise
     except (CorruptEntryError, OSError, ValueError) as e:  # JSONDecodeError is a ValueError
         log.warning("cache entry %s is corrupt (%s); deleting it", p, e)
         p.unlink(missing_ok=True)

@@ -133,10 +133,9 @@ class CellData:
         return self.data.split("train")
 
     def restrict(self, idx: Sequence[int]) -> CellData:
-        """The same cell data with only shapes ``idx`` (same normaliser, channels, D0_init)."""
-        ds = self.data.ds
-        sub = ShapeDataset([ds.records[i] for i in idx], [ds.keys[i] for i in idx],
-                           cache_dir=ds.cache.root, normalizer=ds.normalizer, dtype=ds.dtype)
+        """The same cell data with only shapes ``idx`` (same normaliser, channels, D0_init, and
+        the dataset's factors and ``dense_d``: a ModelNet cell's entries are lean)."""
+        sub = self.data.ds.subset(idx)
         return dataclasses.replace(self, data=ChannelSubset(sub, self.data.channels))
 
 
