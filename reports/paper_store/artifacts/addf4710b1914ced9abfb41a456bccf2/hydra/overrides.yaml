@@ -1,0 +1,4 @@
+- profile=paper
+- cell=modelnet10
+- seed=0
+- data.fold=1
